@@ -1,0 +1,1 @@
+"""AnyTalk-RT bench package."""

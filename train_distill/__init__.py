@@ -1,0 +1,1 @@
+"""AnyTalk-RT train_distill package."""
