@@ -35,6 +35,8 @@ TALK_LANDMARKS: tuple[int, ...] = OUTER_LIP + (7, 9)
 OPEN_PAIR: tuple[int, int] = (51, 57)
 #: Positions of the open pair inside TALK_LANDMARKS.
 OPEN_PAIR_TALK: tuple[int, int] = (TALK_LANDMARKS.index(51), TALK_LANDMARKS.index(57))
+#: Inner-lip centre pair (upper 62, lower 66) for lip-gap metrics (iBUG ids).
+INNER_PAIR: tuple[int, int] = (62, 66)
 #: Outer mouth corners (iBUG ids) that define the feature unit.
 MOUTH_CORNERS: tuple[int, int] = (48, 54)
 N_TALK = len(TALK_LANDMARKS)
@@ -116,3 +118,12 @@ class RigLandmarks:
         """(F,) vertical gap between landmarks 51 and 57 (outer lips), in mouth widths."""
         p = self.landmarks_px(weights)
         return (p[:, OPEN_PAIR[1], 1] - p[:, OPEN_PAIR[0], 1]) / self.width_px
+
+    def inner_lip_gap(self, weights: np.ndarray) -> np.ndarray:
+        """(F,) vertical gap between inner-lip landmarks 62 and 66, in mouth widths.
+
+        About 0 for sealed lips (slightly negative when the lips press into each other);
+        "closed" for metrics means ``gap <= 0.10 * gap(jawOpen=1)``.
+        """
+        p = self.landmarks_px(weights)
+        return (p[:, INNER_PAIR[1], 1] - p[:, INNER_PAIR[0], 1]) / self.width_px

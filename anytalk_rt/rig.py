@@ -108,9 +108,17 @@ class Rig:
         return mask
 
     def opening_shapes(self) -> list[int]:
-        """Indices of shapes that open the mouth (ARKit jawOpen/lower-down/upper-up)."""
+        """Indices of shapes that open the mouth (ARKit jawOpen/lower-down/upper-up).
+
+        Rigs without any of those ARKit names fall back to shapes whose name says
+        "open" (``Mouth_Open``, ``JawOpen_A``), the common spelling outside ARKit.
+        """
         cov = self.arkit_coverage()
-        return [cov[n] for n in MOUTH_OPENING_SHAPES if n in cov]
+        found = [cov[n] for n in MOUTH_OPENING_SHAPES if n in cov]
+        if not found:
+            found = [i for i, n in enumerate(self.names)
+                     if "open" in n.lower() and "eye" not in n.lower()]
+        return found
 
     def deform(self, weights: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
         """Deformed positions for weights (N,) or (F,N): returns (V,3) or (F,V,3).
