@@ -1,0 +1,255 @@
+"""Band-limited sample-rate conversion, offline and streaming, with identical output.
+
+Method: rational polyphase FIR. The rate ratio is reduced with ``gcd`` to ``up/down``
+(44100 -> 16000 is 160/441). Conceptually the input is zero-stuffed by ``up``, low-pass
+filtered at the upsampled rate and kept every ``down``-th sample. The low-pass is a
+Kaiser-windowed sinc designed for :data:`STOPBAND_DB` attenuation with
+
+* passband edge ``0.90 * min(sr_in, sr_out) / 2`` (ripple well below 0.01 dB),
+* stopband edge exactly the lower Nyquist ``min(sr_in, sr_out) / 2``, so anything the
+  target rate cannot represent is removed before it can alias.
+
+Delay convention (the same for both paths): the filter is **zero-phase / centred**.
+Output sample ``n`` is the band-limited signal at time ``n / sr_out`` seconds, exactly
+aligned with input sample ``j`` at ``j / sr_in``; the signal is taken as zero before
+the first and after the last input sample. The output has ``ceil(T * sr_out / sr_in)``
+samples for ``T`` input samples.
+
+:class:`StreamResampler` produces the same samples (to float rounding) whatever the
+chunking: output ``n`` is released as soon as every input it depends on has arrived,
+so the stream holds back :attr:`StreamResampler.latency_s` of signal (the filter's
+half-length) until more input or :meth:`StreamResampler.flush` arrives.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.signal import upfirdn
+from scipy.special import i0
+
+#: Designed stopband attenuation of the anti-aliasing / anti-imaging filter.
+STOPBAND_DB = 80.0
+#: Passband edge as a fraction of the lower of the two Nyquist frequencies.
+PASSBAND_FRACTION = 0.90
+#: Above this ``up`` factor the polyphase table is not stored; taps are computed per output.
+_MAX_TABLE_PHASES = 4096
+_BLOCK = 8192  # outputs per vectorised block (bounds temporary memory)
+
+
+@dataclass(frozen=True)
+class _Design:
+    """A resampling filter: ratio, Kaiser parameters and (optionally) the polyphase table."""
+
+    up: int
+    down: int
+    half: int  # filter half-length K in upsampled samples (taps at -K..K)
+    cutoff: float  # -6 dB cut-off, cycles per upsampled sample
+    beta: float
+    ntaps: int  # Q: taps per output sample (per polyphase branch)
+    table: np.ndarray | None  # (up, Q) float64, reversed taps: table[r, Q-1-m] = up * h(r - K + m*up)
+
+    def kernel(self, k: np.ndarray) -> np.ndarray:
+        """Filter value (times ``up``) at upsampled offsets ``k``; zero outside ``[-K, K]``."""
+        k = np.asarray(k, dtype=np.float64)
+        inside = np.abs(k) <= self.half
+        ratio = np.where(inside, k / self.half, 0.0)
+        win = i0(self.beta * np.sqrt(np.clip(1.0 - ratio * ratio, 0.0, None))) / i0(self.beta)
+        h = 2.0 * self.cutoff * np.sinc(2.0 * self.cutoff * k) * win * self.up
+        return np.where(inside, h, 0.0)
+
+    def rows(self, phase: np.ndarray) -> np.ndarray:
+        """Polyphase rows (len(phase), Q) for phases ``r`` in ``[0, up)``, taps reversed.
+
+        Column ``q`` multiplies input ``hi(n) - (Q-1) + q`` (oldest first), so a row
+        dotted with a contiguous input window gives one output sample.
+        """
+        if self.table is not None:
+            return self.table[phase]
+        m = np.arange(self.ntaps - 1, -1, -1, dtype=np.int64)
+        return self.kernel(phase[:, None] - self.half + m[None, :] * self.up)
+
+
+def ratio(sr_in: int, sr_out: int) -> tuple[int, int]:
+    """Reduced ``(up, down)`` with ``sr_out / sr_in == up / down``."""
+    g = math.gcd(int(sr_in), int(sr_out))
+    return int(sr_out) // g, int(sr_in) // g
+
+
+@lru_cache(maxsize=32)
+def _design(sr_in: int, sr_out: int) -> _Design:
+    up, down = ratio(sr_in, sr_out)
+    nyq = min(sr_in, sr_out) / 2.0
+    f_pass, f_stop = PASSBAND_FRACTION * nyq, nyq
+    fs_up = float(sr_in) * up
+    width = 2.0 * math.pi * (f_stop - f_pass) / fs_up  # transition, rad / upsampled sample
+    a = STOPBAND_DB
+    beta = 0.1102 * (a - 8.7) if a > 50 else 0.5842 * (a - 21) ** 0.4 + 0.07886 * (a - 21)
+    half = max(1, int(math.ceil((a - 7.95) / (2.285 * width) / 2.0)))
+    ntaps = 2 * half // up + 1  # most taps any phase r in [0, up) has within [-K, K]
+    d = _Design(up, down, half, 0.5 * (f_pass + f_stop) / fs_up, beta, ntaps, None)
+    if up <= _MAX_TABLE_PHASES:
+        r = np.arange(up, dtype=np.int64)
+        table = d.rows(r)
+        table.setflags(write=False)
+        d = _Design(up, down, half, d.cutoff, beta, ntaps, table)
+    return d
+
+
+def _check_rate(sr: int, what: str) -> int:
+    if int(sr) != sr or sr <= 0:
+        raise ValueError(f"{what} sample rate must be a positive integer, got {sr!r}")
+    return int(sr)
+
+
+def output_length(n_in: int, sr_in: int, sr_out: int) -> int:
+    """Number of output samples for ``n_in`` input samples: ``ceil(n_in * sr_out / sr_in)``."""
+    up, down = ratio(sr_in, sr_out)
+    return -(-int(n_in) * up // down)
+
+
+def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) -> np.ndarray:
+    """Outputs ``n0..n1-1`` from samples ``x`` whose first element is input index ``x_start``.
+
+    ``x`` must cover input indices ``hi(n) - Q + 1 .. hi(n)`` for every requested ``n``,
+    where ``hi(n) = (n*down + K) // up``.
+    """
+    n = np.arange(n0, n1, dtype=np.int64)
+    t = n * d.down + d.half
+    hi = t // d.up
+    phase = t - hi * d.up
+    lo = hi - (d.ntaps - 1) - x_start  # first needed sample, relative to x
+    if x.ndim == 1:  # as_strided directly: sliding_window_view's checks cost ~15 us a call
+        x = np.ascontiguousarray(x)
+        view = np.lib.stride_tricks.as_strided(
+            x, (len(x) - d.ntaps + 1, d.ntaps), (x.strides[0], x.strides[0]), writeable=False)
+    else:
+        view = np.lib.stride_tricks.sliding_window_view(x, d.ntaps, axis=0)
+    if d.up == 1 and x.ndim == 1:
+        # One phase, outputs every `down` inputs: a matrix-vector product (BLAS on a copy
+        # is faster than numpy's loop over the strided view).
+        return np.ascontiguousarray(view[lo[0]:lo[-1] + 1:d.down]) @ d.table[0]
+    windows = view[lo]  # (B, [C,] Q)
+    rows = d.rows(phase)
+    if x.ndim == 1:
+        return np.einsum("bq,bq->b", windows, rows)
+    return np.einsum("bcq,bq->bc", windows, rows)
+
+
+def resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
+    """Resample ``x`` (shape ``(T,)`` or ``(T, C)``) from ``sr_in`` to ``sr_out`` Hz.
+
+    Zero-delay (centred) band-limited conversion, see the module docstring. Returns
+    ``ceil(T * sr_out / sr_in)`` samples, float32 for float32 input, else float64.
+    """
+    sr_in, sr_out = _check_rate(sr_in, "input"), _check_rate(sr_out, "output")
+    x = np.asarray(x)
+    out_dtype = np.float32 if x.dtype == np.float32 else np.float64
+    if x.ndim not in (1, 2):
+        raise ValueError(f"resample expects (T,) or (T, C) samples, got shape {x.shape}")
+    if sr_in == sr_out:
+        return x.astype(out_dtype, copy=True)
+    xf = x.astype(np.float64, copy=False)
+    n_out = output_length(len(xf), sr_in, sr_out)
+    if n_out == 0:
+        return np.zeros((0,) + xf.shape[1:], dtype=out_dtype)
+    d = _design(sr_in, sr_out)
+    if d.table is not None:
+        # Fast path: scipy's C polyphase. Pre-pad the filter so its centre falls on a
+        # multiple of `down`, then drop that many whole outputs -> zero delay.
+        lead = -(-d.half // d.down) * d.down
+        h = d.kernel(np.arange(-lead, d.half + 1))
+        y = upfirdn(h, xf, d.up, d.down, axis=0)[lead // d.down:]
+        if len(y) < n_out:  # never expected; keeps the length contract regardless
+            y = np.concatenate([y, np.zeros((n_out - len(y),) + y.shape[1:])])
+        return y[:n_out].astype(out_dtype, copy=False)
+    # Unusual ratios (huge `up`): same filter, taps computed per output block.
+    pad_l = d.ntaps
+    last_hi = ((n_out - 1) * d.down + d.half) // d.up
+    pad_r = max(0, last_hi + 1 - len(xf))
+    xp = np.pad(xf, [(pad_l, pad_r)] + [(0, 0)] * (xf.ndim - 1))
+    y = np.concatenate([_block_outputs(d, xp, -pad_l, a, min(a + _BLOCK, n_out))
+                        for a in range(0, n_out, _BLOCK)])
+    return y.astype(out_dtype, copy=False)
+
+
+class StreamResampler:
+    """Chunk-invariant streaming version of :func:`resample` for mono audio.
+
+    ``process(chunk)`` accepts any number of samples (including 0) and returns every
+    output sample whose inputs are complete; ``flush()`` returns the rest (the signal
+    is zero after the last input) and resets the stream for reuse. The concatenation
+    of all returned arrays equals ``resample(whole_signal, sr_in, sr_out)`` to float
+    rounding, whatever the chunk sizes.
+    """
+
+    def __init__(self, sr_in: int, sr_out: int) -> None:
+        self.sr_in = _check_rate(sr_in, "input")
+        self.sr_out = _check_rate(sr_out, "output")
+        self._identity = self.sr_in == self.sr_out
+        if not self._identity:
+            self._d = _design(self.sr_in, self.sr_out)
+        self.reset()
+
+    @property
+    def latency_s(self) -> float:
+        """Worst-case signal held back by the filter look-ahead, in seconds."""
+        if self._identity:
+            return 0.0
+        return (self._d.half / self._d.up + 1) / self.sr_in
+
+    def reset(self) -> None:
+        """Forget all input; the next sample is time zero again."""
+        ntaps = 1 if self._identity else self._d.ntaps
+        # Zeros stand in for the signal before time zero (input indices -Q .. -1).
+        self._buf = np.zeros(ntaps, dtype=np.float64)
+        self._buf_start = -ntaps
+        self._n_in = 0
+        self._n_out = 0
+
+    def _emit_until(self, n_end: int) -> np.ndarray:
+        d = self._d
+        if n_end <= self._n_out:
+            return np.zeros(0, dtype=np.float64)
+        y = _block_outputs(d, self._buf, self._buf_start, self._n_out, n_end)
+        self._n_out = n_end
+        # Drop input no future output needs: keep from hi(n_out) - Q + 1 on.
+        keep_from = (self._n_out * d.down + d.half) // d.up - (d.ntaps - 1)
+        cut = min(max(0, keep_from - self._buf_start), len(self._buf))
+        if cut:
+            self._buf = self._buf[cut:]
+            self._buf_start += cut
+        return y
+
+    def process(self, chunk: np.ndarray) -> np.ndarray:
+        """Feed mono samples (any length); return the newly completed output (float64)."""
+        chunk = np.asarray(chunk, dtype=np.float64).reshape(-1)
+        self._n_in += len(chunk)
+        if self._identity:
+            return chunk.copy()
+        if len(chunk):
+            self._buf = np.concatenate([self._buf, chunk])
+        d = self._d
+        # Output n is complete once input hi(n) = (n*down + K)//up has arrived:
+        # n*down + K < n_in*up  <=>  n < (n_in*up - K) / down.
+        avail = self._n_in * d.up - d.half
+        n_ready = max(0, -(-avail // d.down))
+        return self._emit_until(min(n_ready, output_length(self._n_in, self.sr_in, self.sr_out)))
+
+    def flush(self) -> np.ndarray:
+        """Return the remaining output (input is zero after the end) and reset."""
+        if self._identity:
+            self.reset()
+            return np.zeros(0, dtype=np.float64)
+        d = self._d
+        n_total = output_length(self._n_in, self.sr_in, self.sr_out)
+        if n_total > self._n_out:
+            last_hi = ((n_total - 1) * d.down + d.half) // d.up
+            need = last_hi + 1 - (self._buf_start + len(self._buf))
+            if need > 0:
+                self._buf = np.concatenate([self._buf, np.zeros(need)])
+        y = self._emit_until(n_total)
+        self.reset()
+        return y
