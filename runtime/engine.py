@@ -1,0 +1,301 @@
+"""The streaming student engine: audio in, timestamped blendshape frames out (numpy + onnxruntime).
+
+The exported graph carries its own streaming state (layout in
+:mod:`anytalk_rt.modelcard`); this module feeds it. Any chunk length and sample rate is
+accepted: audio is mixed to mono, resampled to the model's rate with the chunk-invariant
+:class:`~anytalk_rt.runtime.resample.StreamResampler`, buffered to whole hops and run
+``frames_per_call`` hops at a time (onnxruntime's fixed per-call cost is then shared).
+Because the graph is causal with a fixed output delay, the frames are the same whatever
+the chunking, and :meth:`StreamingEngine.convert` (offline) is the same computation in
+large calls.
+
+Frame ``i`` of a stream is the model's output at time ``i * hop / sample_rate`` seconds of
+audio; it is emitted once ``lookahead_ms`` of audio after that time has been pushed.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import AudioError, ModelError
+from ..modelcard import METADATA_KEY, ModelCard
+from .models import resolve_model
+
+#: Most frames one graph call processes (bounds memory on long offline files).
+MAX_CALL_FRAMES = 2048
+#: Card fields that must agree between the embedded card and a sidecar ``.json``.
+_CARD_KEYS = ("sample_rate", "hop", "lookahead_frames", "output_delay_frames", "shape_names", "states", "rig_id")
+
+
+@dataclass
+class Frames:
+    """Frames produced by one :meth:`StreamingEngine.push` / :meth:`~StreamingEngine.flush`.
+
+    Attributes:
+        index: (n,) int64 frame numbers since the stream started (model rate).
+        times: (n,) float64 audio time of each frame in seconds.
+        weights: (n, N) float32 blendshape weights in [0, 1], columns ``card.shape_names``.
+        feat: (n, 14, 2) float32 talk-landmark features.
+    """
+
+    index: np.ndarray
+    times: np.ndarray
+    weights: np.ndarray
+    feat: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+def load_session(path: str | os.PathLike, threads: int = 1):
+    """Open an exported student -> (onnxruntime session, validated :class:`ModelCard`)."""
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: model file not found")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3
+    try:
+        session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own pybind types for bad files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{path}: not a readable ONNX model ({first[:160]})") from exc
+    text = session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
+    sidecar = path.with_suffix(".json")
+    if text is not None:
+        card = ModelCard.from_json(text, f"{path} (embedded card)")
+        if sidecar.is_file():
+            side = ModelCard.load(sidecar)
+            diff = [k for k in _CARD_KEYS if getattr(side, k) != getattr(card, k)]
+            if diff:
+                raise ModelError(f"{sidecar}: model card disagrees with the card inside {path.name} on "
+                                 f"{', '.join(diff)}; delete or re-export the .json")
+    elif sidecar.is_file():
+        card = ModelCard.load(sidecar)
+    else:
+        raise ModelError(f"{path}: no AnyTalk-RT model card (metadata '{METADATA_KEY}' or {sidecar.name}); "
+                         "export the model with 'anytalk-rt export'")
+    shapes_in = {i.name: list(i.shape) for i in session.get_inputs()}
+    shapes_out = {o.name: list(o.shape) for o in session.get_outputs()}
+    card.check_graph(shapes_in, shapes_out, str(path))
+    return session, card
+
+
+def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
+    """Any (T,) or (T, C) numeric array -> (T,) float32, ints scaled to [-1, 1)."""
+    x = np.asarray(samples)
+    if x.ndim == 2:
+        x = x.astype(np.float64).mean(axis=1) if not np.issubdtype(x.dtype, np.integer) else x
+    if x.ndim not in (1, 2):
+        raise AudioError(f"{where}: expected samples shaped (T,) or (T, channels), got {x.shape}")
+    if np.issubdtype(x.dtype, np.integer):
+        info = np.iinfo(x.dtype)
+        scale = float(max(-int(info.min), int(info.max) + 1))
+        x = x.astype(np.float64)
+        if info.min == 0:  # unsigned PCM (8-bit WAV) is offset
+            x = x - scale / 2
+            scale /= 2
+        x = x / scale
+        if x.ndim == 2:
+            x = x.mean(axis=1)
+    elif not np.issubdtype(x.dtype, np.floating):
+        raise AudioError(f"{where}: samples must be numeric, got dtype {x.dtype}")
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    if x.size and not np.isfinite(x).all():
+        raise AudioError(f"{where}: audio contains NaN or Inf samples")
+    return x
+
+
+class _GraphStream:
+    """One stream through the graph: states, pending samples, frame counters."""
+
+    def __init__(self, session, card: ModelCard):
+        self.session = session
+        self.card = card
+        self.out_names = ["feat", "weights", *card.state_output_names]
+        self.states = {k: np.zeros(v, np.float32) for k, v in card.states.items()}
+        self.pending = np.zeros(0, np.float32)
+        self.n_in = 0  # model-rate samples received
+        self.n_body = 0  # body frames computed so far (output frame = body frame - delay)
+
+    def feed(self, x: np.ndarray, min_frames: int, limit: int | None = None) -> Frames:
+        """Append samples; run the graph on whole hops if >= ``min_frames`` are pending."""
+        card, hop = self.card, self.card.hop
+        self.n_in += len(x) if limit is None else 0
+        buf = np.concatenate([self.pending, x]) if len(self.pending) else x
+        n_full = len(buf) // hop
+        if n_full < max(1, min_frames):
+            self.pending = buf
+            return _empty(card)
+        feats, weights, pos = [], [], 0
+        while pos < n_full:
+            k = min(MAX_CALL_FRAMES, n_full - pos)
+            feeds = {"pcm": buf[None, pos * hop:(pos + k) * hop], **self.states}
+            out = self.session.run(self.out_names, feeds)
+            feats.append(out[0][0])
+            weights.append(out[1][0])
+            self.states = dict(zip(card.states, out[2:]))
+            pos += k
+        self.pending = buf[n_full * hop:].copy()
+        start = self.n_body - card.output_delay_frames  # output index of the first new frame
+        self.n_body += n_full
+        f = np.concatenate(feats) if len(feats) > 1 else feats[0]
+        w = np.concatenate(weights) if len(weights) > 1 else weights[0]
+        idx = np.arange(start, start + n_full, dtype=np.int64)
+        keep = idx >= 0
+        if limit is not None:
+            keep &= idx < limit
+        idx = idx[keep]
+        return Frames(idx, idx * (hop / card.sample_rate), np.ascontiguousarray(w[keep]),
+                      np.ascontiguousarray(f[keep]))
+
+    def finish(self) -> Frames:
+        """Feed the flush zeros and return the stream's last frames (up to ceil(n_in / hop))."""
+        hop = self.card.hop
+        n_frames = -(-self.n_in // hop)
+        need = (n_frames + self.card.output_delay_frames) * hop  # samples the last frame needs
+        have = self.n_body * hop + len(self.pending)
+        return self.feed(np.zeros(max(0, need - have), np.float32), 1, limit=n_frames)
+
+
+_EMPTY: dict[int, Frames] = {}
+
+
+def _empty(card: ModelCard) -> Frames:
+    """A shared, read-only empty result (most pushes of a few samples return nothing)."""
+    fr = _EMPTY.get(card.n_shapes)
+    if fr is None:
+        arrays = [np.zeros(0, np.int64), np.zeros(0), np.zeros((0, card.n_shapes), np.float32),
+                  np.zeros((0, 14, 2), np.float32)]
+        for a in arrays:
+            a.flags.writeable = False
+        fr = _EMPTY[card.n_shapes] = Frames(*arrays)
+    return fr
+
+
+def _cat(parts: list[Frames], card: ModelCard) -> Frames:
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return _empty(card)
+    if len(parts) == 1:
+        return parts[0]
+    return Frames(*(np.concatenate([getattr(p, a) for p in parts]) for a in ("index", "times", "weights", "feat")))
+
+
+class StreamingEngine:
+    """Push audio, get blendshape frames at the model's rate; see the module docstring.
+
+    Args:
+        model_path: an exported ``.onnx`` (or a folder holding one, or a built-in name);
+            ``None`` = the built-in default model.
+        threads: onnxruntime intra-op threads (1: the runtime's budget is one core).
+        frames_per_call: hops batched per graph call when streaming (default: the card's).
+    """
+
+    def __init__(self, model_path: str | os.PathLike | None = None, threads: int = 1,
+                 frames_per_call: int | None = None):
+        self.model_path = resolve_model(model_path)
+        self.session, self.card = load_session(self.model_path, threads)
+        self.frames_per_call = int(frames_per_call or self.card.frames_per_call)
+        if self.frames_per_call < 1:
+            raise ModelError(f"frames_per_call must be >= 1, got {frames_per_call}")
+        self.reset()
+
+    # ----------------------------------------------------------------- streaming
+    def reset(self) -> None:
+        """Start a new stream (zero state, time zero)."""
+        self._stream = _GraphStream(self.session, self.card)
+        self._resampler = None
+        self._sr: int | None = None
+
+    @property
+    def latency_ms(self) -> float:
+        """Engine-side buffering beyond the model's lookahead: batching + resampler delay."""
+        batch = (self.frames_per_call - 1) * 1000.0 * self.card.hop / self.card.sample_rate
+        res = self._resampler.latency_s * 1000.0 if self._resampler is not None else 0.0
+        return batch + res
+
+    def _to_model_rate(self, x: np.ndarray, sample_rate: int) -> np.ndarray:
+        if self._sr is None:
+            self._sr = int(sample_rate)
+            if self._sr != self.card.sample_rate:
+                from .resample import StreamResampler
+
+                self._resampler = StreamResampler(self._sr, self.card.sample_rate)
+        elif int(sample_rate) != self._sr:
+            raise AudioError(f"sample rate changed mid-stream ({self._sr} -> {sample_rate} Hz); "
+                             "call flush() or reset() before switching")
+        if self._resampler is None:
+            return x
+        return self._resampler.process(x).astype(np.float32)
+
+    def push(self, samples, sample_rate: int | None = None) -> Frames:
+        """Add audio ((T,) or (T, C), any length and rate); return the frames now complete."""
+        sr = self.card.sample_rate if sample_rate is None else int(sample_rate)
+        if sr <= 0:
+            raise AudioError(f"sample rate must be positive, got {sample_rate}")
+        x = self._to_model_rate(_as_mono_float(samples), sr)
+        return self._stream.feed(x, self.frames_per_call)
+
+    def flush(self) -> Frames:
+        """End the stream: emit the remaining frames (zeros stand in for future audio), reset."""
+        parts = []
+        if self._resampler is not None:
+            parts.append(self._stream.feed(self._resampler.flush().astype(np.float32), self.frames_per_call))
+        parts.append(self._stream.finish())
+        self.reset()
+        return _cat(parts, self.card)
+
+    # ----------------------------------------------------------------- offline
+    def frames(self, audio, sr: int) -> Frames:
+        """Offline: every model-rate frame of a whole clip (does not touch the live stream)."""
+        x = _as_mono_float(audio)
+        if x.size == 0:
+            raise AudioError("audio is empty (0 samples)")
+        if int(sr) != self.card.sample_rate:
+            from .resample import resample
+
+            x = np.asarray(resample(x, int(sr), self.card.sample_rate), dtype=np.float32)
+        stream = _GraphStream(self.session, self.card)
+        return _cat([stream.feed(x, MAX_CALL_FRAMES), stream.finish()], self.card)
+
+    def convert(self, audio, sr: int, fps: float = 60.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Offline clip -> (times (n,), weights (n, N), feats (n, 14, 2)) at ``fps``.
+
+        ``n = ceil(duration * fps)``; frame ``j`` is at ``j / fps`` s, linearly interpolated
+        from the model-rate track on audio time.
+        """
+        if not (fps > 0 and math.isfinite(fps)):
+            raise AudioError(f"fps must be a positive number, got {fps}")
+        x = _as_mono_float(audio)
+        fr = self.frames(x, sr)
+        n_out = max(1, math.ceil(len(x) * float(fps) / int(sr) - 1e-9))
+        times = np.arange(n_out, dtype=np.float64) / float(fps)
+        weights, feats = resample_track(fr.weights, fr.feat, self.card.output_rate, times)
+        return times, weights, feats
+
+
+def resample_track(weights: np.ndarray, feat: np.ndarray, rate: float,
+                   times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation of a track sampled at ``k / rate`` onto ``times`` (held at the ends)."""
+    n = weights.shape[0]
+    pos = np.clip(times * rate, 0.0, n - 1)
+    i0 = np.floor(pos).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n - 1)
+    a = (pos - i0).astype(np.float32)
+    w = weights[i0] * (1 - a)[:, None] + weights[i1] * a[:, None]
+    f = feat[i0] * (1 - a)[:, None, None] + feat[i1] * a[:, None, None]
+    return np.clip(w, 0.0, 1.0).astype(np.float32), f.astype(np.float32)
+
+
+def convert(audio, sr: int, fps: float = 60.0, model_path: str | os.PathLike | None = None):
+    """Offline conversion with a one-off engine -> (times, weights, feats); see :meth:`StreamingEngine.convert`."""
+    return StreamingEngine(model_path).convert(audio, sr, fps)

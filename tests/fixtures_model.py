@@ -1,0 +1,53 @@
+"""Student-model fixtures other areas may reuse: a random-init run and its exported ONNX.
+
+``random_run``: a run directory (``checkpoint.pt`` + ``config.json``) holding a seeded,
+untrained :class:`~anytalk_rt.train_distill.model.Student` whose input normalisation is
+set from a speech-like test signal, so its outputs vary with the audio.
+``exported_model``: that run exported with :func:`anytalk_rt.export.onnx_export.export_run`
+(path of the ``.onnx``; the ``.json`` card lies next to it). Both are session-scoped.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def make_random_student(seed: int = 0, **overrides):
+    """A seeded random-init Student with data-derived mel normalisation."""
+    import torch
+
+    from anytalk_rt.export.onnx_export import speech_like_signal
+    from anytalk_rt.train_distill.model import Student, StudentConfig
+
+    torch.manual_seed(seed)
+    model = Student(StudentConfig(**overrides))
+    with torch.no_grad():
+        frames = model.frames(torch.from_numpy(speech_like_signal(3.0, seed=seed + 1))[None])
+        lm = model.frontend.log_mel(frames)[0]
+    model.set_normalisation(mel_mean=lm.mean(0).numpy(), mel_std=lm.std(0).clamp_min(1e-3).numpy(),
+                            feat_std=np.linspace(0.01, 0.05, 28))
+    return model.eval()
+
+
+@pytest.fixture(scope="session")
+def random_run(tmp_path_factory):
+    """A run directory with a random-init student checkpoint (and its config.json)."""
+    from anytalk_rt.train_distill.model import save_checkpoint
+
+    run = tmp_path_factory.mktemp("student_run")
+    model = make_random_student(0)
+    save_checkpoint(run / "checkpoint.pt", model, {"note": "random init (tests)"})
+    (run / "config.json").write_text(json.dumps(model.cfg.to_dict(), indent=2))
+    return run
+
+
+@pytest.fixture(scope="session")
+def exported_model(random_run, tmp_path_factory):
+    """Path of ``random_run`` exported to ONNX (card ``.json`` next to it)."""
+    from anytalk_rt.export.onnx_export import export_run
+
+    out = tmp_path_factory.mktemp("student_onnx") / "model.onnx"
+    export_run(random_run, out)
+    return out

@@ -1,0 +1,164 @@
+"""Runtime engine: chunk-size invariance, offline == streaming == PyTorch, convert(), bad models."""
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from anytalk_rt.errors import AudioError, ModelError
+from anytalk_rt.runtime.engine import StreamingEngine
+
+
+def _clip(seconds=1.5, seed=3):
+    from anytalk_rt.export.onnx_export import speech_like_signal
+
+    x = speech_like_signal(seconds, seed=seed)
+    return x[: len(x) - 37]  # not a whole number of hops
+
+
+def _stream(engine, x, chunk, sr=16000):
+    parts = [engine.push(x[i:i + chunk], sr) for i in range(0, len(x), chunk)] + [engine.flush()]
+    idx = np.concatenate([p.index for p in parts])
+    return idx, np.concatenate([p.weights for p in parts]), np.concatenate([p.feat for p in parts]), \
+        np.concatenate([p.times for p in parts])
+
+
+@pytest.fixture(scope="module")
+def engine(exported_model):
+    return StreamingEngine(exported_model)
+
+
+def test_offline_matches_pytorch(engine, random_run):
+    torch = pytest.importorskip("torch")
+    from anytalk_rt.train_distill.model import load_checkpoint
+
+    model, _, _ = load_checkpoint(random_run / "checkpoint.pt")
+    x = _clip()
+    fr = engine.frames(x, 16000)
+    with torch.no_grad():
+        f, w = model(torch.from_numpy(x)[None], n_frames=math.ceil(len(x) / 160))
+    assert len(fr) == math.ceil(len(x) / 160)
+    assert np.abs(fr.weights - w[0].numpy()).max() <= 1e-5
+    assert np.abs(fr.feat - f[0].numpy()).max() <= 1e-5
+
+
+@pytest.mark.parametrize("chunk", [1, 160, 1000, 16000])
+def test_chunk_size_invariance(engine, chunk):
+    x = _clip()
+    ref = engine.frames(x, 16000)
+    idx, w, f, t = _stream(engine, x, chunk)
+    assert np.array_equal(idx, np.arange(len(ref)))
+    np.testing.assert_allclose(t, np.arange(len(ref)) / 100.0)
+    assert np.abs(w - ref.weights).max() <= 1e-5
+    assert np.abs(f - ref.feat).max() <= 1e-5
+
+
+def test_frames_appear_after_exactly_the_lookahead(engine):
+    la = engine.card.lookahead_frames * engine.card.hop
+    x = _clip(1.0)
+    engine.reset()
+    got = engine.push(x[: 50 * 160 + la], 16000)
+    # every frame whose lookahead is complete is out (batching may hold back < frames_per_call)
+    assert got.index[-1] >= 50 - engine.frames_per_call + 1 and got.index[-1] <= 50
+    engine.reset()
+
+
+def test_resampled_stream_matches_offline(engine):
+    from anytalk_rt.runtime.resample import resample
+
+    x16 = _clip(1.0)
+    x44 = resample(x16, 16000, 44100).astype(np.float32)
+    ref = engine.frames(x44, 44100)
+    assert len(ref) == math.ceil(math.ceil(len(x44) * 16000 / 44100) / 160)
+    for chunk in (441, 1000):
+        _, w, _, _ = _stream(engine, x44, chunk, sr=44100)
+        assert w.shape == ref.weights.shape and np.abs(w - ref.weights).max() <= 1e-5
+
+
+def test_stereo_and_int16_inputs(engine):
+    x = _clip(0.5)
+    ref = engine.frames(x, 16000).weights
+    stereo = np.stack([x, x], axis=1)
+    assert np.abs(engine.frames(stereo, 16000).weights - ref).max() <= 1e-6
+    pcm16 = np.round(np.clip(x, -1, 1) * 32767).astype(np.int16)
+    assert np.abs(engine.frames(pcm16, 16000).weights - ref).max() < 1e-2
+
+
+@pytest.mark.parametrize("seconds,fps", [(1.234, 60), (0.5, 30), (2.0, 29.97), (0.013, 60)])
+def test_convert_row_count_and_range(engine, seconds, fps):
+    x = _clip(3.0)[: int(round(seconds * 16000))]
+    times, w, f = engine.convert(x, 16000, fps)
+    n = math.ceil(len(x) / 16000 * fps - 1e-9)
+    assert len(times) == w.shape[0] == f.shape[0] == n
+    assert w.shape[1] == engine.card.n_shapes and f.shape[1:] == (14, 2)
+    np.testing.assert_allclose(times, np.arange(n) / fps)
+    assert w.min() >= 0 and w.max() <= 1
+
+
+def test_convert_interpolates_the_100hz_track(engine):
+    x = _clip(1.0)
+    fr = engine.frames(x, 16000)
+    _, w, _ = engine.convert(x, 16000, 50)  # 50 fps lands on every other 100 Hz frame
+    np.testing.assert_allclose(w, fr.weights[::2][: len(w)], atol=1e-6)
+
+
+def test_bad_audio(engine):
+    with pytest.raises(AudioError, match="empty"):
+        engine.convert(np.zeros(0, np.float32), 16000)
+    bad = _clip(0.2)
+    bad[5] = np.nan
+    with pytest.raises(AudioError, match="NaN"):
+        engine.push(bad, 16000)
+    engine.reset()
+    engine.push(_clip(0.1), 16000)
+    with pytest.raises(AudioError, match="changed mid-stream"):
+        engine.push(_clip(0.1), 22050)
+    engine.reset()
+
+
+def test_bad_model_files(tmp_path, exported_model):
+    import json
+    import shutil
+
+    txt = tmp_path / "not_a_model.onnx"
+    txt.write_text("hello")
+    with pytest.raises(ModelError, match="not a readable ONNX"):
+        StreamingEngine(txt)
+    with pytest.raises(ModelError, match="not found"):
+        StreamingEngine(tmp_path / "missing.onnx")
+    # a sidecar card that disagrees with the embedded one
+    bad_dir = tmp_path / "mismatch"
+    bad_dir.mkdir()
+    shutil.copy(exported_model, bad_dir / "model.onnx")
+    card = json.loads(exported_model.with_suffix(".json").read_text())
+    card["shape_names"] = card["shape_names"][::-1]
+    (bad_dir / "model.json").write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="disagrees.*shape_names"):
+        StreamingEngine(bad_dir)  # a folder resolves to its model.onnx
+    # an embedded card whose states do not match the graph
+    onnx = pytest.importorskip("onnx")
+    from anytalk_rt.modelcard import METADATA_KEY
+
+    proto = onnx.load(str(exported_model))
+    card2 = json.loads(exported_model.with_suffix(".json").read_text())
+    card2["states"]["state_0"] = [1, 64, 99]
+    onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(card2)})
+    onnx.save(proto, str(tmp_path / "badstate.onnx"))
+    with pytest.raises(ModelError, match="state_0"):
+        StreamingEngine(tmp_path / "badstate.onnx")
+    # no card at all
+    proto.ClearField("metadata_props")
+    onnx.save(proto, str(tmp_path / "nocard.onnx"))
+    with pytest.raises(ModelError, match="no AnyTalk-RT model card"):
+        StreamingEngine(tmp_path / "nocard.onnx")
+
+
+def test_runtime_imports_no_torch_or_librosa():
+    code = ("import sys, anytalk_rt.runtime.engine, anytalk_rt.runtime.models, anytalk_rt.modelcard; "
+            "print(sorted(m for m in ('torch', 'librosa') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -1,0 +1,473 @@
+"""The AnyTalk_RT student: Audio2Feat (PCM -> talk-landmark features) + Feat2BS (features -> weights).
+
+Design (streaming-exact by construction):
+
+* **Front end inside the network.** Raw 16 kHz PCM is cut into frames of ``n_fft``
+  samples every ``hop`` samples, a periodic Hann window and a real DFT are applied as
+  fixed matrices, the power spectrum goes through librosa's (frozen) mel filterbank,
+  then ``log`` and per-bin normalisation. *Causal framing:* analysis frame ``j`` covers
+  the original samples ``[j*hop - (n_fft - hop), (j+1)*hop)``; samples before 0 are zeros.
+* **Body:** a causal dilated TCN at 100 Hz (depthwise causal conv -> BatchNorm ->
+  pointwise expand -> ReLU -> pointwise project, residual). Every convolution is
+  strictly causal, so the network only ever looks backwards in time.
+* **Lookahead as a fixed output delay.** The output for frame ``i`` (time ``i*hop/sr``) is
+  the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
+  audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
+  ``lookahead_ms`` after the frame's time, and nothing later.
+* **Heads.** Audio2Feat: 1x1 conv -> normalised features ``z`` (F,14,2); the physical
+  features are ``z * feat_std``. Feat2BS: a per-frame MLP on ``z`` (optionally plus the
+  body's hidden state) -> sigmoid -> N weights in [0,1]. Feat2BS only sees features, so
+  retargeting to a new rig can refit it alone.
+
+Offline ``forward`` pads the end of the clip with zeros (as the streaming engine's
+``flush`` does), so :class:`StreamingStudent` fed the same audio chunk by chunk, plus the
+same zeros, produces the same frames.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..arkit import ARKIT_52
+from ..errors import ModelError
+
+CHECKPOINT_FORMAT = "anytalk-student"
+CHECKPOINT_VERSION = 1
+N_TALK = 14  # talk landmarks (iBUG 48..59 + 7, 9)
+
+
+@dataclass
+class StudentConfig:
+    """Everything that defines a student network; saved in checkpoints and model cards."""
+
+    sample_rate: int = 16000
+    """Input sample rate in Hz (audio at other rates is resampled before the network)."""
+    hop: int = 160
+    """Hop in samples between output frames (160 at 16 kHz -> 100 Hz)."""
+    n_fft: int = 400
+    """Analysis window and DFT length in samples (periodic Hann window)."""
+    n_mels: int = 80
+    """Number of mel bands (librosa Slaney mel filterbank)."""
+    fmin: float = 20.0
+    """Lowest mel band edge in Hz."""
+    fmax: float = 8000.0
+    """Highest mel band edge in Hz (<= sample_rate / 2)."""
+    log_eps: float = 1e-6
+    """Added to the mel power before the log (silence floor)."""
+    mel_mean: list[float] | None = None
+    """Per-band mean of the log-mel (from training data); None = 0."""
+    mel_std: list[float] | None = None
+    """Per-band std of the log-mel (from training data); None = 1."""
+    channels: int = 64
+    """Residual channels of the TCN body."""
+    expand: int = 128
+    """Hidden channels inside each residual block (pointwise expand)."""
+    kernel_size: int = 5
+    """Kernel size of the depthwise causal convolutions."""
+    dilations: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
+    """Dilation of each residual block (one block per entry). The default body (6 blocks,
+    ~120k parameters, 2.5 s receptive field) is sized for rtf >= 2000 on one CPU thread."""
+    lookahead_ms: int = 80
+    """Audio after a frame's time that its output may use; a multiple of hop (10 ms)."""
+    feat2bs_hidden: int = 128
+    """Hidden units of the Feat2BS MLP."""
+    feat2bs_skip: bool = False
+    """Also feed the body's hidden state into Feat2BS (False: features only, retargetable)."""
+    feat_std: list[float] | None = None
+    """Per-coordinate std of the (14,2) features, flattened to 28 floats; None = 1."""
+    n_shapes: int = 52
+    """Number of output blendshape weights N."""
+    shape_names: list[str] = field(default_factory=lambda: list(ARKIT_52))
+    """Names of the N output weights, in output order."""
+    rig_id: str = "facecap"
+    """Identifier of the rig the weights drive."""
+
+    # ----------------------------------------------------------------- derived values
+    @property
+    def lookahead_frames(self) -> int:
+        """Lookahead in frames (lookahead_ms / hop duration)."""
+        return int(round(self.lookahead_ms * self.sample_rate / 1000 / self.hop))
+
+    @property
+    def output_delay(self) -> int:
+        """Frames the body runs ahead of the emitted frame (``lookahead_frames - 1``)."""
+        return self.lookahead_frames - 1
+
+    @property
+    def body_receptive_field(self) -> int:
+        """Receptive field of the causal body in frames (including the current one)."""
+        return 1 + sum((self.kernel_size - 1) * d for d in self.dilations)
+
+    @property
+    def receptive_field_ms(self) -> float:
+        """Total span of audio one output frame depends on, in milliseconds."""
+        samples = (self.body_receptive_field - 1) * self.hop + self.n_fft
+        return 1000.0 * samples / self.sample_rate
+
+    @property
+    def history_samples(self) -> int:
+        """PCM samples the streaming front end keeps between calls (a multiple of hop)."""
+        return int(math.ceil((self.n_fft - self.hop) / self.hop)) * self.hop
+
+    @property
+    def frame_rate(self) -> float:
+        """Output frame rate in Hz (100 for 16 kHz / hop 160)."""
+        return self.sample_rate / self.hop
+
+    # ----------------------------------------------------------------- (de)serialise
+    def validate(self) -> None:
+        """Raise :class:`ModelError` if the values cannot make a working network."""
+        def bad(msg: str) -> None:
+            raise ModelError(f"student config: {msg}")
+
+        if self.sample_rate <= 0 or self.hop <= 0 or self.n_fft <= self.hop:
+            bad(f"need sample_rate > 0, hop > 0 and n_fft > hop (got {self.sample_rate}, {self.hop}, {self.n_fft})")
+        if self.n_fft % 2:
+            bad(f"n_fft must be even, got {self.n_fft}")
+        if not 0 <= self.fmin < self.fmax <= self.sample_rate / 2:
+            bad(f"need 0 <= fmin < fmax <= sample_rate/2 (got {self.fmin}, {self.fmax})")
+        la = self.lookahead_ms * self.sample_rate / 1000 / self.hop
+        if la < 1 or abs(la - round(la)) > 1e-9:
+            bad(f"lookahead_ms={self.lookahead_ms} must be a positive multiple of the hop "
+                f"({1000 * self.hop / self.sample_rate:g} ms)")
+        if not self.dilations or any(int(d) < 1 for d in self.dilations) or self.kernel_size < 1:
+            bad("dilations must be a non-empty list of positive ints and kernel_size >= 1")
+        if len(self.shape_names) != self.n_shapes:
+            bad(f"{len(self.shape_names)} shape_names for n_shapes={self.n_shapes}")
+        for name, vals, n in (("mel_mean", self.mel_mean, self.n_mels), ("mel_std", self.mel_std, self.n_mels),
+                              ("feat_std", self.feat_std, N_TALK * 2)):
+            if vals is not None and len(vals) != n:
+                bad(f"{name} has {len(vals)} values, expected {n}")
+        for name, vals in (("mel_std", self.mel_std), ("feat_std", self.feat_std)):
+            if vals is not None and min(vals) <= 0:
+                bad(f"{name} values must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict of every field."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "StudentConfig":
+        """Build a config from :meth:`to_dict` output; unknown keys are an error."""
+        if not isinstance(data, dict):
+            raise ModelError(f"student config must be a JSON object, got {type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ModelError(f"student config: unknown keys {unknown} (known: {sorted(known)})")
+        cfg = cls(**data)
+        cfg.dilations = [int(d) for d in cfg.dilations]
+        cfg.shape_names = [str(n) for n in cfg.shape_names]
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def low_latency(cls, **overrides: Any) -> "StudentConfig":
+        """The low-latency variant: 40 ms lookahead, otherwise the defaults."""
+        overrides.setdefault("lookahead_ms", 40)
+        return cls(**overrides)
+
+
+# --------------------------------------------------------------------------- front end
+def _dft_bases(n_fft: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hann-windowed real-DFT bases folded by the window's symmetry.
+
+    With a periodic Hann window ``w[0] = 0`` and ``w[n] = w[N-n]``, so for
+    ``s[n] = x[n] + x[N-n]`` (n = 1..N/2-1, plus ``x[N/2]``) and ``d[n] = x[n] - x[N-n]``:
+    ``Re X_k = cos_basis @ s`` and ``Im X_k = -sin_basis @ d`` -- half the multiplies of
+    the plain (N/2+1, N) DFT matrix.
+    """
+    half = n_fft // 2
+    n = np.arange(n_fft, dtype=np.float64)
+    window = 0.5 - 0.5 * np.cos(2 * np.pi * n / n_fft)
+    k = np.arange(half + 1, dtype=np.float64)[:, None]
+    ns = np.arange(1, half + 1, dtype=np.float64)[None, :]  # 1..N/2
+    cos_b = window[1:half + 1][None, :] * np.cos(2 * np.pi * k * ns / n_fft)
+    nd = np.arange(1, half, dtype=np.float64)[None, :]  # 1..N/2-1
+    sin_b = window[1:half][None, :] * np.sin(2 * np.pi * k * nd / n_fft)
+    return cos_b.astype(np.float32), sin_b.astype(np.float32)
+
+
+def mel_filterbank(cfg: StudentConfig) -> np.ndarray:
+    """librosa's Slaney mel filterbank (n_mels, n_fft//2+1) for ``cfg`` (needs librosa)."""
+    import warnings
+
+    import librosa
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a few empty low bands at 80 mels are expected
+        fb = librosa.filters.mel(sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels,
+                                 fmin=cfg.fmin, fmax=cfg.fmax)
+    return fb.astype(np.float32)
+
+
+class FrontEnd(nn.Module):
+    """Frames (B, T, n_fft) -> normalised log-mel (B, n_mels, T). Fixed, no trainable weights."""
+
+    def __init__(self, cfg: StudentConfig):
+        super().__init__()
+        self.half = cfg.n_fft // 2
+        self.log_eps = float(cfg.log_eps)
+        cos_b, sin_b = _dft_bases(cfg.n_fft)
+        # Deterministic from the config: not saved in checkpoints.
+        self.register_buffer("cos_t", torch.from_numpy(cos_b.T.copy()), persistent=False)
+        self.register_buffer("sin_t", torch.from_numpy(sin_b.T.copy()), persistent=False)
+        # The mel filterbank is saved so a librosa upgrade cannot silently change a model.
+        self.register_buffer("mel_t", torch.from_numpy(mel_filterbank(cfg).T.copy()))
+        mean = np.zeros(cfg.n_mels, np.float32) if cfg.mel_mean is None else np.asarray(cfg.mel_mean, np.float32)
+        std = np.ones(cfg.n_mels, np.float32) if cfg.mel_std is None else np.asarray(cfg.mel_std, np.float32)
+        self.register_buffer("mel_mean", torch.from_numpy(mean.copy()).view(1, -1, 1), persistent=False)
+        self.register_buffer("mel_inv_std", torch.from_numpy((1.0 / std).copy()).view(1, -1, 1), persistent=False)
+
+    def log_mel(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frames (B, T, n_fft) -> un-normalised log-mel (B, T, n_mels)."""
+        h = self.half
+        a = frames[..., 1:h]
+        b = torch.flip(frames[..., h + 1:], dims=[-1])
+        s = torch.cat([a + b, frames[..., h:h + 1]], dim=-1)
+        re = s @ self.cos_t
+        im = (a - b) @ self.sin_t
+        power = re * re + im * im
+        return torch.log(power @ self.mel_t + self.log_eps)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frames (B, T, n_fft) -> normalised log-mel (B, n_mels, T)."""
+        return (self.log_mel(frames).transpose(1, 2) - self.mel_mean) * self.mel_inv_std
+
+
+# --------------------------------------------------------------------------- body
+class ResBlock(nn.Module):
+    """Causal residual block: depthwise dilated conv -> BN -> 1x1 expand -> ReLU -> 1x1 project."""
+
+    def __init__(self, channels: int, expand: int, kernel_size: int, dilation: int):
+        super().__init__()
+        self.context = (kernel_size - 1) * dilation  # past frames this block needs
+        self.dw = nn.Conv1d(channels, channels, kernel_size, dilation=dilation, groups=channels)
+        self.bn = nn.BatchNorm1d(channels)
+        self.pw1 = nn.Conv1d(channels, expand, 1)
+        self.pw2 = nn.Conv1d(expand, channels, 1)
+        self.act = nn.ReLU()
+
+    def _tail(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return x + self.pw2(self.act(self.pw1(self.bn(h))))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Offline: (B, C, T) -> (B, C, T), zero history before the first frame."""
+        h = self.dw(nn.functional.pad(x, (self.context, 0)))
+        return self._tail(x, h)
+
+    def step(self, x: torch.Tensor, cache: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Streaming: x (B, C, k) plus the previous ``context`` inputs -> (out, new cache)."""
+        full = torch.cat([cache, x], dim=2)
+        h = self.dw(full)
+        # Negative static slices keep the exported graph free of shape arithmetic.
+        new_cache = full[:, :, -self.context:] if self.context else full[:, :, :0]
+        return self._tail(x, h), new_cache
+
+
+class Student(nn.Module):
+    """Audio2Feat + Feat2BS. ``forward(pcm (B,T)) -> (feat (B,F,14,2), weights (B,F,N))``."""
+
+    def __init__(self, cfg: StudentConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.frontend = FrontEnd(cfg)
+        self.in_proj = nn.Conv1d(cfg.n_mels, cfg.channels, 1)
+        self.blocks = nn.ModuleList(
+            ResBlock(cfg.channels, cfg.expand, cfg.kernel_size, int(d)) for d in cfg.dilations)
+        self.feat_head = nn.Conv1d(cfg.channels, N_TALK * 2, 1)
+        f2b_in = N_TALK * 2 + (cfg.channels if cfg.feat2bs_skip else 0)
+        self.feat2bs = nn.Sequential(
+            nn.Linear(f2b_in, cfg.feat2bs_hidden), nn.ReLU(), nn.Linear(cfg.feat2bs_hidden, cfg.n_shapes))
+        std = np.ones(N_TALK * 2, np.float32) if cfg.feat_std is None else np.asarray(cfg.feat_std, np.float32)
+        self.register_buffer("feat_std", torch.from_numpy(std.copy()), persistent=False)
+
+    # ----------------------------------------------------------------- helpers
+    def set_normalisation(self, mel_mean=None, mel_std=None, feat_std=None) -> None:
+        """Set input/feature normalisation stats (updates the config and the buffers)."""
+        cfg = self.cfg
+        if mel_mean is not None:
+            cfg.mel_mean = [float(v) for v in np.asarray(mel_mean).ravel()]
+        if mel_std is not None:
+            cfg.mel_std = [float(v) for v in np.asarray(mel_std).ravel()]
+        if feat_std is not None:
+            cfg.feat_std = [float(v) for v in np.asarray(feat_std).ravel()]
+        cfg.validate()
+        dev = self.feat_std.device
+        if cfg.mel_mean is not None:
+            self.frontend.mel_mean.copy_(torch.tensor(cfg.mel_mean, device=dev).view(1, -1, 1))
+        if cfg.mel_std is not None:
+            self.frontend.mel_inv_std.copy_(1.0 / torch.tensor(cfg.mel_std, device=dev).view(1, -1, 1))
+        if cfg.feat_std is not None:
+            self.feat_std.copy_(torch.tensor(cfg.feat_std, device=dev))
+
+    def normalise_feat(self, feat: torch.Tensor) -> torch.Tensor:
+        """Physical features (..., 14, 2) -> normalised by the per-coordinate std."""
+        return feat / self.feat_std.view(N_TALK, 2)
+
+    def n_parameters(self) -> int:
+        """Number of trainable parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def frames(self, pcm: torch.Tensor, n_frames: int | None = None) -> torch.Tensor:
+        """Causal analysis frames (B, n_frames + D, n_fft) of a clip, zero-padded at both ends."""
+        cfg = self.cfg
+        if pcm.dim() != 2:
+            raise ModelError(f"student input must be (batch, samples), got shape {tuple(pcm.shape)}")
+        f = pcm.shape[1] // cfg.hop if n_frames is None else int(n_frames)
+        total = f + cfg.output_delay  # body frames needed
+        need = total * cfg.hop  # samples consumed by those frames
+        left = cfg.n_fft - cfg.hop
+        x = pcm[:, :need]
+        x = nn.functional.pad(x, (left, need - x.shape[1]))
+        return x.unfold(1, cfg.n_fft, cfg.hop)
+
+    def body(self, logmel: torch.Tensor) -> torch.Tensor:
+        """Normalised log-mel (B, n_mels, T) -> hidden (B, C, T), causal."""
+        h = self.in_proj(logmel)
+        for blk in self.blocks:
+            h = blk(h)
+        return h
+
+    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Hidden (B, C, F) -> (physical feat (B,F,14,2), weights (B,F,N))."""
+        z = self.feat_head(h).transpose(1, 2)  # (B, F, 28) normalised features
+        f2b_in = torch.cat([z, h.transpose(1, 2)], dim=2) if self.cfg.feat2bs_skip else z
+        weights = torch.sigmoid(self.feat2bs(f2b_in))
+        feat = (z * self.feat_std).reshape(z.shape[0], z.shape[1], N_TALK, 2)
+        return feat, weights
+
+    def forward(self, pcm: torch.Tensor, n_frames: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """PCM (B, T) at ``cfg.sample_rate`` -> (feat (B,F,14,2), weights (B,F,N)).
+
+        ``F = T // hop`` unless ``n_frames`` is given (e.g. ``ceil(T / hop)`` to match a
+        teacher track); audio past the clip end is taken as zeros. Output frame ``i`` is
+        the frame at time ``i * hop / sample_rate``.
+        """
+        fr = self.frames(pcm, n_frames)
+        h = self.body(self.frontend(fr))
+        d = self.cfg.output_delay
+        return self.heads(h[:, :, d:])
+
+
+# --------------------------------------------------------------------------- streaming
+class StreamingStudent(nn.Module):
+    """The student as a streaming step with explicit state (what the ONNX graph exports).
+
+    ``forward(pcm (1, k*hop), state_pcm, state_0..state_{L-1})`` ->
+    ``(feat (1,k,14,2), weights (1,k,N), state_pcm_out, state_0_out, ...)``.
+    ``state_pcm`` (1, history_samples) holds the last PCM samples; ``state_i``
+    (1, channels, (kernel_size-1)*dilation_i) the last inputs of block i's causal conv.
+    All states start as zeros. The outputs of call after call form the body's frame
+    sequence: the first ``output_delay`` frames ever emitted belong to negative times and
+    are dropped by the caller; frame ``n`` of the sequence is output frame ``n - D``.
+    """
+
+    def __init__(self, student: Student):
+        super().__init__()
+        self.student = student
+        cfg = student.cfg
+        self.hop = cfg.hop
+        self.hist = cfg.history_samples
+        self.offset = self.hist + cfg.hop - cfg.n_fft  # unused samples at a window's start
+        self.n_parts = self.hist // cfg.hop + 1
+
+    def state_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape of every state input (all float32, all zeros initially)."""
+        cfg = self.student.cfg
+        shapes = {"state_pcm": (1, self.hist)}
+        for i, blk in enumerate(self.student.blocks):
+            shapes[f"state_{i}"] = (1, cfg.channels, blk.context)
+        return shapes
+
+    def initial_state(self) -> list[torch.Tensor]:
+        """Zero states in :meth:`state_shapes` order."""
+        return [torch.zeros(s) for s in self.state_shapes().values()]
+
+    def forward(self, pcm: torch.Tensor, state_pcm: torch.Tensor, *states: torch.Tensor):
+        """One streaming step over ``k = pcm.shape[1] // hop`` frames (see class doc)."""
+        s = self.student
+        buf = torch.cat([state_pcm, pcm], dim=1)  # (1, hist + k*hop)
+        blocks = buf.reshape(1, -1, self.hop)  # (1, k + n_parts - 1, hop)
+        last = self.n_parts - 1
+        parts = [blocks[:, i:i - last, :] if i < last else blocks[:, i:, :] for i in range(self.n_parts)]
+        frames = torch.cat(parts, dim=2)[:, :, self.offset:]  # (1, k, n_fft)
+        new_pcm = buf[:, -self.hist:]
+        h = s.in_proj(s.frontend(frames))
+        new_states = []
+        for blk, cache in zip(s.blocks, states):
+            h, c = blk.step(h, cache)
+            new_states.append(c)
+        feat, weights = s.heads(h)
+        return (feat, weights, new_pcm, *new_states)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def git_commit(cwd: str | os.PathLike | None = None) -> str:
+    """The current git commit of the source tree (``"unknown"`` outside a checkout)."""
+    import subprocess
+
+    where = Path(cwd) if cwd else Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown" if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_checkpoint(path: str | os.PathLike, model: Student, extra: dict[str, Any] | None = None) -> None:
+    """Write ``{"config", "state_dict", "shape_names", "rig_id", "commit", **extra}`` atomically."""
+    path = Path(path)
+    cfg = model.cfg
+    payload: dict[str, Any] = {
+        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "commit": git_commit(),
+    }
+    payload.update(extra or {})
+    payload.update({
+        "config": cfg.to_dict(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "shape_names": list(cfg.shape_names), "rig_id": cfg.rig_id,
+    })
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike) -> tuple[Student, StudentConfig, dict[str, Any]]:
+    """Load a checkpoint -> (model in eval mode, config, the other saved entries)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: checkpoint not found (train one with 'anytalk-rt train')")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise ModelError(f"{path}: not a readable student checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(payload, dict) or "config" not in payload or "state_dict" not in payload:
+        raise ModelError(f"{path}: not a student checkpoint (missing 'config'/'state_dict')")
+    cfg = StudentConfig.from_dict(payload["config"])
+    model = Student(cfg)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as exc:
+        raise ModelError(f"{path}: weights do not match its config ({str(exc).splitlines()[0]})") from exc
+    model.eval()
+    extra = {k: v for k, v in payload.items() if k not in ("config", "state_dict")}
+    return model, cfg, extra
