@@ -1,0 +1,119 @@
+"""``anytalk-rt bench live``: capture-to-packet latency, CPU and frame-clock drift of ``live``.
+
+Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
+
+1. **Real time** (``--seconds``): a WAV file paced in real time (or ``--device``, e.g.
+   ``pulse`` with a PulseAudio null sink) streams through the engine into a Live Link
+   sink aimed at a loopback receiving socket. Per frame, latency = arrival of the
+   packet at the socket minus the capture time of the audio sample at the frame's time
+   (p50/p95/p99). ``cpu_percent`` is the process CPU time over the run's wall time
+   (% of one core), receiver thread included.
+2. **Simulated** (``--simulate-minutes``): the file looped as fast as possible for that
+   much audio; ``drift_frames`` = frames sent minus ``duration x fps`` frames on the
+   audio clock.
+
+``algorithmic_ms`` is the latency fixed by design (model lookahead + batching + one
+block + one engine frame + resampler delay), reported apart from the measured values.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``bench live`` options."""
+    parser.add_argument("--model", default=None, help="student ONNX (default: built-in)")
+    parser.add_argument("--lookahead", choices=("default", "low"), default=None,
+                        help="built-in variant (not with --model)")
+    parser.add_argument("--input", default=None, metavar="WAV",
+                        help="audio to stream (default: a synthetic speech-like signal)")
+    parser.add_argument("--device", default=None,
+                        help="capture from this input device instead of a paced WAV (e.g. pulse)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="real-time run length (default 10)")
+    parser.add_argument("--simulate-minutes", type=float, default=10.0,
+                        help="minutes of simulated input for the drift check (0 = skip; default 10)")
+    parser.add_argument("--fps", type=float, default=60.0, help="output fps (default 60)")
+    parser.add_argument("--frames-per-call", type=int, default=1,
+                        help="model frames per inference call (default 1, as live)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _synthetic_wav(folder: Path) -> Path:
+    """A 10 s speech-like test signal (voiced bursts and pauses) at 48 kHz."""
+    import numpy as np
+    import soundfile as sf
+
+    sr = 48000
+    t = np.arange(10 * sr) / sr
+    rng = np.random.default_rng(0)
+    f0 = 120 + 40 * np.sin(2 * np.pi * 0.3 * t)
+    phase = 2 * np.pi * np.cumsum(f0) / sr
+    voice = sum(np.sin(k * phase) / k for k in range(1, 8))
+    env = np.clip(np.sin(2 * np.pi * 2.5 * t) * 2, 0, 1) * (np.sin(2 * np.pi * 0.2 * t) > -0.5)
+    x = 0.15 * voice * env + 0.002 * rng.standard_normal(len(t))
+    path = folder / "bench_live.wav"
+    sf.write(str(path), x.astype(np.float32), sr, subtype="PCM_16")
+    return path
+
+
+def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
+              simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int = 1) -> dict:
+    """Run both measurements; returns the JSON-able result (see the module docstring)."""
+    from anytalk_rt.errors import AnyTalkError
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.live import LivePipeline, measure_latency
+    from anytalk_rt.runtime.sources import MicSource, WavSource
+
+    if seconds <= 0 or simulate_minutes < 0:
+        raise AnyTalkError("--seconds must be > 0 and --simulate-minutes >= 0")
+    with tempfile.TemporaryDirectory() as tmp:
+        wav = Path(input_wav) if input_wav else _synthetic_wav(Path(tmp))
+        engine = StreamingEngine(model, frames_per_call=frames_per_call)
+        source = MicSource(device) if device else WavSource(wav, loop=True)
+        live = measure_latency(source, engine, fps=fps, duration=seconds)
+        result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
+                                       "send_p50_ms", "send_p95_ms", "send_p99_ms", "late", "dropped")}
+        result["drift_frames"] = live["drift_frames"]
+        result["realtime_frames"] = live["frames"]
+        result["realtime_seconds"] = live["wall_seconds"]
+        result["clock_drift_ms"] = live["clock_drift_ms"]
+        result["input_latency_ms"] = live["input_latency_ms"]
+        result["lookahead_ms"] = float(engine.card.lookahead_ms)
+        result["model"] = str(engine.model_path)
+        result["source"] = source.name
+        if simulate_minutes > 0:
+            engine.reset()
+            sim_src = WavSource(wav, loop=True, speed=0, max_seconds=simulate_minutes * 60)
+            stats = LivePipeline(sim_src, engine, [], fps=fps, warn=lambda m: None).run()
+            result["drift_frames"] = stats.drift_frames()
+            result["simulated_minutes"] = simulate_minutes
+            result["simulated_frames"] = stats.frames
+            result["simulated_cpu_s_per_audio_min"] = round(
+                stats.cpu_percent() / 100 * stats.wall_seconds() / simulate_minutes, 3)
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    """CLI entry: print a table or one JSON object."""
+    from anytalk_rt.errors import AnyTalkError
+
+    if args.model is not None and args.lookahead is not None:
+        raise AnyTalkError("--lookahead picks a built-in model; leave it out when giving --model")
+    model = args.model or ("lowlatency" if args.lookahead == "low" else None)
+    res = run_bench(model, args.input, args.device, args.seconds, args.simulate_minutes, args.fps,
+                    args.frames_per_call)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"capture->packet latency  p50 {res['p50_ms']:.1f}  p95 {res['p95_ms']:.1f}  "
+          f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms, "
+          f"lookahead {res['lookahead_ms']:.0f} ms)")
+    print(f"CPU {res['cpu_percent']:.1f}% of one core; late {res['late']}, dropped {res['dropped']}; "
+          f"drift {res['drift_frames']} frames"
+          + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))
+    print(f"source: {res['source']}; model: {res['model']}", file=sys.stderr)
+    return 0

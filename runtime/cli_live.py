@@ -1,0 +1,247 @@
+"""``anytalk-rt live``: microphone / WAV / stdin -> blendshapes over VMC, OSC or Live Link.
+
+Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink`` pairs (both repeatable; one
+``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses that protocol's
+default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
+input level, fps, latency and late/dropped frames; Ctrl-C (or SIGTERM) stops cleanly
+with a summary and exit code 0. A lost input device ends with ``error: ...`` (exit 2)
+unless ``--reconnect`` is given.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+from ..errors import AnyTalkError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``live`` options."""
+    src = parser.add_argument_group("input (default: the system's default microphone)")
+    src.add_argument("--device", metavar="INDEX|NAME", default=None,
+                     help="input device index or name substring (see 'anytalk-rt devices')")
+    src.add_argument("--samplerate", type=int, default=None,
+                     help="capture rate (default: the device's native rate)")
+    src.add_argument("--input-wav", metavar="FILE", default=None,
+                     help="play an audio file as the live input, paced in real time")
+    src.add_argument("--loop", action="store_true", help="with --input-wav: loop the file")
+    src.add_argument("--speed", type=float, default=1.0,
+                     help="with --input-wav: pace at this many times real time (0 = as fast "
+                          "as possible, for simulations)")
+    src.add_argument("--stdin-rate", type=int, metavar="HZ", default=None,
+                     help="read raw PCM from stdin at this sample rate (e.g. piped from TTS)")
+    src.add_argument("--stdin-format", choices=("s16le", "s32le", "f32le"), default="s16le",
+                     help="stdin sample format (default s16le)")
+    src.add_argument("--stdin-channels", type=int, default=1, help="stdin channels (default 1)")
+
+    model = parser.add_argument_group("model")
+    model.add_argument("--model", metavar="PATH", default=None,
+                       help="student ONNX model (default: the built-in model)")
+    model.add_argument("--lookahead", choices=("default", "low"), default=None,
+                       help="built-in variant: 'default' (<= 100 ms lookahead) or 'low' (<= 40 ms)")
+    model.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
+    model.add_argument("--frames-per-call", type=int, default=1, metavar="K",
+                       help="model frames per inference call: 1 = lowest latency (default); "
+                            "higher values save CPU and add (K-1) x 10 ms of latency")
+
+    out = parser.add_argument_group("outputs")
+    out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],
+                     help="send to this target (repeatable; pairs with --protocol)")
+    out.add_argument("--protocol", action="append", choices=("vmc", "osc", "livelink"), default=[],
+                     help="protocol of the matching --osc (repeatable; default vmc)")
+    out.add_argument("--no-bundle", action="store_true",
+                     help="VMC: one datagram per message instead of one OSC bundle per frame")
+    out.add_argument("--vmc-shapes", choices=("both", "vrm", "arkit"), default="both",
+                     help="VMC: VRM0 presets, perfect-sync ARKit names, or both (default)")
+    out.add_argument("--osc-mode", choices=("per-shape", "single"), default="per-shape",
+                     help="plain OSC: one address per shape or one message with all 52 weights")
+    out.add_argument("--osc-address", default=None,
+                     help="plain OSC address (per-shape: must contain {name}; "
+                          "default /anytalk/{name} or /anytalk/weights)")
+    out.add_argument("--livelink-subject", default="AnyTalk", help="Live Link subject name")
+    out.add_argument("--livelink-device", default=None, metavar="UUID",
+                     help="Live Link device UUID (default: random per run)")
+    out.add_argument("--record", metavar="OUT.csv", default=None,
+                     help="also record the stream as Live Link Face CSV (wav2csv layout)")
+
+    post = parser.add_argument_group("post-processing")
+    post.add_argument("--gain", action="append", metavar="GROUP=FACTOR", default=[],
+                      help="scale a shape group: all, jaw, lips, smile, frown, cheek, tongue, "
+                           "brow, eyes, nose (repeatable)")
+    post.add_argument("--no-gate", action="store_true", help="disable the silence gate")
+    post.add_argument("--gate-open-db", type=float, default=-45.0,
+                      help="silence gate opens at this input level, dBFS (default -45)")
+    post.add_argument("--gate-close-db", type=float, default=-55.0,
+                      help="...and closes below this level (default -55)")
+    post.add_argument("--gate-hold", type=float, default=0.2,
+                      help="seconds below the close level before closing (default 0.2)")
+    post.add_argument("--smoothing", type=float, default=30.0, metavar="MS",
+                      help="smoothing time constant in ms, closures never delayed (0 = off; default 30)")
+    post.add_argument("--no-blinks", action="store_true", help="no random blinks")
+    post.add_argument("--blink-interval", type=float, nargs=2, default=(2.0, 6.0),
+                      metavar=("MIN", "MAX"), help="seconds between blinks (default 2 6)")
+    post.add_argument("--blink-duration", type=float, default=0.25, help="blink length, s (default 0.25)")
+    post.add_argument("--blink-peak", type=float, default=2.0,
+                      help="blink ramp scale: the paper's ramp peaks at 0.5, 2 closes fully (default 2)")
+    post.add_argument("--seed", type=int, default=0, help="random seed for blinks")
+
+    run = parser.add_argument_group("run")
+    run.add_argument("--reconnect", action="store_true",
+                     help="when the input device disappears, keep retrying instead of exiting")
+    run.add_argument("--reconnect-timeout", type=float, default=None, metavar="S",
+                     help="with --reconnect: give up after S seconds (default: never)")
+    run.add_argument("--duration", type=float, default=None, metavar="S",
+                     help="stop after S seconds of wall time")
+    run.add_argument("--status", choices=("auto", "always", "never"), default="auto",
+                     help="one-line status display on stderr (auto: only on a terminal)")
+    run.add_argument("--measure-latency", action="store_true",
+                     help="also send Live Link to a loopback probe and report capture-to-arrival latency")
+    run.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
+
+
+def _targets(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """(protocol, target) pairs from the repeatable --osc / --protocol options."""
+    from .sinks import DEFAULT_PORTS
+
+    osc, proto = list(args.osc), list(args.protocol)
+    if not osc and not proto:
+        return [("vmc", f"127.0.0.1:{DEFAULT_PORTS['vmc']}")]
+    if not osc:
+        return [(p, f"127.0.0.1:{DEFAULT_PORTS[p]}") for p in proto]
+    if not proto:
+        proto = ["vmc"]
+    if len(proto) == 1:
+        proto = proto * len(osc)
+    if len(proto) != len(osc):
+        raise AnyTalkError(f"{len(osc)} --osc targets but {len(proto)} --protocol values: give one "
+                           "--protocol for all targets or one per --osc, in the same order")
+    return list(zip(proto, osc))
+
+
+def _model_path(args: argparse.Namespace):
+    from pathlib import Path
+
+    if args.model is not None:
+        if args.lookahead is not None:
+            raise AnyTalkError("--lookahead picks a built-in model; leave it out when giving --model")
+        return Path(args.model)
+    from .models import builtin_model_path
+
+    return Path(builtin_model_path("lowlatency" if args.lookahead == "low" else "default"))
+
+
+def _source(args: argparse.Namespace):
+    from .sources import MicSource, StdinSource, WavSource
+
+    chosen = [n for n, v in (("--input-wav", args.input_wav), ("--stdin-rate", args.stdin_rate),
+                             ("--device", args.device)) if v is not None]
+    if len(chosen) > 1:
+        raise AnyTalkError(f"{' and '.join(chosen)} are alternatives: give only one input")
+    if args.loop and args.input_wav is None:
+        raise AnyTalkError("--loop only applies to --input-wav")
+    if args.input_wav is not None:
+        return WavSource(args.input_wav, loop=args.loop, speed=args.speed)
+    if args.stdin_rate is not None:
+        return StdinSource(args.stdin_rate, args.stdin_channels, args.stdin_format)
+    return MicSource(args.device, sample_rate=args.samplerate)
+
+
+def _post_config(args: argparse.Namespace):
+    from .postprocess import GateConfig, PostConfig, parse_gains
+
+    gate = None
+    if not args.no_gate:
+        gate = GateConfig(open_db=args.gate_open_db, close_db=args.gate_close_db, hold=args.gate_hold)
+        gate.validate()
+    if args.smoothing < 0:
+        raise AnyTalkError(f"--smoothing must be >= 0 ms, got {args.smoothing:g}")
+    return PostConfig(gains=parse_gains(args.gain), smoothing_tau=args.smoothing / 1000.0 or None,
+                      gate=gate, blinks=not args.no_blinks, blink_seed=args.seed,
+                      blink_interval=tuple(args.blink_interval), blink_duration=args.blink_duration,
+                      blink_peak=args.blink_peak)
+
+
+def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
+    raise KeyboardInterrupt
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
+    from .engine import StreamingEngine
+    from .live import LatencyProbe, LivePipeline
+    from .sinks import CsvRecorder, LiveLinkSink, make_network_sink
+
+    if not (0 < args.fps <= 1000):
+        raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
+    if args.duration is not None and args.duration <= 0:
+        raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
+    post = _post_config(args)
+    targets = _targets(args)
+    if args.frames_per_call < 1:
+        raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
+    engine = StreamingEngine(_model_path(args), frames_per_call=args.frames_per_call)
+    sinks = [make_network_sink(p, t, args.fps, bundle=not args.no_bundle, vmc_shapes=args.vmc_shapes,
+                               osc_mode=args.osc_mode, osc_address=args.osc_address,
+                               livelink_subject=args.livelink_subject,
+                               livelink_device=args.livelink_device) for p, t in targets]
+    probe = None
+    if args.measure_latency:
+        probe = LatencyProbe()
+        sinks.append(LiveLinkSink("127.0.0.1", probe.port, fps=args.fps, subject="latency-probe"))
+    if args.record:
+        sinks.append(CsvRecorder(args.record, args.fps))
+    try:
+        source = _source(args)
+    except BaseException:
+        for s in sinks:
+            s.close()
+        raise
+    pipe = LivePipeline(source, engine, sinks, fps=args.fps, post=post, reconnect=args.reconnect,
+                        reconnect_timeout=args.reconnect_timeout,
+                        on_frame=probe.on_frame if probe else None)
+    if probe:
+        probe.attach(pipe)
+    show = args.status == "always" or (args.status == "auto" and sys.stderr.isatty())
+    status = (lambda st: print("\r" + st.status_line(), end="", file=sys.stderr, flush=True)) if show else None
+    old = signal.signal(signal.SIGTERM, _sigterm) if _main_thread() else None
+    print(f"live: {source.name} ({source.sample_rate} Hz, {source.channels} ch) -> "
+          + ", ".join(s.label for s in sinks) + f" at {args.fps:g} fps; Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    try:
+        stats = pipe.run(duration=args.duration, status=status)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+    if show:
+        print(file=sys.stderr)
+    summary = stats.summary()
+    if probe:
+        import time
+
+        time.sleep(0.05)
+        arrived = probe.latencies_ms()
+        probe.close()
+        import numpy as np
+
+        summary["measured"] = {f"p{q}_ms": round(float(np.percentile(arrived, q)), 2) if arrived else None
+                               for q in (50, 95, 99)}
+        summary["measured"]["frames"] = len(arrived)
+    print(stats.summary_text(), file=sys.stderr)
+    if probe and summary["measured"]["frames"]:
+        m = summary["measured"]
+        print(f"  measured capture->arrival at a loopback socket: p50 {m['p50_ms']:.1f} / "
+              f"p95 {m['p95_ms']:.1f} / p99 {m['p99_ms']:.1f} ms", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary))
+    if stats.error:
+        print(f"error: {stats.error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

@@ -1,0 +1,540 @@
+"""The live pipeline: source -> ring buffer -> inference thread -> post-processing -> sinks.
+
+Clock: every frame is stamped with *audio* time (samples delivered / rate), never
+wall time. The engine produces frames at its own rate (100 Hz); :class:`FrameResampler`
+turns them into frames at ``fps`` by linear interpolation on audio time, emitting frame
+``j`` (time ``j / fps``) as soon as an engine frame at or after that time exists. No
+frame index is ever skipped; audio lost to ring-buffer overruns is counted and reported
+as dropped frames, frames sent later than the algorithmic latency plus a margin are
+counted as late.
+
+Latency bookkeeping: each block read from the ring carries the monotonic time its last
+sample arrived; the capture time of a sample at audio time ``t`` is estimated from that
+(``arrival - (block_end - t)``). The measured latency of a frame is its send time minus
+the capture time of the sample at the frame's time, so it includes the model's
+lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
+the part fixed by design (lookahead + one block + one engine frame + resampler delay).
+
+Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
+``reconnect`` the pipeline warns once and retries every second (up to
+``reconnect_timeout`` seconds, ``None`` = forever), otherwise it ends with that error.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..arkit import ARKIT_52, reorder_to
+from ..errors import AnyTalkError, ModelError
+from .postprocess import LevelMeter, PostConfig, PostProcessor
+from .sinks import Frame, Sink
+from .sources import DeviceLost, Source
+
+Warn = Callable[[str], None]
+
+
+def _stderr_warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------- frame clock
+class FrameResampler:
+    """Engine frames (increasing audio times) -> frames at ``fps`` on the audio clock."""
+
+    def __init__(self, fps: float):
+        if not fps > 0 or not math.isfinite(fps):
+            raise AnyTalkError(f"--fps must be a positive number, got {fps}")
+        self.fps = float(fps)
+        self.next_index = 0
+        self._prev_t: float | None = None
+        self._prev_w: np.ndarray | None = None
+
+    def feed(self, times: np.ndarray, weights: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        """Add engine frames; returns the output frames ``(index, time, weights)`` now due."""
+        out = []
+        for t, w in zip(np.asarray(times, dtype=np.float64), np.asarray(weights, dtype=np.float32)):
+            while self.next_index / self.fps <= t + 1e-9:
+                tj = self.next_index / self.fps
+                if self._prev_t is None or tj <= self._prev_t or t <= self._prev_t:
+                    wj = w.copy() if self._prev_w is None or tj >= t else self._prev_w.copy()
+                else:
+                    a = (tj - self._prev_t) / (t - self._prev_t)
+                    wj = self._prev_w + (w - self._prev_w) * np.float32(a)
+                out.append((self.next_index, tj, wj))
+                self.next_index += 1
+            self._prev_t, self._prev_w = float(t), w
+        return out
+
+
+class CaptureClock:
+    """Capture (monotonic) time of audio samples, from the ring's block stamps."""
+
+    def __init__(self, sample_rate: int, keep: int = 2048):
+        self.sample_rate = sample_rate
+        self._blocks: deque[tuple[int, int, float]] = deque(maxlen=keep)
+
+    def add(self, start: int, end: int, wall_end: float) -> None:
+        """Record a block of samples [start, end) whose last sample arrived at ``wall_end``."""
+        self._blocks.append((start, end, wall_end))
+
+    def wall_of(self, t: float) -> float | None:
+        """Estimated capture time of the sample at audio time ``t`` (None if unknown)."""
+        s = t * self.sample_rate
+        for start, end, wall in reversed(self._blocks):
+            if start <= s < end or (s < start and start == self._blocks[0][0]):
+                return wall - (end - s) / self.sample_rate
+            if s >= end:  # after the newest block we know of
+                return wall + (s - end) / self.sample_rate
+        return None
+
+
+# ---------------------------------------------------------------- statistics
+@dataclass
+class LiveStats:
+    """Counters and latency samples of a live run (see :meth:`summary`)."""
+
+    fps: float
+    algorithmic_ms: float
+    late_margin_ms: float = 50.0
+    frames: int = 0
+    late: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+    audio_seconds: float = 0.0
+    overrun_samples: int = 0
+    sample_rate: int = 16000
+    reconnects: int = 0
+    started_wall: float = field(default_factory=time.monotonic)
+    started_cpu: float = field(default_factory=time.process_time)
+    ended_wall: float | None = None
+    ended_cpu: float | None = None
+    input_db: float = -120.0
+    gate_open: bool = False
+    error: str | None = None
+    sink_stats: list[dict] = field(default_factory=list)
+    finished_reason: str = "running"
+    flushed: bool = False
+    pending_s: float = 0.0
+    first_block: tuple[int, float] | None = None
+    last_block: tuple[int, float] | None = None
+
+    @property
+    def dropped(self) -> int:
+        """Frames' worth of audio lost to ring-buffer overruns."""
+        return int(round(self.overrun_samples / self.sample_rate * self.fps))
+
+    def percentile(self, q: float, last: int | None = None) -> float | None:
+        """Latency percentile in ms over all (or the ``last`` n) frames."""
+        data = self.latencies_ms[-last:] if last else self.latencies_ms
+        return float(np.percentile(data, q)) if data else None
+
+    def wall_seconds(self) -> float:
+        return (self.ended_wall or time.monotonic()) - self.started_wall
+
+    def cpu_percent(self) -> float:
+        """Process CPU time over wall time, % of one core."""
+        wall = self.wall_seconds()
+        cpu = (self.ended_cpu or time.process_time()) - self.started_cpu
+        return 100.0 * cpu / wall if wall > 0 else 0.0
+
+    def drift_frames(self) -> int:
+        """Frames sent minus frames the processed audio spans on the audio clock.
+
+        A flushed run (input ended) spans all audio; a stopped one lacks the last
+        ``pending_s`` (lookahead + resampler delay) that frames were still waiting for.
+        """
+        if not self.frames:
+            return 0
+        span = self.audio_seconds - (0.0 if self.flushed else self.pending_s)
+        expected = int(math.floor(max(span, 0.0) * self.fps - 1e-9)) + 1
+        return self.frames - expected
+
+    def clock_drift_ms(self) -> float | None:
+        """Audio clock minus wall clock between the first and last block (real-time
+        sources: device clock drift), ms."""
+        if self.first_block is None or self.last_block is None:
+            return None
+        (s0, w0), (s1, w1) = self.first_block, self.last_block
+        if w1 - w0 < 1.0:
+            return None
+        return 1000.0 * ((s1 - s0) / self.sample_rate - (w1 - w0))
+
+    def status_line(self) -> str:
+        """The one-line status display."""
+        wall = self.wall_seconds()
+        fps = self.frames / wall if wall > 0 else 0.0
+        lat = self.percentile(50, last=120)
+        lat_txt = f"{lat:5.0f} ms" if lat is not None else "   -- ms"
+        gate = "talk" if self.gate_open else "quiet"
+        return (f"in {self.input_db:6.1f} dBFS {gate:5s} | {fps:5.1f} fps | latency {lat_txt} "
+                f"| late {self.late} | dropped {self.dropped} | frames {self.frames}")
+
+    def summary(self) -> dict:
+        """Everything worth reporting at exit, JSON-able."""
+        p = {f"p{q}_ms": (round(v, 2) if (v := self.percentile(q)) is not None else None)
+             for q in (50, 95, 99)}
+        return {"frames": self.frames, "audio_seconds": round(self.audio_seconds, 3),
+                "wall_seconds": round(self.wall_seconds(), 3), "fps": self.fps,
+                "algorithmic_ms": round(self.algorithmic_ms, 2), **p,
+                "late": self.late, "dropped": self.dropped, "reconnects": self.reconnects,
+                "cpu_percent": round(self.cpu_percent(), 2), "drift_frames": self.drift_frames(),
+                "clock_drift_ms": (round(d, 2) if (d := self.clock_drift_ms()) is not None else None),
+                "sinks": self.sink_stats, "finished": self.finished_reason, "error": self.error}
+
+    def summary_text(self) -> str:
+        """Human summary printed on exit."""
+        s = self.summary()
+        lat = ("latency p50/p95/p99 " + "/".join(f"{s[k]:.0f}" for k in ("p50_ms", "p95_ms", "p99_ms"))
+               + f" ms (algorithmic {s['algorithmic_ms']:.0f} ms)") if s["p50_ms"] is not None \
+            else "no frames"
+        lines = [f"{s['frames']} frames for {s['audio_seconds']:.2f} s of audio in "
+                 f"{s['wall_seconds']:.2f} s; {lat}; late {s['late']}, dropped {s['dropped']}, "
+                 f"reconnects {s['reconnects']}, CPU {s['cpu_percent']:.1f}% of a core"]
+        for st in s["sinks"]:
+            extra = "".join(f", {k.replace('_', ' ')} {v}" for k, v in st.items()
+                            if k not in ("sink", "frames"))
+            lines.append(f"  {st['sink']}: {st['frames']} frames{extra}")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- engine adapter
+def _engine_frames(result) -> tuple[np.ndarray, np.ndarray]:
+    """(times, weights) from an engine ``push``/``flush`` result."""
+    if result is None:
+        return np.zeros(0), np.zeros((0, 0), dtype=np.float32)
+    if hasattr(result, "times"):
+        return np.asarray(result.times, dtype=np.float64), np.asarray(result.weights, dtype=np.float32)
+    times, weights = result[0], result[1]
+    return np.asarray(times, dtype=np.float64), np.asarray(weights, dtype=np.float32)
+
+
+def arkit_index(shape_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(target positions in ARKIT_52, source columns) for the model's ARKit shapes."""
+    idx = reorder_to(shape_names, ARKIT_52)
+    dst = np.array([k for k, i in enumerate(idx) if i is not None], dtype=np.int64)
+    src = np.array([i for i in idx if i is not None], dtype=np.int64)
+    if len(dst) == 0:
+        raise ModelError("the model's shapes are not ARKit blendshapes; live sinks (VMC, "
+                         "Live Link) need an ARKit model such as the built-in one")
+    return dst, src
+
+
+def algorithmic_latency_ms(engine, source: Source) -> float:
+    """Latency fixed by design, ms: model lookahead + the engine's batching of
+    ``frames_per_call`` hops + one source block + one engine frame (an output frame
+    waits for the engine frame at or after its time) + the input resampler's delay."""
+    card = engine.card
+    hop_ms = 1000.0 * card.hop / card.sample_rate
+    look = float(card.lookahead_ms)
+    batch = (int(getattr(engine, "frames_per_call", 1)) - 1) * hop_ms
+    block_ms = 1000.0 * getattr(source, "block", 0) / source.sample_rate
+    res_ms = 0.0
+    if source.sample_rate != card.sample_rate:
+        from .resample import StreamResampler
+
+        res_ms = 1000.0 * StreamResampler(source.sample_rate, card.sample_rate).latency_s
+    return look + batch + block_ms + hop_ms + res_ms
+
+
+# ---------------------------------------------------------------- pipeline
+class LivePipeline:
+    """Runs the inference loop on its own thread; see the module docstring."""
+
+    def __init__(self, source: Source, engine, sinks: Sequence[Sink], fps: float = 60.0,
+                 post: PostConfig | None = None, reconnect: bool = False,
+                 reconnect_timeout: float | None = 30.0, late_margin_ms: float = 50.0,
+                 warn: Warn = _stderr_warn,
+                 on_frame: Callable[[Frame, float], None] | None = None):
+        self.source = source
+        self.engine = engine
+        self.sinks = list(sinks)
+        self.fps = float(fps)
+        self.resampler = FrameResampler(fps)
+        self.names = list(engine.card.shape_names)
+        self._dst, self._src = arkit_index(self.names)
+        self.post = PostProcessor(list(ARKIT_52), post or PostConfig())
+        self.meter = LevelMeter(source.sample_rate)
+        self.clock = CaptureClock(source.sample_rate)
+        self.reconnect = reconnect
+        self.reconnect_timeout = reconnect_timeout
+        self.warn = warn
+        self.on_frame = on_frame
+        self.stats = LiveStats(fps=self.fps, algorithmic_ms=algorithmic_latency_ms(engine, source),
+                               late_margin_ms=late_margin_ms, sample_rate=source.sample_rate)
+        # The gate may look as far ahead as the model does (that audio is already in).
+        self.stats.pending_s = self._pending_s()
+        self._gate_ahead = min(0.03, float(getattr(engine.card, "lookahead_ms", 0.0)) / 1000.0)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._w52 = np.zeros(len(ARKIT_52), dtype=np.float32)
+
+    def _pending_s(self) -> float:
+        """Audio at the end of the input that frames wait for (lookahead + resampler)."""
+        card = self.engine.card
+        pend = float(getattr(card, "lookahead_ms", 0.0)) / 1000.0
+        if self.source.sample_rate != card.sample_rate:
+            from .resample import StreamResampler
+
+            pend += StreamResampler(self.source.sample_rate, card.sample_rate).latency_s
+        return pend
+
+    # -- frames
+    def _emit(self, result) -> None:
+        times, weights = _engine_frames(result)
+        if len(times) == 0:
+            return
+        for j, t, w in self.resampler.feed(times, weights):
+            w52 = np.zeros(len(ARKIT_52), dtype=np.float32)
+            w52[self._dst] = w[self._src]
+            level = self.meter.level(t - 0.01, t + self._gate_ahead)
+            w52 = self.post.process(t, w52, level)
+            frame = Frame(j, t, w52)
+            for sink in self.sinks:
+                sink.send(frame)
+            sent = time.monotonic()
+            self.stats.frames += 1
+            captured = self.clock.wall_of(t)
+            if captured is not None:
+                lat = 1000.0 * (sent - captured)
+                self.stats.latencies_ms.append(lat)
+                if lat > self.stats.algorithmic_ms + self.stats.late_margin_ms:
+                    self.stats.late += 1
+            if self.on_frame is not None:
+                self.on_frame(frame, sent)
+        if self.post.gate is not None:
+            self.stats.gate_open = self.post.gate.is_open
+
+    def _handle_loss(self, exc: DeviceLost) -> bool:
+        """Reconnect per the flag; returns False when the run must end."""
+        if not (self.reconnect and self.source.can_reconnect):
+            self.stats.error = str(exc)
+            self.stats.finished_reason = "device lost"
+            return False
+        self.warn(f"{exc}; reconnecting every 1 s"
+                  + (f" for up to {self.reconnect_timeout:g} s" if self.reconnect_timeout else ""))
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.source.reconnect()
+            except AnyTalkError as again:
+                if self.reconnect_timeout is not None and time.monotonic() - t0 > self.reconnect_timeout:
+                    self.stats.error = f"{exc}; gave up reconnecting after {self.reconnect_timeout:g} s ({again})"
+                    self.stats.finished_reason = "device lost"
+                    return False
+                self._stop.wait(1.0)
+                continue
+            self.stats.reconnects += 1
+            self.warn(f"reconnected to {self.source.name}")
+            return True
+        return False
+
+    def _loop(self) -> None:
+        src = self.source
+        sr = src.sample_rate
+        while not self._stop.is_set():
+            ring = src.ring
+            blk = ring.read()
+            if blk is None:
+                if src.finished and ring.available == 0:
+                    self._emit(self.engine.flush())
+                    self.stats.flushed = True
+                    self.stats.finished_reason = "end of input"
+                    break
+                try:
+                    src.check()
+                except DeviceLost as exc:
+                    if not self._handle_loss(exc):
+                        break
+                    continue
+                ring.wait(0.02)
+                continue
+            self.clock.add(blk.start, blk.end, blk.wall_end)
+            if self.stats.first_block is None:
+                self.stats.first_block = (blk.end, blk.wall_end)
+                # Rates (fps, CPU) count from the first audio, not device start-up.
+                self.stats.started_wall = time.monotonic()
+                self.stats.started_cpu = time.process_time()
+            self.stats.last_block = (blk.end, blk.wall_end)
+            x = blk.samples
+            mono = x[:, 0] if x.shape[1] == 1 else x.mean(axis=1, dtype=np.float32)
+            self.meter.push(mono)
+            self.stats.input_db = self.meter.latest
+            self.stats.audio_seconds = blk.end / sr
+            self.stats.overrun_samples = ring.overrun_samples
+            self._emit(self.engine.push(mono, sr))
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except AnyTalkError as exc:
+            self.stats.error = str(exc)
+            self.stats.finished_reason = "error"
+        except Exception as exc:  # a bug: report it in one line, never a traceback loop
+            self.stats.error = f"internal error: {type(exc).__name__}: {exc}"
+            self.stats.finished_reason = "error"
+        finally:
+            self.stats.ended_wall = time.monotonic()
+            self.stats.ended_cpu = time.process_time()
+
+    # -- control
+    def start(self) -> None:
+        """Start the source and the inference thread."""
+        self.stats.started_wall = time.monotonic()
+        self.stats.started_cpu = time.process_time()
+        self.source.start()
+        self._thread = threading.Thread(target=self._run, name="anytalk-live", daemon=True)
+        self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        """True while the inference thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def stop(self) -> None:
+        """Stop the thread, the source and the sinks; fill in the final counters."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self.stats.finished_reason == "running":
+            self.stats.finished_reason = "stopped"
+        self.source.stop()
+        close_errors = []
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except AnyTalkError as exc:
+                close_errors.append(str(exc))
+        if close_errors and not self.stats.error:
+            self.stats.error = "; ".join(close_errors)
+        self.stats.sink_stats = [s.stats() for s in self.sinks]
+        if self.stats.ended_wall is None:
+            self.stats.ended_wall = time.monotonic()
+            self.stats.ended_cpu = time.process_time()
+
+    def run(self, duration: float | None = None, status: Callable[[LiveStats], None] | None = None,
+            status_interval: float = 0.25) -> LiveStats:
+        """Run until the input ends, ``duration`` seconds pass, an error, or Ctrl-C.
+
+        ``KeyboardInterrupt`` ends the run cleanly (it is not re-raised)."""
+        self.start()
+        t_end = None if duration is None else time.monotonic() + duration
+        try:
+            while self.running:
+                if t_end is not None and time.monotonic() >= t_end:
+                    break
+                self._thread.join(timeout=status_interval)
+                if status is not None and self.running:
+                    status(self.stats)
+        except KeyboardInterrupt:
+            self.stats.finished_reason = "interrupted"
+        finally:
+            self.stop()
+        return self.stats
+
+
+# ---------------------------------------------------------------- latency probe
+def llf_frame_number(packet: bytes) -> int | None:
+    """Frame number of a Live Link Face packet (None if it is not one)."""
+    if len(packet) < 45 or packet[4:5] != b"$":
+        return None
+    (name_len,) = struct.unpack_from("!i", packet, 41)
+    off = 45 + name_len
+    if name_len < 0 or len(packet) < off + 8:
+        return None
+    return struct.unpack_from("!I", packet, off)[0]
+
+
+class LatencyProbe:
+    """A loopback UDP receiver that timestamps Live Link packets on arrival.
+
+    Add ``LiveLinkSink('127.0.0.1', probe.port)`` to the pipeline and pass
+    ``probe.on_frame`` as ``on_frame``; :meth:`latencies_ms` then gives capture-to-arrival
+    latency per frame (the time a packet reflecting a sample reaches a receiving socket).
+    """
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.arrivals: dict[int, float] = {}
+        self.captured: dict[int, float] = {}
+        self._clock: CaptureClock | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._recv, name="latency-probe", daemon=True)
+        self._thread.start()
+
+    def _recv(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            now = time.monotonic()
+            n = llf_frame_number(data)
+            if n is not None:
+                self.arrivals.setdefault(n, now)
+
+    def attach(self, pipeline: LivePipeline) -> None:
+        """Record capture times of the pipeline's frames."""
+        self._clock = pipeline.clock
+
+    def on_frame(self, frame: Frame, sent: float) -> None:
+        """``on_frame`` hook: remember the capture time of the frame's sample."""
+        if self._clock is not None:
+            c = self._clock.wall_of(frame.time)
+            if c is not None:
+                self.captured[frame.index] = c
+
+    def latencies_ms(self) -> list[float]:
+        """Arrival minus capture, ms, for every frame seen on both sides."""
+        return [1000.0 * (self.arrivals[k] - c) for k, c in sorted(self.captured.items())
+                if k in self.arrivals]
+
+    def close(self) -> None:
+        """Stop the receiver."""
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.sock.close()
+
+
+def measure_latency(source: Source, engine, fps: float = 60.0, duration: float | None = None,
+                    post: PostConfig | None = None, extra_sinks: Sequence[Sink] = ()) -> dict:
+    """Run ``source`` through the pipeline into a loopback Live Link receiver.
+
+    Returns the run summary plus ``p50_ms``/``p95_ms``/``p99_ms`` of capture-to-arrival
+    latency measured at the receiving socket, ``send_p50_ms``... of capture-to-send,
+    ``algorithmic_ms``, ``cpu_percent`` (whole process, % of one core) and
+    ``drift_frames``.
+    """
+    from .sinks import LiveLinkSink
+
+    probe = LatencyProbe()
+    try:
+        sink = LiveLinkSink("127.0.0.1", probe.port, fps=fps, subject="latency-probe")
+        pipe = LivePipeline(source, engine, [sink, *extra_sinks], fps=fps, post=post,
+                            on_frame=probe.on_frame)
+        probe.attach(pipe)
+        stats = pipe.run(duration=duration)
+        time.sleep(0.05)  # let the last datagrams land
+        arrived = probe.latencies_ms()
+    finally:
+        probe.close()
+    out = stats.summary()
+    send = {f"send_p{q}_ms": out.pop(f"p{q}_ms") for q in (50, 95, 99)}
+    out.update(send)
+    for q in (50, 95, 99):
+        out[f"p{q}_ms"] = round(float(np.percentile(arrived, q)), 2) if arrived else None
+    out["measured_frames"] = len(arrived)
+    out["input_latency_ms"] = round(1000.0 * float(getattr(source, "input_latency_s", 0.0)), 2)
+    return out

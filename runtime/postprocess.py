@@ -1,0 +1,321 @@
+"""Live post-processing of blendshape frames, each stage optional.
+
+Order per output frame: per-group gains -> closure-preserving smoothing -> silence
+gate -> clip to [0, 1] -> random blinks.
+
+* **Gains** (:data:`GROUPS`): multiply groups of ARKit shapes, e.g. ``jaw=1.2``,
+  ``smile=0.5``; ``all`` applies to every shape first.
+* **Smoothing** (:class:`ClosureSmoother`): a one-pole low-pass with time constant
+  ``tau``, but movements *towards a closed mouth* pass unfiltered — opening shapes
+  (jawOpen, mouthLowerDown*, mouthUpperUp*, mouthFunnel) may fall instantly and
+  sealing shapes (mouthClose, mouthPress*, mouthRoll*) may rise instantly. A 60 ms
+  bilabial closure therefore stays fully closed while jitter elsewhere is removed.
+* **Silence gate** (:class:`SilenceGate`): input level in dBFS with hysteresis (opens
+  above ``open_db``, closes only after ``hold`` seconds below ``close_db``); when closed
+  the mouth relaxes to neutral (all-zero weights) over ``release``; level readings
+  between the thresholds never change the state, so noise does not chatter.
+* **Blinks** (:class:`BlinkGenerator`): the paper's triangular ramp
+  (:func:`anytalk_rt.filters.blink_ramp`) at random, seeded audio times, scaled by
+  ``peak``: the raw ramp tops out at 0.5, so ``peak=2`` closes the eyes fully and
+  ``peak=1`` reproduces the formula literally. Blinks are added after the gate so a
+  silent avatar still blinks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from ..arkit import arkit_name
+from ..errors import AnyTalkError
+from ..filters import blink_ramp
+
+
+def _group_of(name: str) -> str | None:
+    """Gain group of an ARKit shape name (camelCase)."""
+    if name.startswith("jaw"):
+        return "jaw"
+    if name.startswith(("mouthSmile", "mouthDimple", "cheekSquint")):
+        return "smile"
+    if name.startswith(("mouthFrown", "mouthStretch")):
+        return "frown"
+    if name.startswith("mouth"):
+        return "lips"
+    if name == "cheekPuff":
+        return "cheek"
+    if name == "tongueOut":
+        return "tongue"
+    if name.startswith("brow"):
+        return "brow"
+    if name.startswith("eye"):
+        return "eyes"
+    if name.startswith("nose"):
+        return "nose"
+    return None
+
+
+#: Gain groups and what they cover (``all`` = every shape, applied first).
+GROUPS: dict[str, str] = {
+    "all": "every shape",
+    "jaw": "jawOpen, jawForward, jawLeft, jawRight",
+    "lips": "mouthClose, mouthFunnel, mouthPucker, mouthLeft/Right, mouthRoll*, mouthShrug*, "
+            "mouthPress*, mouthLowerDown*, mouthUpperUp*",
+    "smile": "mouthSmile*, mouthDimple*, cheekSquint*",
+    "frown": "mouthFrown*, mouthStretch*",
+    "cheek": "cheekPuff",
+    "tongue": "tongueOut",
+    "brow": "brow*",
+    "eyes": "eye* (blinks are added after gains)",
+    "nose": "noseSneer*",
+}
+
+#: Shapes whose *decrease* closes the mouth (smoothing lets it through at once).
+OPENING_SHAPES = ("jawOpen", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+                  "mouthUpperUpRight", "mouthFunnel")
+#: Shapes whose *increase* seals the lips (smoothing lets it through at once).
+SEALING_SHAPES = ("mouthClose", "mouthPressLeft", "mouthPressRight", "mouthRollLower",
+                  "mouthRollUpper")
+
+
+def parse_gains(items: Sequence[str] | None) -> dict[str, float]:
+    """``["jaw=1.2", "smile=0.5"]`` -> ``{"jaw": 1.2, "smile": 0.5}`` with checked names."""
+    gains: dict[str, float] = {}
+    for item in items or ():
+        if "=" not in item:
+            raise AnyTalkError(f"--gain {item!r}: write GROUP=FACTOR, e.g. jaw=1.2 "
+                               f"(groups: {', '.join(GROUPS)})")
+        key, val = item.split("=", 1)
+        key = key.strip().lower()
+        if key not in GROUPS:
+            raise AnyTalkError(f"--gain {item!r}: unknown group {key!r}; "
+                               f"choose from {', '.join(GROUPS)}")
+        try:
+            g = float(val)
+        except ValueError:
+            raise AnyTalkError(f"--gain {item!r}: {val!r} is not a number") from None
+        if not math.isfinite(g) or g < 0:
+            raise AnyTalkError(f"--gain {item!r}: the factor must be a finite number >= 0")
+        gains[key] = g
+    return gains
+
+
+def gain_vector(shape_names: Sequence[str], gains: dict[str, float]) -> np.ndarray:
+    """Per-shape multipliers for ``shape_names`` from group gains."""
+    vec = np.full(len(shape_names), float(gains.get("all", 1.0)), dtype=np.float32)
+    for i, n in enumerate(shape_names):
+        a = arkit_name(n)
+        grp = _group_of(a) if a else None
+        if grp is not None and grp in gains:
+            vec[i] *= float(gains[grp])
+    return vec
+
+
+# ---------------------------------------------------------------- level and gate
+def rms_db(x: np.ndarray, floor_db: float = -120.0) -> float:
+    """RMS level of samples in dBFS (full scale sine = -3 dBFS), floored."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return floor_db
+    ms = float(np.mean(x * x))
+    return max(floor_db, 10.0 * math.log10(ms)) if ms > 0 else floor_db
+
+
+class LevelMeter:
+    """Input level per 10 ms hop of the mono stream, queryable by audio time."""
+
+    def __init__(self, sample_rate: int, hop_s: float = 0.01, keep_s: float = 5.0):
+        self.sample_rate = int(sample_rate)
+        self.hop = max(1, int(round(sample_rate * hop_s)))
+        self.hop_s = self.hop / self.sample_rate
+        self._pending = np.zeros(0, dtype=np.float32)
+        self._levels: list[float] = []
+        self._first_hop = 0  # index of _levels[0]
+        self._keep = int(keep_s / self.hop_s)
+
+    def push(self, mono: np.ndarray) -> None:
+        """Add samples (continuing the stream)."""
+        x = np.concatenate([self._pending, np.asarray(mono, dtype=np.float32)])
+        n = len(x) // self.hop
+        if n:
+            hops = x[: n * self.hop].reshape(n, self.hop).astype(np.float64)
+            ms = np.mean(hops * hops, axis=1)
+            db = np.where(ms > 0, 10.0 * np.log10(np.maximum(ms, 1e-30)), -120.0)
+            self._levels.extend(np.maximum(db, -120.0).tolist())
+        self._pending = x[n * self.hop:]
+        if len(self._levels) > 2 * self._keep:
+            drop = len(self._levels) - self._keep
+            del self._levels[:drop]
+            self._first_hop += drop
+
+    def level(self, t0: float, t1: float) -> float:
+        """Loudest hop level (dBFS) overlapping audio times [t0, t1]; -120 if none."""
+        a = max(int(math.floor(t0 / self.hop_s)) - self._first_hop, 0)
+        b = min(int(math.floor(t1 / self.hop_s)) - self._first_hop + 1, len(self._levels))
+        if b <= a:
+            if self._levels and a >= len(self._levels):
+                return self._levels[-1]  # not measured yet: hold the latest reading
+            return -120.0
+        return max(self._levels[a:b])
+
+    @property
+    def latest(self) -> float:
+        """Most recent hop level (dBFS)."""
+        return self._levels[-1] if self._levels else -120.0
+
+
+@dataclass
+class GateConfig:
+    """Silence gate settings (dBFS and seconds)."""
+
+    open_db: float = -45.0  #: level at or above which the gate opens at once
+    close_db: float = -55.0  #: level below which the hold timer runs
+    hold: float = 0.20  #: seconds below ``close_db`` before the gate closes
+    attack: float = 0.02  #: seconds to fade the mouth back in
+    release: float = 0.10  #: seconds to relax the mouth to neutral
+
+    def validate(self) -> None:
+        """Raise :class:`AnyTalkError` for inconsistent settings."""
+        if self.close_db > self.open_db:
+            raise AnyTalkError(f"silence gate: close level {self.close_db} dB must not exceed "
+                               f"open level {self.open_db} dB (--gate-open-db/--gate-close-db)")
+        if min(self.hold, self.attack, self.release) < 0:
+            raise AnyTalkError("silence gate: hold, attack and release must be >= 0 seconds")
+
+
+class SilenceGate:
+    """Energy gate with hysteresis; :meth:`step` returns the mouth gain in [0, 1]."""
+
+    def __init__(self, config: GateConfig | None = None):
+        self.config = config or GateConfig()
+        self.config.validate()
+        self.is_open = False
+        self.gain = 0.0
+        self._below = 0.0
+        self.transitions = 0  #: state changes so far (for chatter checks and status)
+
+    def step(self, level_db: float, dt: float) -> float:
+        """Advance by ``dt`` seconds with the current input level; returns the gain."""
+        c = self.config
+        if level_db >= c.open_db:
+            self._below = 0.0
+            if not self.is_open:
+                self.is_open = True
+                self.transitions += 1
+        elif level_db < c.close_db:
+            self._below += dt
+            if self.is_open and self._below >= c.hold:
+                self.is_open = False
+                self.transitions += 1
+        else:
+            self._below = 0.0  # between thresholds: keep the state
+        target = 1.0 if self.is_open else 0.0
+        span = c.attack if target > self.gain else c.release
+        rate = dt / span if span > 0 else 1.0
+        if target > self.gain:
+            self.gain = min(target, self.gain + rate)
+        else:
+            self.gain = max(target, self.gain - rate)
+        return self.gain
+
+
+# ---------------------------------------------------------------- smoothing
+class ClosureSmoother:
+    """One-pole smoothing that never delays a movement towards mouth closure."""
+
+    def __init__(self, shape_names: Sequence[str], tau: float = 0.03):
+        if tau < 0:
+            raise AnyTalkError(f"smoothing time constant must be >= 0 s, got {tau}")
+        self.tau = float(tau)
+        canon = [arkit_name(n) for n in shape_names]
+        self._fast_down = np.array([c in OPENING_SHAPES for c in canon])
+        self._fast_up = np.array([c in SEALING_SHAPES for c in canon])
+        self._state: np.ndarray | None = None
+
+    def step(self, w: np.ndarray, dt: float) -> np.ndarray:
+        """Smooth one frame ``w`` (N,) taken ``dt`` seconds after the previous one."""
+        w = np.asarray(w, dtype=np.float32)
+        if self._state is None or self.tau == 0:
+            self._state = w.copy()
+            return self._state.copy()
+        alpha = 1.0 - math.exp(-dt / self.tau)
+        sm = self._state + alpha * (w - self._state)
+        instant = (self._fast_down & (w < self._state)) | (self._fast_up & (w > self._state))
+        self._state = np.where(instant, w, sm).astype(np.float32)
+        return self._state.copy()
+
+
+# ---------------------------------------------------------------- blinks
+class BlinkGenerator:
+    """Random blinks on the audio clock: intervals uniform in ``interval`` seconds."""
+
+    def __init__(self, seed: int = 0, interval: tuple[float, float] = (2.0, 6.0),
+                 duration: float = 0.25, peak: float = 2.0):
+        lo, hi = interval
+        if not (0 < lo <= hi) or duration <= 0 or peak < 0:
+            raise AnyTalkError("blinks: need 0 < min interval <= max interval, duration > 0 "
+                               "and peak >= 0 (--blink-interval, --blink-duration, --blink-peak)")
+        self.rng = np.random.default_rng(seed)
+        self.interval = (float(lo), float(hi))
+        self.duration = float(duration)
+        self.peak = float(peak)
+        self._start: float | None = None
+        self.count = 0
+
+    def value(self, t: float) -> float:
+        """Blink weight at audio time ``t`` (call with non-decreasing ``t``)."""
+        if self._start is None:
+            self._start = t + float(self.rng.uniform(*self.interval))
+        if t >= self._start + self.duration:  # schedule the next one after this ends
+            self._start = self._start + self.duration + float(self.rng.uniform(*self.interval))
+            self.count += 1
+        return float(min(1.0, self.peak * float(blink_ramp(t, self._start, self.duration))))
+
+
+# ---------------------------------------------------------------- the chain
+@dataclass
+class PostConfig:
+    """Which stages run and with what settings (``None`` disables a stage)."""
+
+    gains: dict[str, float] = field(default_factory=dict)
+    smoothing_tau: float | None = 0.03
+    gate: GateConfig | None = field(default_factory=GateConfig)
+    blinks: bool = True
+    blink_seed: int = 0
+    blink_interval: tuple[float, float] = (2.0, 6.0)
+    blink_duration: float = 0.25
+    blink_peak: float = 2.0
+
+
+class PostProcessor:
+    """Applies :class:`PostConfig` to successive frames of ``shape_names`` weights."""
+
+    def __init__(self, shape_names: Sequence[str], config: PostConfig | None = None):
+        self.config = config or PostConfig()
+        self.names = list(shape_names)
+        self.gains = gain_vector(self.names, self.config.gains)
+        c = self.config
+        self.smoother = ClosureSmoother(self.names, c.smoothing_tau) if c.smoothing_tau else None
+        self.gate = SilenceGate(c.gate) if c.gate is not None else None
+        self.blinker = (BlinkGenerator(c.blink_seed, c.blink_interval, c.blink_duration,
+                                       c.blink_peak) if c.blinks else None)
+        canon = [arkit_name(n) for n in self.names]
+        self._blink_idx = [i for i, n in enumerate(canon) if n in ("eyeBlinkLeft", "eyeBlinkRight")]
+        self._last_t: float | None = None
+
+    def process(self, t: float, weights: np.ndarray, level_db: float = 0.0) -> np.ndarray:
+        """Post-process the frame at audio time ``t`` with input level ``level_db``."""
+        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        self._last_t = t
+        w = np.asarray(weights, dtype=np.float32) * self.gains
+        if self.smoother is not None:
+            w = self.smoother.step(w, dt)
+        if self.gate is not None:
+            w = w * np.float32(self.gate.step(level_db, dt))
+        w = np.clip(w, 0.0, 1.0)
+        if self.blinker is not None and self._blink_idx:
+            b = self.blinker.value(t)
+            if b > 0:
+                w[self._blink_idx] = np.maximum(w[self._blink_idx], b)
+        return w

@@ -1,0 +1,155 @@
+"""Single-producer / single-consumer audio ring buffer.
+
+The producer is an audio callback (PortAudio thread) or a file/stdin reader thread;
+it must never block or allocate much, so :meth:`RingBuffer.write` only copies into a
+preallocated array and advances a counter. The consumer (the inference thread) reads
+whatever is available. The two sides never write the same attribute: the writer owns
+``_written`` and the block stamps, the reader owns ``_read`` — under the GIL that is
+enough for a lock-free SPSC queue of Python ints.
+
+When the consumer falls behind by more than ``capacity`` samples the oldest audio is
+overwritten; the reader notices, skips ahead and counts the lost samples in
+:attr:`RingBuffer.overrun_samples` (they are reported, never silently dropped).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Block:
+    """Audio read from the ring: ``samples`` (n, channels) float32 starting at
+    absolute sample index ``start``; ``wall_end`` is the monotonic time at which the
+    block's last sample entered the buffer (for latency measurement)."""
+
+    samples: np.ndarray
+    start: int
+    wall_end: float
+
+    @property
+    def end(self) -> int:
+        """Absolute index one past the last sample."""
+        return self.start + len(self.samples)
+
+
+class RingBuffer:
+    """Fixed-capacity float32 ring of ``channels`` interleaved audio channels."""
+
+    def __init__(self, capacity: int, channels: int = 1, stamp_slots: int = 4096):
+        if capacity <= 0 or channels <= 0:
+            raise ValueError("capacity and channels must be positive")
+        self.capacity = int(capacity)
+        self.channels = int(channels)
+        self._data = np.zeros((self.capacity, self.channels), dtype=np.float32)
+        self._written = 0  # writer-owned: total samples ever written
+        self._read = 0  # reader-owned: total samples consumed or skipped
+        # Writer-owned ring of (end index, monotonic time) stamps, one per write.
+        self._stamp_end = np.zeros(stamp_slots, dtype=np.int64)
+        self._stamp_wall = np.zeros(stamp_slots, dtype=np.float64)
+        self._stamps = 0
+        self.overrun_samples = 0  # reader-owned
+        self._event = threading.Event()
+
+    # ---- producer side -------------------------------------------------
+    def write(self, block: np.ndarray, wall: float | None = None) -> None:
+        """Copy ``block`` ((n,) or (n, channels)) in; never blocks. ``wall`` is the
+        monotonic time the block's last sample arrived (default: now)."""
+        if wall is None:
+            wall = time.monotonic()
+        a = np.asarray(block, dtype=np.float32)
+        if a.ndim == 1:
+            a = a[:, None]
+        n = a.shape[0]
+        if n == 0:
+            return
+        if n > self.capacity:  # keep only what fits; the reader will count the rest as overrun
+            a = a[-self.capacity:]
+            skipped = n - self.capacity
+        else:
+            skipped = 0
+        start = (self._written + skipped) % self.capacity
+        m = a.shape[0]
+        first = min(m, self.capacity - start)
+        self._data[start:start + first] = a[:first]
+        if first < m:
+            self._data[: m - first] = a[first:]
+        k = self._stamps % len(self._stamp_end)
+        self._stamp_end[k] = self._written + n
+        self._stamp_wall[k] = wall
+        self._stamps += 1
+        self._written += n  # publish last: the reader only looks below this index
+        self._event.set()
+
+    # ---- consumer side -------------------------------------------------
+    @property
+    def available(self) -> int:
+        """Samples waiting to be read (capped at capacity)."""
+        return min(self._written - self._read, self.capacity)
+
+    @property
+    def total_written(self) -> int:
+        """Samples ever written (the producer's clock in samples)."""
+        return self._written
+
+    def wait(self, timeout: float) -> bool:
+        """Block until new data may be available or ``timeout`` seconds passed."""
+        got = self._event.wait(timeout)
+        self._event.clear()
+        return got
+
+    def read(self, max_samples: int | None = None) -> Block | None:
+        """Take up to ``max_samples`` (default: all) available samples, or ``None``."""
+        written = self._written
+        if written - self._read > self.capacity:  # overwritten before we got to it
+            lost = written - self._read - self.capacity
+            self.overrun_samples += lost
+            self._read += lost
+        n = written - self._read
+        if n <= 0:
+            return None
+        if max_samples is not None:
+            n = min(n, int(max_samples))
+        start = self._read % self.capacity
+        first = min(n, self.capacity - start)
+        out = np.empty((n, self.channels), dtype=np.float32)
+        out[:first] = self._data[start:start + first]
+        if first < n:
+            out[first:] = self._data[: n - first]
+        # The writer may have lapped us while copying: re-check and drop what was torn.
+        torn = self._written - self.capacity - self._read
+        if torn > 0:
+            torn = min(torn, n)
+            out = out[torn:]
+            self.overrun_samples += torn
+            self._read += torn
+            n -= torn
+            if n <= 0:
+                return None
+        begin = self._read
+        self._read += n
+        return Block(out, begin, self._wall_of(begin + n))
+
+    def _wall_of(self, end_index: int) -> float:
+        """Monotonic arrival time of the sample just before ``end_index``.
+
+        Finds the first write whose end covers the index; samples of one write arrive
+        together, so this is that write's stamp."""
+        count = min(self._stamps, len(self._stamp_end))
+        if count == 0:
+            return time.monotonic()
+        ends = self._stamp_end
+        walls = self._stamp_wall
+        newest = self._stamps - 1
+        best = walls[newest % len(ends)]
+        # Walk back from the newest stamp (reads are usually near the head).
+        for back in range(count):
+            k = (newest - back) % len(ends)
+            if ends[k] >= end_index:
+                best = walls[k]
+            else:
+                break
+        return float(best)

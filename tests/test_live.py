@@ -1,0 +1,298 @@
+"""Live pipeline: ring buffer, frame clock, sources, end-to-end runs, real capture."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pythonosc.osc_bundle import OscBundle
+
+from anytalk_rt.arkit import ARKIT_52
+from anytalk_rt.runtime.live import FrameResampler, LivePipeline, measure_latency
+from anytalk_rt.runtime.postprocess import PostConfig
+from anytalk_rt.runtime.ringbuffer import RingBuffer
+from anytalk_rt.runtime.sinks import CsvRecorder, VmcSink
+from anytalk_rt.runtime.sources import StdinSource, WavSource
+from fixtures_live import free_udp_port, write_test_wav
+
+OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)
+
+
+def test_ring_buffer_wraps_and_counts_overruns():
+    rb = RingBuffer(100, channels=2)
+    x = np.arange(140, dtype=np.float32).reshape(70, 2)
+    rb.write(x[:50], wall=1.0)
+    rb.write(x[50:], wall=2.0)
+    blk = rb.read(30)
+    np.testing.assert_array_equal(blk.samples, x[:30])
+    assert blk.start == 0 and blk.wall_end == 1.0
+    blk = rb.read()
+    np.testing.assert_array_equal(blk.samples, x[30:])
+    assert blk.wall_end == 2.0 and rb.read() is None
+    big = np.ones((250, 2), np.float32)  # writer laps the reader: oldest audio is lost, counted
+    rb.write(big[:120], wall=3.0)
+    rb.write(big[120:], wall=4.0)
+    blk = rb.read()
+    assert len(blk.samples) == 100 and rb.overrun_samples == 150
+    assert blk.end == rb.total_written
+
+
+def test_frame_resampler_interpolates_on_audio_time_without_skipping():
+    times = np.arange(200) / 100.0
+    ramp = np.stack([times, 1 - times], axis=1).astype(np.float32)
+    out = []
+    fr = FrameResampler(60)
+    for a in range(0, 200, 7):  # any chunking
+        out += fr.feed(times[a:a + 7], ramp[a:a + 7])
+    idx = [j for j, _, _ in out]
+    assert idx == list(range(len(idx))) and len(idx) == int(1.99 * 60) + 1
+    t = np.array([tj for _, tj, _ in out])
+    np.testing.assert_allclose(t, np.arange(len(idx)) / 60)
+    np.testing.assert_allclose(np.stack([w for _, _, w in out])[:, 0], t, atol=1e-6)
+
+
+def test_wav_source_is_paced_in_real_time_and_loops(tmp_path):
+    wav = write_test_wav(tmp_path / "a.wav", 0.6, sr=16000)
+    src = WavSource(wav)
+    got, t0 = 0, time.monotonic()
+    src.start()
+    while not (src.finished and src.ring.available == 0):
+        blk = src.ring.read()
+        if blk is not None:
+            got += len(blk.samples)
+        src.ring.wait(0.01)
+    elapsed = time.monotonic() - t0
+    src.stop()
+    assert got == int(0.6 * 16000)
+    assert 0.45 < elapsed < 1.0  # real time, generous for a busy CI machine
+    loop = WavSource(wav, loop=True)
+    loop.start()
+    time.sleep(1.0)
+    loop.stop()
+    assert loop.ring.total_written > 0.6 * 16000 and not loop.finished
+
+
+def test_stdin_source_reads_pcm_until_eof():
+    r, w = os.pipe()
+    x = (np.sin(np.arange(3000) / 10) * 20000).astype("<i2")
+    os.write(w, x.tobytes()[:1001])  # odd split mid-sample
+    os.write(w, x.tobytes()[1001:])
+    os.close(w)
+    with os.fdopen(r, "rb") as fh:
+        src = StdinSource(16000, 1, "s16le", stream=fh)
+        src.start()
+        deadline = time.monotonic() + 5
+        while not src.finished and time.monotonic() < deadline:
+            time.sleep(0.01)
+        blk = src.ring.read()
+        src.stop()
+    assert src.finished
+    np.testing.assert_allclose(blk.samples[:, 0], x / 32768.0, atol=1e-7)
+
+
+def test_pipeline_matches_offline_conversion(exported_model, tmp_path, udp_receiver):
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+
+    wav = write_test_wav(tmp_path / "s.wav", 1.5, sr=48000, channels=2)
+    engine = StreamingEngine(exported_model, frames_per_call=1)
+    rec = tmp_path / "rec.csv"
+    sinks = [VmcSink("127.0.0.1", udp_receiver.port), CsvRecorder(str(rec), 60)]
+    pipe = LivePipeline(WavSource(wav, speed=0), engine, sinks, fps=60, post=OFF)
+    stats = pipe.run()
+    assert stats.finished_reason == "end of input" and stats.error is None
+    n = int(np.ceil(1.5 * 60))
+    assert stats.frames == n and stats.drift_frames() == 0 and stats.dropped == 0
+    data = udp_receiver.wait_for(n)
+    assert len(data) == n
+    for raw in data:
+        msgs = list(OscBundle(raw))
+        assert msgs[-1].address == "/VMC/Ext/Blend/Apply"
+        assert all(m.address == "/VMC/Ext/Blend/Val" for m in msgs[:-1])
+    # The streamed frames equal the offline conversion of the same file.
+    audio, sr = read_audio(wav)
+    times, weights, _ = StreamingEngine(exported_model).convert(to_mono(audio), sr, 60)
+    rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
+    assert len(rows) == n
+    from anytalk_rt.arkit import LLF_SHAPE_ORDER
+
+    live = np.array([[float(v) for v in r[2:54]] for r in rows])
+    order = [list(engine.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
+    np.testing.assert_allclose(live, weights[:, order], atol=2e-5)
+
+
+def test_measure_latency_reports_percentiles(exported_model, tmp_path):
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "m.wav", 1.0, sr=16000)
+    out = measure_latency(WavSource(wav), StreamingEngine(exported_model, frames_per_call=1), fps=60)
+    assert out["measured_frames"] == out["frames"] == 60
+    assert out["algorithmic_ms"] > 80  # lookahead is part of it
+    # Measured capture->arrival covers the lookahead and stays near the algorithmic bound.
+    assert out["p50_ms"] >= 0.8 * 80 and out["p99_ms"] < out["algorithmic_ms"] + 100
+
+
+def _cli(*args, env=None, **kw):
+    return subprocess.Popen([sys.executable, "-m", "anytalk_rt", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _apply_count(packets) -> int:
+    n = 0
+    for raw in packets:
+        if OscBundle.dgram_is_bundle(raw):
+            n += sum(m.address == "/VMC/Ext/Blend/Apply" for m in OscBundle(raw))
+    return n
+
+
+def test_cli_live_wav_to_vmc_end_to_end(exported_model, live_wav, udp_receiver):
+    dead = free_udp_port()  # an unreachable second target must not disturb the first
+    p = _cli("live", "--input-wav", str(live_wav), "--model", str(exported_model),
+             "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "vmc",
+             "--osc", f"127.0.0.1:{dead}", "--protocol", "vmc", "--json")
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    time.sleep(0.1)
+    assert _apply_count([d for _, d in udp_receiver.packets]) == 120 == summary["frames"]
+    assert summary["finished"] == "end of input" and summary["dropped"] == 0
+    assert summary["sinks"][1]["send_errors"] > 0 and "Traceback" not in err
+
+
+def test_cli_live_sigint_exits_cleanly_with_summary(exported_model, live_wav, udp_receiver):
+    p = _cli("live", "--input-wav", str(live_wav), "--loop", "--model", str(exported_model),
+             "--osc", f"127.0.0.1:{udp_receiver.port}")
+    deadline = time.monotonic() + 30
+    while not udp_receiver.packets and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    assert "frames for" in err and "Traceback" not in err and "interrupted" not in err.split("\n")[-1]
+
+
+def test_cli_live_bad_arguments_are_one_line_errors(exported_model, tmp_path):
+    p = _cli("live", "--input-wav", str(tmp_path / "missing.wav"), "--model", str(exported_model))
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and err.strip().splitlines()[-1].startswith("error:")
+    assert not list(tmp_path.iterdir())
+    p = _cli("live", "--osc", "a:1", "--osc", "b:2", "--protocol", "vmc", "--protocol", "osc",
+             "--protocol", "livelink", "--model", str(exported_model))
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and "--protocol" in err
+
+
+# ---------------------------------------------------------------- real capture (PulseAudio)
+def test_devices_lists_pulse(pulse_null_sink):
+    p = _cli("devices", env=pulse_null_sink.env)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "pulse" in out
+
+
+def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp_path, udp_receiver):
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "speech.wav", 2.0, sr=48000, seed=3)
+    rec = tmp_path / "cap.csv"
+    p = _cli("live", "--device", "pulse", "--model", str(exported_model), "--duration", "6.5",
+             "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "livelink",
+             "--record", str(rec), "--no-gate", "--smoothing", "0", "--no-blinks",
+             "--measure-latency", "--json", env=pulse_null_sink.env)
+    deadline = time.monotonic() + 30
+    while not udp_receiver.packets and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(2.6)  # > the model's receptive field of silence, as the offline run's padding
+    player = pulse_null_sink.play(wav)
+    out, err = p.communicate(timeout=60)
+    player.wait(timeout=10)
+    assert p.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["frames"] > 150 and summary["dropped"] == 0
+    assert summary["measured"]["frames"] > 150
+    print("pulse capture latency:", summary["measured"], "algorithmic", summary["algorithmic_ms"],
+          "cpu", summary["cpu_percent"])
+    # The captured stream matches the offline conversion of the WAV at some capture offset.
+    from anytalk_rt.arkit import LLF_SHAPE_ORDER
+
+    rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
+    live = np.array([[float(v) for v in r[2:54]] for r in rows])
+    audio, sr = read_audio(wav)
+    eng = StreamingEngine(exported_model)
+    pad = int(np.ceil(eng.card.receptive_field_ms / 1000 * sr))
+    order = [list(eng.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
+    best = (np.inf, 0, 0)
+    for sub in range(6):  # the capture offset is not a whole frame: search sub-frame shifts too
+        lead = np.zeros(pad + int(round(sub * sr / 60 / 6)), np.float32)
+        _, offline, _ = eng.convert(np.concatenate([lead, to_mono(audio)]), sr, 60)
+        offline = offline[:, order]
+        for k in range(0, len(live) - len(offline) + 1):
+            e = np.abs(live[k:k + len(offline)] - offline).mean()
+            if e < best[0]:
+                best = (e, k, sub)
+    err_best = best[0]
+    spread = np.abs(offline - offline.mean(0)).mean()
+    print("capture offset", best[1], "+", best[2], "/6 frames; error", err_best, "spread", spread)
+    assert err_best < 0.2 * spread, (err_best, spread)
+
+
+def test_live_device_loss_exits_or_reconnects(exported_model, pulse_null_sink, udp_receiver):
+    common = ["live", "--device", "pulse", "--model", str(exported_model),
+              "--osc", f"127.0.0.1:{udp_receiver.port}", "--json"]
+    # Without --reconnect: a clean one-line error and exit code 2.
+    p = _cli(*common, "--duration", "20", env=pulse_null_sink.env)
+    deadline = time.monotonic() + 30
+    while not udp_receiver.packets and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pulse_null_sink.stop()
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("error: input device")
+    # With --reconnect: the stream resumes once the server is back.
+    assert pulse_null_sink.start()
+    udp_receiver.packets.clear()
+    p = _cli(*common, "--duration", "40", "--reconnect", env=pulse_null_sink.env)
+    deadline = time.monotonic() + 30
+    while not udp_receiver.packets and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pulse_null_sink.stop()
+    time.sleep(2.5)  # longer than the stall timeout: the loss is noticed while the server is down
+    udp_receiver.packets.clear()
+    assert pulse_null_sink.start()
+    deadline = time.monotonic() + 20
+    while len(udp_receiver.packets) < 10 and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["reconnects"] >= 1 and "reconnected" in err
+    assert len(udp_receiver.packets) >= 10  # frames flow again after the reconnect
+
+
+def test_bench_live_reports_the_issue_keys(exported_model, tmp_path):
+    from anytalk_rt.bench.live import run_bench
+
+    wav = write_test_wav(tmp_path / "b.wav", 1.0, sr=16000)
+    res = run_bench(exported_model, wav, seconds=1.0, simulate_minutes=0.1)
+    for key in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent", "drift_frames"):
+        assert res[key] is not None, key
+    assert res["simulated_frames"] == 6 * 60 and res["drift_frames"] == 0
+    assert res["p50_ms"] <= res["p99_ms"]
+
+
+def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(exported_model, udp_receiver):
+    pcm = (np.sin(np.arange(16000) / 8.0) * 8000).astype("<i2").tobytes()  # 1 s at 16 kHz
+    p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--stdin-rate", "16000",
+                        "--model", str(exported_model), "--osc", f"127.0.0.1:{udp_receiver.port}",
+                        "--json"], input=pcm, capture_output=True, timeout=60)
+    assert p.returncode == 0, p.stderr.decode()
+    summary = json.loads(p.stdout.decode().strip().splitlines()[-1])
+    assert summary["finished"] == "end of input" and summary["frames"] == 60
