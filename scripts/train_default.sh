@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Reproduce the built-in student models from a teacher set:
+#   anytalk_rt/models/default.onnx     (lookahead 80 ms, seed 0)
+#   anytalk_rt/models/lowlatency.onnx  (lookahead 40 ms, seed 1)
+#
+# Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
+#   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
+#   RUNS_DIR     where the two run directories go (default: runs/)
+# Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 25),
+#   SEAL (lip-sealing cue weight, default 4: on a 20-minute set it raised P/B/M closure
+#   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss).
+#
+# The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
+# of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
+# MINUTES is a safety budget: on a slower machine the one-cycle schedule is compressed to
+# fit it (then the result depends on machine speed). An interrupted run is resumed when
+# the script is run again. It builds nothing else: training and export are the CLI's.
+set -euo pipefail
+
+DATA=${1:?usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]}
+RUNS=${2:-runs}
+EPOCHS=${EPOCHS:-22}
+MINUTES=${MINUTES:-25}
+SEAL=${SEAL:-4}
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+MODELS="$ROOT/anytalk_rt/models"
+
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+mkdir -p "$RUNS"
+
+train_variant() {  # name lookahead_ms seed
+    local name=$1 la=$2 seed=$3 resume=()
+    if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
+    anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
+        --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --no-progress "${resume[@]}" \
+        > "$RUNS/$name.log" 2>&1
+}
+
+echo "training default (80 ms) and lowlatency (40 ms) in parallel; logs in $RUNS/*.log"
+train_variant default 80 0 & pid_default=$!
+train_variant lowlatency 40 1 & pid_low=$!
+rc=0
+wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
+wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }
+[[ $rc -eq 0 ]] || exit $rc
+
+for name in default lowlatency; do
+    anytalk-rt export "$RUNS/$name" -o "$MODELS/$name.onnx"
+    # the validation report (held-out voices) that goes with the shipped model
+    cp "$RUNS/$name/metrics.json" "$MODELS/$name.metrics.json"
+    echo "$name: $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["headline"])' \
+        "$RUNS/$name/metrics.json")"
+done

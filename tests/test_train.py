@@ -1,0 +1,180 @@
+"""Distillation training: config, data loading, a tiny real training run, resume, CLI errors."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from anytalk_rt.cli import main as cli_main  # noqa: E402
+from anytalk_rt.train_distill import train as T  # noqa: E402
+from anytalk_rt.train_distill.dataset import CropSampler, load_teacher_data  # noqa: E402
+from anytalk_rt.train_distill.model import load_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.store import DatasetError  # noqa: E402
+
+#: A small student and batch so a run takes seconds on one thread.
+TINY = dict(epochs=14, batch=16, crop_s=1.0, context_s=0.3, val_crops=16, lr_max=0.004,
+            model={"channels": 32, "expand": 64, "dilations": [1, 2, 4, 1, 2, 4]}, progress=False)
+
+
+def _cfg(data, out, **kw) -> T.TrainConfig:
+    d = dict(TINY)
+    d.update(kw)
+    return T.TrainConfig(data=str(data), out=str(out), **d)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(train_teacher_set, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    return T.train(_cfg(train_teacher_set, out))
+
+
+def test_config_roundtrip_and_unknown_key(tmp_path):
+    cfg = T.TrainConfig(data="d", out="o", epochs=3, augment={"p_noise": 0.1})
+    assert T.TrainConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(T.TrainError, match="unknown key"):
+        T.TrainConfig.from_dict({"data": "d", "epoch": 3})
+    with pytest.raises(Exception, match="unknown augmentation"):
+        T.TrainConfig.from_dict({"augment": {"p_nosie": 0.1}})
+    with pytest.raises(T.TrainError, match="norm"):
+        T.TrainConfig.from_dict({"norm": "huber"})
+    p = tmp_path / "c.json"
+    p.write_text("{not json")
+    with pytest.raises(T.TrainError, match="not valid JSON"):
+        T.TrainConfig.load(p)
+
+
+def test_one_cycle_shape():
+    cfg = T.TrainConfig()
+    lr0, b0 = T.one_cycle(0.0, cfg)
+    peak, bp = T.one_cycle(cfg.pct_start, cfg)
+    end, _ = T.one_cycle(1.0, cfg)
+    assert lr0 == pytest.approx(0.008 / 25) and peak == pytest.approx(0.008)
+    assert end < lr0 / 1000 and b0 == pytest.approx(0.95) and bp == pytest.approx(0.85)
+
+
+def test_split_by_voice_and_crops_align_targets(train_teacher_set):
+    data = load_teacher_data(train_teacher_set)
+    assert {c.voice for c in data.val} == {"v_val"}
+    assert "v_val" not in {c.voice for c in data.train}
+    s = CropSampler(data.train, crop_frames=50, context_frames=10, lookahead_frames=8)
+    b = s.batch(8, np.random.default_rng(0))
+    assert b.audio.shape == (8, (10 + 50 + 8) * 160) and b.feat.shape == (8, 50, 14, 2)
+    assert b.weights.shape == (8, 50, 52) and b.bilabial.shape == (8, 50)
+    # without augmentation, a crop's targets are the clip's frames at the audio's times
+    c = data.train[0]
+    x, (f, w, _) = CropSampler._cut(c, 30, 40, 1.0)
+    np.testing.assert_array_equal(x, c.audio[30 * 160:70 * 160])
+    np.testing.assert_array_equal(w, c.weights[30:70])
+
+
+def test_bad_sets_raise_clear_errors(tmp_path):
+    with pytest.raises(DatasetError, match="not found"):
+        load_teacher_data(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="not a teacher set"):
+        load_teacher_data(tmp_path / "empty")
+
+
+def test_tiny_training_lowers_both_losses(tiny_run):
+    hist = json.loads((tiny_run / T.HISTORY_FILE).read_text())
+    assert len(hist) == TINY["epochs"]
+    first, last = hist[0], hist[-1]
+    for split in ("train", "val"):
+        assert last[split]["feat"] < 0.7 * first[split]["feat"], (split, first, last)
+        assert last[split]["recon"] < 0.2 * first[split]["recon"], (split, first, last)
+    for name in (T.CONFIG_FILE, T.CHECKPOINT, T.LOSS_PNG, T.METRICS_FILE, T.STATE_FILE):
+        assert (tiny_run / name).is_file(), name
+    assert (tiny_run / T.LOSS_PNG).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_run_directory_contents(tiny_run, train_teacher_set):
+    cfg = json.loads((tiny_run / T.CONFIG_FILE).read_text())
+    assert cfg["train"]["data"] == str(train_teacher_set) and cfg["student"]["lookahead_ms"] == 80
+    assert cfg["commit"] and cfg["augment"]["p_noise"] == 0.5
+    assert T.TrainConfig.load(tiny_run / T.CONFIG_FILE).epochs == TINY["epochs"]
+    model, scfg, extra = load_checkpoint(tiny_run / T.CHECKPOINT)
+    assert extra["rig_id"] == "facecap" and len(extra["shape_names"]) == 52
+    assert scfg.feat_std is not None and scfg.mel_mean is not None
+    m = json.loads((tiny_run / T.METRICS_FILE).read_text())
+    assert m["voices"] == ["v_val"] and m["n_clips"] == 5
+    assert 0 <= m["weight_mae"] < 0.05 and m["feat_error"] > 0
+    assert m["training"]["samples_per_s"] > 0
+    if m["phonetic"] is not None:  # the built-in rig is present
+        assert m["phonetic"]["opening"]["n"] > 0
+        assert m["headline"]["jerk_vs_teacher"] is not None
+
+
+def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path):
+    kw = dict(epochs=4)
+    straight = T.train(_cfg(train_teacher_set, tmp_path / "a", **kw))
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(ep):
+        if ep["epoch"] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        T.train(_cfg(train_teacher_set, tmp_path / "b", **kw), on_epoch=stop_after_two)
+    assert not (tmp_path / "b" / T.METRICS_FILE).exists()
+    with pytest.raises(T.TrainError, match="--resume"):
+        T.train(_cfg(train_teacher_set, tmp_path / "b", **kw))
+    with pytest.raises(T.TrainError, match="cannot resume with seed"):
+        T.train(_cfg(train_teacher_set, tmp_path / "b", seed=5, **kw), resume=True)
+    resumed = T.train(_cfg(train_teacher_set, tmp_path / "b", **kw), resume=True)
+    ha = json.loads((straight / T.HISTORY_FILE).read_text())
+    hb = json.loads((resumed / T.HISTORY_FILE).read_text())
+    assert [h["epoch"] for h in hb] == [1, 2, 3, 4]
+    assert [h["train"] for h in hb] == [h["train"] for h in ha]
+    sa = torch.load(straight / T.CHECKPOINT, weights_only=True)["state_dict"]
+    sb = torch.load(resumed / T.CHECKPOINT, weights_only=True)["state_dict"]
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+
+
+def test_seal_cue_matches_rig_gap():
+    rig = T.load_rig_for("facecap")
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    from anytalk_rt.arkit import ARKIT_52
+    from anytalk_rt.train_distill import metrics as M
+
+    cue = T.SealCue(rig, list(ARKIT_52))
+    w = np.random.default_rng(0).uniform(0, 0.5, (6, 52)).astype(np.float32)
+    rl = M._landmarks(rig)
+    expect = M.inner_lip_gap(rl, M.to_rig_weights(w, list(ARKIT_52), rig)) / M.jaw_gap(rl)
+    got = cue.g0 + torch.from_numpy(w) @ cue.g
+    np.testing.assert_allclose(got.numpy(), expect, atol=1e-4)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    rc = cli_main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("error:") and "nope" in err and "\n" not in err
+    (tmp_path / "notaset").mkdir()
+    rc = cli_main(["train", "--data", str(tmp_path / "notaset"), "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "not a teacher set" in err
+    rc = cli_main(["train", "--out", str(tmp_path / "r")])
+    assert rc == 2 and "--data" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"epochz": 3}))
+    rc = cli_main(["train", "--config", str(bad), "--data", "x", "--out", str(tmp_path / "r")])
+    assert rc == 2 and "unknown key" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_trains(train_teacher_set, tmp_path, capsys):
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(dict(TINY, epochs=2)))
+    out = tmp_path / "run"
+    rc = cli_main(["train", "--config", str(cfg), "--data", str(train_teacher_set), "--out", str(out),
+                   "--lookahead-ms", "40", "--seed", "3", "--no-progress"])
+    assert rc == 0
+    assert "run:" in capsys.readouterr().out
+    saved = json.loads((out / T.CONFIG_FILE).read_text())
+    assert saved["train"]["seed"] == 3 and saved["student"]["lookahead_ms"] == 40

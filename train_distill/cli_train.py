@@ -1,0 +1,87 @@
+"""``anytalk-rt train``: distil a teacher set into the Audio2Feat/Feat2BS student.
+
+Examples::
+
+    anytalk-rt train --data teacher/ --out runs/default --epochs 20 --max-minutes 25
+    anytalk-rt train --data teacher/ --out runs/ll --lookahead-ms 40 --seed 1
+    anytalk-rt train --out runs/default --resume          # continue an interrupted run
+    anytalk-rt train --config my.json --out runs/x        # JSON TrainConfig (CLI options win)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..errors import AnyTalkError
+
+#: CLI option -> TrainConfig field, for options that map one to one.
+_OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "max_minutes",
+            "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
+            "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``anytalk-rt train``."""
+    parser.add_argument("--data", metavar="DIR", help="teacher set directory (anytalk-rt teacher build)")
+    parser.add_argument("--out", metavar="RUN", required=True, help="run directory to create (or resume)")
+    parser.add_argument("--epochs", type=int, help="passes over the training audio (default 360, the paper's)")
+    parser.add_argument("--max-minutes", type=float, metavar="M",
+                        help="wall-clock budget; the one-cycle schedule is compressed to fit")
+    parser.add_argument("--lookahead-ms", type=int, metavar="L",
+                        help="student lookahead in ms, a multiple of 10 (default 80; 40 = low latency)")
+    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument("--threads", type=int, help="torch threads (default 1)")
+    parser.add_argument("--batch", type=int, help="crops per step (default 128)")
+    parser.add_argument("--norm", choices=("mse", "l1"), help="loss distance (default mse)")
+    parser.add_argument("--seal-weight", type=float, help="weight of the lip-sealing cue on P/B/M (default 0)")
+    parser.add_argument("--vel-weight", type=float, help="weight of the velocity-matching term (default 0)")
+    parser.add_argument("--max-clips", type=int, help="use only the first N clips (quick tests)")
+    parser.add_argument("--config", metavar="JSON", help="TrainConfig as JSON (a run's config.json works too)")
+    parser.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def resolve_config(args: argparse.Namespace):
+    """TrainConfig from ``--config`` (or the run's own config with ``--resume``) plus CLI options."""
+    from .train import CONFIG_FILE, TrainConfig, TrainError
+
+    run_cfg = Path(args.out) / CONFIG_FILE
+    if args.resume and run_cfg.is_file():
+        base = TrainConfig.load(run_cfg).to_dict()
+    elif args.config:
+        base = TrainConfig.load(args.config).to_dict()
+    else:
+        base = TrainConfig().to_dict()
+    for opt, key in _OPTIONS.items():
+        v = getattr(args, opt, None)
+        if v is not None:
+            base[key] = v
+    if args.no_progress:
+        base["progress"] = False
+    cfg = TrainConfig.from_dict(base)
+    if not cfg.data:
+        raise TrainError("no teacher set given: pass --data DIR (a directory made by 'anytalk-rt teacher build')")
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, then print where the run is and its validation headline."""
+    from ..errors import require
+
+    require("torch", "train")
+    from .train import METRICS_FILE, train
+
+    cfg = resolve_config(args)
+    data = Path(cfg.data)
+    if not data.is_dir():
+        raise AnyTalkError(f"{data}: teacher set directory not found (build one with "
+                           "'anytalk-rt teacher build --out DIR')")
+    run_dir = train(cfg, resume=bool(args.resume))
+    m = json.loads((run_dir / METRICS_FILE).read_text())
+    print(f"run: {run_dir}")
+    for k, v in m.get("headline", {}).items():
+        print(f"  {k}: {v:.4f}" if isinstance(v, float) else f"  {k}: {v}")
+    for line in m.get("summary", []):
+        print(f"  {line}")
+    return 0

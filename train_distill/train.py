@@ -1,0 +1,658 @@
+"""Distillation training: teacher set -> student run directory.
+
+``train(config) -> run_dir``. The loss is the paper's L_distill = L_feat + 400 L_recon:
+L_feat compares features normalised by the training set's per-coordinate std, L_recon
+compares blendshape weights. Both use ``norm`` (``mse`` by default: with L1 the
+prototype predicted rare channels such as MouthPress as exactly 0 and stopped just short
+of closing the lips). An optional sealing cue (``seal_weight``) penalises an open inner
+lip gap, measured with the rig's linear landmark model, on frames inside P/B/M.
+
+Optimiser: AdamW with a one-cycle schedule (cosine warm-up over ``pct_start`` of training
+to ``lr_max``, then cosine annealing; Adam's beta1 cycles 0.95 -> 0.85 -> 0.95), the same
+shape as ``torch.optim.lr_scheduler.OneCycleLR``. The schedule is driven by training
+*progress* = max(step / total_steps, elapsed / max_minutes), so a wall-clock budget
+compresses the whole cycle instead of cutting it off. Runs with only ``epochs`` are
+exactly reproducible for a seed; a ``max_minutes`` budget depends on machine speed.
+
+Run directory: ``config.json`` (resolved train + student + augmentation config, commit),
+``checkpoint.pt`` (:func:`model.save_checkpoint`, rewritten every epoch),
+``train_state.pt`` (optimiser, progress, history: for ``resume``), ``history.json``,
+``loss.png`` and ``metrics.json`` (validation on the held-out voices).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..errors import AnyTalkError
+from .augment import HOP, SR, AugmentConfig, Augmenter
+from .store import DatasetError
+
+CONFIG_FILE = "config.json"
+CHECKPOINT = "checkpoint.pt"
+STATE_FILE = "train_state.pt"
+METRICS_FILE = "metrics.json"
+HISTORY_FILE = "history.json"
+LOSS_PNG = "loss.png"
+
+
+class TrainError(AnyTalkError):
+    """A training configuration or run directory is unusable."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run (saved as ``config.json`` in the run)."""
+
+    data: str = ""
+    """Teacher set directory (``anytalk-rt teacher build --out DIR``)."""
+    out: str = ""
+    """Run directory to create (or to resume)."""
+    epochs: int = 360
+    """Passes over the training audio (paper: 360). One epoch = total train frames / crop frames crops."""
+    max_minutes: float | None = None
+    """Wall-clock budget for the training loop; the one-cycle schedule is compressed to fit."""
+    batch: int = 128
+    """Crops per optimiser step (paper: 128)."""
+    lr_max: float = 0.008
+    """Peak learning rate of the one-cycle schedule (paper: 0.008)."""
+    pct_start: float = 0.3
+    """Fraction of training spent warming up to ``lr_max``."""
+    div_factor: float = 25.0
+    """Initial learning rate = lr_max / div_factor."""
+    final_div_factor: float = 1e4
+    """Final learning rate = initial / final_div_factor."""
+    weight_decay: float = 0.01
+    """AdamW decoupled weight decay."""
+    grad_clip: float = 5.0
+    """Clip the global gradient norm to this (0 = off)."""
+    crop_s: float = 2.0
+    """Target length of a training crop, seconds (a multiple of 10 ms)."""
+    context_s: float = 0.5
+    """Audio before each crop fed for history but not scored, seconds."""
+    feat_weight: float = 1.0
+    """Weight of L_feat."""
+    recon_weight: float = 400.0
+    """Weight of L_recon (paper: 400)."""
+    norm: str = "mse"
+    """Distance for both losses: ``mse`` or ``l1``."""
+    seal_weight: float = 0.0
+    """Weight of the sealing cue on P/B/M frames (0 = off; needs the set's rig)."""
+    vel_weight: float = 0.0
+    """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
+    vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
+    seed: int = 0
+    """Seed for torch, numpy and python; batch b of the run uses the stream (seed, b)."""
+    threads: int = 1
+    """torch intra-op threads."""
+    lookahead_ms: int = 80
+    """Student lookahead in ms (multiple of 10): 80 default, 40 low-latency."""
+    model: dict = field(default_factory=dict)
+    """Overrides of :class:`model.StudentConfig` fields (channels, dilations ...)."""
+    augment: dict = field(default_factory=dict)
+    """Overrides of :class:`augment.AugmentConfig` (probabilities and ranges)."""
+    val_crops: int = 256
+    """Fixed un-augmented validation crops scored after every epoch."""
+    checkpoint_minutes: float = 5.0
+    """Also save the resumable state this often within an epoch."""
+    audio_dtype: str = "float32"
+    """In-memory audio storage: ``float32`` or ``float16`` (half the memory)."""
+    max_clips: int | None = None
+    """Use only the first N clips of the set (quick experiments)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        """Build from a dict; unknown keys and bad values are a :class:`TrainError`."""
+        if not isinstance(d, dict):
+            raise TrainError(f"training config must be a JSON object, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise TrainError(f"training config: unknown key(s) {unknown}; known: {sorted(known)}")
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TrainConfig":
+        """Read a JSON config file (a run's ``config.json`` or a hand-written one)."""
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise TrainError(f"{p}: config file not found") from None
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            raise TrainError(f"{p}: config is not valid JSON ({exc})") from None
+        if isinstance(d, dict) and "train" in d and isinstance(d["train"], dict):
+            d = d["train"]  # a run's resolved config.json
+        return cls.from_dict(d)
+
+    def validate(self) -> None:
+        """Raise :class:`TrainError` for values that cannot train."""
+        def bad(msg: str) -> None:
+            raise TrainError(f"training config: {msg}")
+
+        if not isinstance(self.epochs, int) or self.epochs < 1:
+            bad(f"epochs must be a positive integer, got {self.epochs!r}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            bad(f"max_minutes must be > 0, got {self.max_minutes}")
+        if self.batch < 1:
+            bad(f"batch must be >= 1, got {self.batch}")
+        if not self.lr_max > 0 or not 0 < self.pct_start < 1:
+            bad("need lr_max > 0 and 0 < pct_start < 1")
+        if self.norm not in ("mse", "l1"):
+            bad(f"norm must be 'mse' or 'l1', got {self.norm!r}")
+        if self.crop_s < 0.1 or abs(self.crop_s * 100 - round(self.crop_s * 100)) > 1e-6:
+            bad(f"crop_s must be >= 0.1 and a multiple of 0.01 s, got {self.crop_s}")
+        if self.context_s < 0:
+            bad(f"context_s must be >= 0, got {self.context_s}")
+        if self.threads < 1:
+            bad(f"threads must be >= 1, got {self.threads}")
+        if self.audio_dtype not in ("float32", "float16"):
+            bad(f"audio_dtype must be float32 or float16, got {self.audio_dtype!r}")
+        if not isinstance(self.model, dict) or not isinstance(self.augment, dict):
+            bad("'model' and 'augment' must be JSON objects of overrides")
+        AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+
+
+# ------------------------------------------------------------------------ schedule
+def one_cycle(progress: float, cfg: TrainConfig) -> tuple[float, float]:
+    """(learning rate, Adam beta1) at training ``progress`` in [0, 1] (OneCycleLR's cosine shape)."""
+    p = min(max(progress, 0.0), 1.0)
+    lo = cfg.lr_max / cfg.div_factor
+    end = lo / cfg.final_div_factor
+
+    def cos(a: float, b: float, t: float) -> float:
+        return b + (a - b) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    if p < cfg.pct_start:
+        t = p / cfg.pct_start
+        return cos(lo, cfg.lr_max, t), cos(0.95, 0.85, t)
+    t = (p - cfg.pct_start) / (1.0 - cfg.pct_start)
+    return cos(cfg.lr_max, end, t), cos(0.85, 0.95, t)
+
+
+# ------------------------------------------------------------------------ losses
+def distance(a, b, norm: str):
+    """Mean squared (``mse``) or absolute (``l1``) difference of two tensors."""
+    d = a - b
+    return d.square().mean() if norm == "mse" else d.abs().mean()
+
+
+class SealCue:
+    """Linear inner-lip gap of the rig as a torch function of the set's weights.
+
+    ``gap(w) = g0 + w @ g`` in units of the jaw gap (gap at jawOpen = 1), from the rig's
+    linear landmark model. The cue is mean(relu(gap - margin)^2) over P/B/M frames.
+    """
+
+    def __init__(self, rig, shape_names: list[str], margin: float = 0.05):
+        import torch
+
+        from .metrics import inner_lip_gap, jaw_gap, to_rig_weights, _landmarks
+
+        rl = _landmarks(rig)
+        n = len(shape_names)
+        eye = np.vstack([np.zeros((1, n)), np.eye(n)])
+        g = inner_lip_gap(rl, to_rig_weights(eye, shape_names, rl.rig)) / jaw_gap(rl)
+        self.g0 = float(g[0])
+        self.g = torch.tensor(g[1:] - g[0], dtype=torch.float32)
+        self.margin = margin
+
+    def __call__(self, weights, mask):
+        """Cue for weights (B,F,N) and a bool mask (B,F) of bilabial frames."""
+        import torch
+
+        if not bool(mask.any()):
+            return weights.sum() * 0.0
+        gap = self.g0 + weights[mask] @ self.g
+        return torch.relu(gap - self.margin).square().mean()
+
+
+# ------------------------------------------------------------------------ helpers
+def _seed_all(seed: int) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, indent=1, sort_keys=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_torch(path: Path, obj: Any) -> None:
+    import torch
+
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_rig_for(rig_id: str):
+    """The rig a set's weights are for: the built-in head for ``facecap``, else None."""
+    if rig_id not in ("facecap", "builtin"):
+        return None
+    try:
+        from ..rig_io import load_rig
+
+        return load_rig("builtin")
+    except (AnyTalkError, ImportError, OSError):
+        return None
+
+
+def student_config(data, cfg: TrainConfig):
+    """Resolve the :class:`model.StudentConfig` for a data set and the training config."""
+    from ..errors import ModelError
+    from .model import StudentConfig
+
+    d = dict(cfg.model)
+    for k in ("n_shapes", "shape_names", "rig_id", "feat_std", "mel_mean", "mel_std"):
+        if k in d:
+            raise TrainError(f"training config: model.{k} comes from the teacher set / training "
+                             "data and cannot be overridden")
+    d.update(lookahead_ms=int(cfg.lookahead_ms), n_shapes=len(data.shape_names),
+             shape_names=list(data.shape_names), rig_id=data.rig_id)
+    try:
+        return StudentConfig.from_dict(d)
+    except ModelError as exc:
+        raise TrainError(str(exc)) from None
+
+
+def mel_stats(model, clips, seconds: float = 600.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-band mean and std of the model's log-mel over up to ``seconds`` of training audio."""
+    import torch
+
+    rng = np.random.default_rng([seed, 31337])
+    order = rng.permutation(len(clips))
+    acc, n_s = [], 0.0
+    with torch.no_grad():
+        for i in order:
+            x = torch.from_numpy(clips[i].audio.astype(np.float32))[None]
+            fr = model.frames(x)
+            acc.append(model.frontend.log_mel(fr)[0].numpy().astype(np.float64))
+            n_s += x.shape[1] / SR
+            if n_s >= seconds:
+                break
+    allm = np.concatenate(acc, axis=0)
+    return allm.mean(axis=0), np.maximum(allm.std(axis=0), 1e-3)
+
+
+# ------------------------------------------------------------------------ run dir
+def _resolved(cfg: TrainConfig, scfg, aug: AugmentConfig, commit: str) -> dict:
+    return {"format": "anytalk-train-run", "version": 1, "commit": commit,
+            "train": cfg.to_dict(), "student": scfg.to_dict(), "augment": aug.to_dict()}
+
+
+_RUNTIME_KEYS = ("progress", "threads", "out")  # may differ when resuming
+
+
+def _check_resume(run_dir: Path, cfg: TrainConfig) -> None:
+    saved = TrainConfig.load(run_dir / CONFIG_FILE)
+    a, b = saved.to_dict(), cfg.to_dict()
+    diff = [k for k in a if k not in _RUNTIME_KEYS and a[k] != b[k]]
+    if diff:
+        k = diff[0]
+        raise TrainError(f"{run_dir}: cannot resume with {k}={b[k]!r}, the run was started with "
+                         f"{a[k]!r} (drop the option or use a new --out)")
+
+
+# ------------------------------------------------------------------------ validation
+def predict_clip(model, audio: np.ndarray, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run the student over a whole clip -> (feat (F,14,2), weights (F,N)) numpy."""
+    import torch
+
+    with torch.no_grad():
+        f, w = model(torch.from_numpy(audio.astype(np.float32))[None], n_frames)
+    return f[0].numpy(), w[0].numpy()
+
+
+def evaluate(model, clips, shape_names: list[str], rig, progress: bool = False) -> dict[str, Any]:
+    """Validation report of a student over whole clips (held-out voices).
+
+    ``feat_error``: mean Euclidean talk-landmark error in neutral mouth widths;
+    ``feat_rmse``: RMS per coordinate; ``weight_mae``: mean absolute weight error;
+    ``phonetic`` / ``teacher_phonetic``: :func:`metrics.phonetic_report` of the student
+    and of the teacher on the same clips (jerk relative to the teacher included).
+    """
+    from tqdm import tqdm
+
+    from . import metrics as M
+
+    model.eval()
+    fe, fs, wm, n = 0.0, 0.0, 0.0, 0
+    reps, trep = [], []
+    for c in tqdm(clips, desc="validating", unit="clip", disable=not progress, leave=False):
+        pf, pw = predict_clip(model, c.audio, c.n_frames)
+        d = pf - c.feat
+        fe += float(np.sqrt((d ** 2).sum(-1)).sum())
+        fs += float((d ** 2).sum())
+        wm += float(np.abs(pw - c.weights).sum())
+        n += c.n_frames
+        if rig is not None:
+            reps.append(M.phonetic_report(pw, shape_names, c.phones, 100.0, rig, reference=c.weights))
+            trep.append(M.phonetic_report(c.weights, shape_names, c.phones, 100.0, rig))
+    out: dict[str, Any] = {"n_clips": len(clips), "n_frames": n,
+                           "voices": sorted({c.voice for c in clips}),
+                           "feat_error": fe / max(n * 14, 1), "feat_rmse": math.sqrt(fs / max(n * 28, 1)),
+                           "weight_mae": wm / max(n * len(shape_names), 1)}
+    if rig is not None and clips:
+        out["phonetic"] = M.merge_reports(reps)
+        out["teacher_phonetic"] = M.merge_reports(trep)
+        out["summary"] = M.summary_lines(out["phonetic"])
+    else:
+        out["phonetic"] = None
+        out["phonetic_note"] = "no rig for this set's rig_id: phonetic checks skipped"
+    return out
+
+
+def headline(metrics: dict) -> dict[str, Any]:
+    """The figures the acceptance criteria name, from an :func:`evaluate` report."""
+    p = metrics.get("phonetic") or {}
+
+    def frac(k):
+        return (p.get(k) or {}).get("fraction")
+
+    return {"feat_error": metrics.get("feat_error"), "weight_mae": metrics.get("weight_mae"),
+            "closure": frac("closure"), "opening": frac("opening"), "silence_still": frac("silence"),
+            "jerk_vs_teacher": (p.get("jerk") or {}).get("relative_to_reference")}
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    """Train/val loss curves (total, L_feat, L_recon) as a PNG (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, key, title in zip(axes, ("loss", "feat", "recon"), ("L_distill", "L_feat", "L_recon")):
+        ax.plot(ep, [h["train"][key] for h in history], label="train")
+        if history and history[0].get("val"):
+            ax.plot(ep, [h["val"][key] for h in history], label="val")
+        ax.set_title(title)
+        ax.set_xlabel("epoch")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=90)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+# ------------------------------------------------------------------------ training
+def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
+    import torch
+
+    x = torch.from_numpy(batch.audio)
+    ctx, n = batch.context, batch.feat.shape[1]
+    pf, pw = model(x, ctx + n)
+    pf, pw = pf[:, ctx:], pw[:, ctx:]
+    tf = torch.from_numpy(batch.feat)
+    tw = torch.from_numpy(batch.weights)
+    lf = distance(model.normalise_feat(pf), model.normalise_feat(tf), cfg.norm)
+    lr = distance(pw, tw, cfg.norm)
+    total = cfg.feat_weight * lf + cfg.recon_weight * lr
+    if cfg.vel_weight > 0:
+        lv = distance(pw[:, 1:] - pw[:, :-1], tw[:, 1:] - tw[:, :-1], cfg.norm)
+        total = total + cfg.vel_weight * cfg.recon_weight * lv
+    ls = None
+    if seal is not None and cfg.seal_weight > 0:
+        ls = seal(pw, torch.from_numpy(batch.bilabial))
+        total = total + cfg.seal_weight * ls
+    return total, lf, lr, ls
+
+
+def train(config: TrainConfig, resume: bool = False,
+          on_epoch: Callable[[dict], None] | None = None) -> Path:
+    """Train a student on ``config.data`` into ``config.out``; returns the run directory.
+
+    With ``resume`` an interrupted run continues from its ``train_state.pt`` (same
+    config required) and, for epoch-only runs, ends bit-identical to an uninterrupted
+    one; a finished run is re-validated only. ``on_epoch(entry)`` is called with each
+    history entry after the epoch's checkpoint is saved (it may raise to stop).
+    Raises :class:`TrainError` or :class:`store.DatasetError` with a one-line message
+    on bad input.
+    """
+    from ..errors import require
+
+    torch = require("torch", "train")
+    from tqdm import tqdm
+
+    from .dataset import CropSampler, fixed_val_batches, load_teacher_data
+    from .model import Student, git_commit, save_checkpoint
+
+    config.validate()
+    if not config.data:
+        raise TrainError("no teacher set given (--data DIR)")
+    if not config.out:
+        raise TrainError("no run directory given (--out RUN)")
+    run_dir = Path(config.out)
+    state_path = run_dir / STATE_FILE
+    if resume:
+        if not state_path.is_file():
+            raise TrainError(f"{run_dir}: nothing to resume (no {STATE_FILE}); start without --resume")
+        _check_resume(run_dir, config)
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        raise TrainError(f"{run_dir}: run directory exists and is not empty; use --resume to continue "
+                         "it or choose a new --out")
+
+    torch.set_num_threads(int(config.threads))
+    _seed_all(config.seed)
+    aug_cfg = AugmentConfig.from_dict(config.augment)
+    data = load_teacher_data(config.data, audio_dtype=config.audio_dtype, progress=config.progress,
+                             max_clips=config.max_clips)
+    if not data.val:
+        print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
+    val_clips = data.val or data.train
+    scfg = student_config(data, config)
+    model = Student(scfg)
+    rig = load_rig_for(data.rig_id)
+    seal = SealCue(rig, data.shape_names) if (config.seal_weight > 0 and rig is not None) else None
+    if config.seal_weight > 0 and rig is None:
+        raise TrainError(f"seal_weight > 0 needs the rig of the set (rig_id {data.rig_id!r}); "
+                         "only the built-in 'facecap' rig is known to training")
+
+    crop = int(round(config.crop_s * 100))
+    ctx = int(round(config.context_s * 100))
+    la = scfg.lookahead_frames
+    pool = [c.audio for c in data.train]
+    sampler = CropSampler(data.train, crop, ctx, la, Augmenter(aug_cfg, pool))
+    val_batches = fixed_val_batches(val_clips, crop, ctx, la, config.val_crops, config.batch, config.seed)
+    steps_per_epoch = max(1, math.ceil(sampler.epoch_crops() / config.batch))
+    total_steps = steps_per_epoch * config.epochs
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr_max / config.div_factor,
+                            weight_decay=config.weight_decay, betas=(0.95, 0.999))
+    commit = git_commit()
+
+    state: dict[str, Any] = {"step": 0, "elapsed_s": 0.0, "history": [], "done": False,
+                             "acc": [0.0, 0.0, 0.0, 0], "samples_per_s": None}
+    if resume:
+        try:
+            saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises many types for corrupt files
+            raise TrainError(f"{state_path}: unreadable training state ({type(exc).__name__}); "
+                             "start a new run") from None
+        model.set_normalisation(mel_mean=saved["mel_mean"], mel_std=saved["mel_std"], feat_std=saved["feat_std"])
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        state = saved["state"]
+        norm_stats = {k: saved[k] for k in ("mel_mean", "mel_std", "feat_std")}
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _, fstd = data.feature_stats()
+        mm, ms = mel_stats(model, data.train, seed=config.seed)
+        model.set_normalisation(mel_mean=mm, mel_std=ms, feat_std=fstd.ravel())
+        norm_stats = {"mel_mean": list(model.cfg.mel_mean), "mel_std": list(model.cfg.mel_std),
+                      "feat_std": list(model.cfg.feat_std)}
+        _atomic_json(run_dir / CONFIG_FILE, _resolved(config, model.cfg, aug_cfg, commit))
+
+    def save_state() -> None:
+        _atomic_torch(state_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                   "state": state, **norm_stats})
+
+    def extra() -> dict:
+        return {"train_config": config.to_dict(), "epoch": state["step"] // steps_per_epoch,
+                "step": state["step"], "history": state["history"], "commit": commit}
+
+    budget_s = config.max_minutes * 60.0 if config.max_minutes else None
+    bar = tqdm(total=total_steps, initial=state["step"], desc=f"train {run_dir.name}", unit="step",
+               disable=not config.progress, dynamic_ncols=True)
+    last_save = time.monotonic()
+    t_step = time.monotonic()
+    while not state["done"]:
+        progress = state["step"] / total_steps
+        if budget_s:
+            progress = max(progress, state["elapsed_s"] / budget_s)
+        if progress >= 1.0:
+            state["done"] = True
+            break
+        lr, beta1 = one_cycle(progress, config)
+        for g in opt.param_groups:
+            g["lr"] = lr
+            g["betas"] = (beta1, g["betas"][1])
+        rng = np.random.default_rng([config.seed, state["step"]])
+        torch.manual_seed(config.seed * 1_000_003 + state["step"])
+        batch = sampler.batch(config.batch, rng)
+        model.train()
+        total, lf, lrc, _ = _losses(model, batch, config, seal)
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        opt.step()
+        total, lf, lrc = float(total.detach()), float(lf.detach()), float(lrc.detach())
+        if not all(math.isfinite(v) for v in (total, lf, lrc)):
+            raise TrainError(f"{run_dir}: loss became NaN/inf at step {state['step']}; lower lr_max "
+                             "(training config) and start a new run")
+        now = time.monotonic()
+        state["elapsed_s"] += now - t_step
+        t_step = now
+        a = state["acc"]
+        a[0] += total
+        a[1] += lf
+        a[2] += lrc
+        a[3] += 1
+        state["step"] += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{total:.4f}", lr=f"{lr:.2e}")
+        end_of_epoch = state["step"] % steps_per_epoch == 0
+        out_of_time = bool(budget_s) and state["elapsed_s"] >= budget_s
+        if end_of_epoch or out_of_time or state["step"] >= total_steps:
+            ep = {"epoch": math.ceil(state["step"] / steps_per_epoch), "step": state["step"],
+                  "elapsed_s": round(state["elapsed_s"], 2), "lr": lr,
+                  "train": {"loss": a[0] / a[3], "feat": a[1] / a[3], "recon": a[2] / a[3]}}
+            ep["val"] = _val_losses(model, val_batches, config, seal)
+            state["history"].append(ep)
+            state["acc"] = [0.0, 0.0, 0.0, 0]
+            state["samples_per_s"] = state["step"] * config.batch / max(state["elapsed_s"], 1e-9)
+            save_checkpoint(run_dir / CHECKPOINT, model, extra())
+            save_state()
+            _atomic_json(run_dir / HISTORY_FILE, state["history"])
+            _log_epoch(ep, steps_per_epoch, total_steps, config.progress)
+            if on_epoch is not None:
+                on_epoch(ep)
+            last_save = time.monotonic()
+            t_step = time.monotonic()  # validation and saving are not training time
+        elif (time.monotonic() - last_save) / 60.0 >= config.checkpoint_minutes:
+            save_state()
+            last_save = time.monotonic()
+            t_step = time.monotonic()
+    bar.close()
+    save_checkpoint(run_dir / CHECKPOINT, model, extra())
+    save_state()
+    if state["history"]:
+        plot_history(state["history"], run_dir / LOSS_PNG)
+        _atomic_json(run_dir / HISTORY_FILE, state["history"])
+    report = evaluate(model, val_clips, data.shape_names, rig, progress=config.progress)
+    report["split"] = "val" if data.val else "train (set has no val clips)"
+    report["headline"] = headline(report)
+    report["training"] = {"steps": state["step"], "epochs": state["step"] / steps_per_epoch,
+                          "steps_per_epoch": steps_per_epoch, "elapsed_s": round(state["elapsed_s"], 1),
+                          "samples_per_s": state["samples_per_s"], "batch": config.batch,
+                          "crop_s": config.crop_s, "threads": config.threads,
+                          "train_clips": len(data.train), "train_hours": data.train_seconds() / 3600,
+                          "n_parameters": model.n_parameters(), "commit": commit}
+    _atomic_json(run_dir / METRICS_FILE, report)
+    return run_dir
+
+
+def _log_epoch(ep: dict, steps_per_epoch: int, total_steps: int, progress: bool) -> None:
+    """One line per epoch (through tqdm when a bar is shown), for logs of long runs."""
+    from tqdm import tqdm
+
+    tr, va = ep["train"], ep.get("val")
+    line = (f"epoch {ep['epoch']}/{math.ceil(total_steps / steps_per_epoch)} step {ep['step']} "
+            f"{ep['elapsed_s']:.0f}s lr {ep['lr']:.2e} train {tr['loss']:.4f} "
+            f"(feat {tr['feat']:.4f} recon {tr['recon']:.5f})")
+    if va:
+        line += f" val {va['loss']:.4f} (feat {va['feat']:.4f} recon {va['recon']:.5f})"
+    if progress:
+        tqdm.write(line, file=sys.stderr)
+    elif os.environ.get("ANYTALK_QUIET") != "1":
+        print(line, file=sys.stderr, flush=True)
+
+
+def _val_losses(model, batches, cfg: TrainConfig, seal) -> dict[str, float] | None:
+    import torch
+
+    if not batches:
+        return None
+    model.eval()
+    tot = [0.0, 0.0, 0.0]
+    n = 0
+    with torch.no_grad():
+        for b in batches:
+            t, lf, lr, _ = _losses(model, b, cfg, seal)
+            k = b.audio.shape[0]
+            tot[0] += float(t) * k
+            tot[1] += float(lf) * k
+            tot[2] += float(lr) * k
+            n += k
+    model.train()
+    return {"loss": tot[0] / n, "feat": tot[1] / n, "recon": tot[2] / n}
+
+
+__all__ = ["TrainConfig", "TrainError", "train", "evaluate", "one_cycle", "SealCue", "headline",
+           "DatasetError", "HOP"]
