@@ -8,7 +8,9 @@ Streaming graph layout (format version 1):
 * input ``pcm`` float32 (1, k*hop) for any k >= 1 frames (mono, ``sample_rate`` Hz);
 * inputs ``state_*`` float32, shapes in :attr:`ModelCard.states`, all zeros at stream
   start; ``state_pcm`` is the front end's last ``history_samples`` PCM samples,
-  ``state_<i>`` block i's cached causal-conv inputs (1, channels, (kernel-1)*dilation);
+  ``state_<i>`` block i's cached causal-conv inputs (1, channels, (kernel-1)*dilation),
+  ``state_smooth`` (when the student's fixed smoothing FIR is on) that FIR's cached
+  inputs (1, channels, taps-1);
 * outputs ``feat`` (1, k, 14, 2), ``weights`` (1, k, N) in [0, 1] and one
   ``<state>_out`` per state, to feed back as that state on the next call.
 
@@ -52,7 +54,8 @@ class ModelCard:
     output_delay_frames: int
     """Leading frames of a stream that belong to negative times (drop them)."""
     receptive_field_frames: int
-    """Causal body receptive field in frames (context an output depends on)."""
+    """Frames of context one output depends on: the causal body's receptive field
+    widened by the smoothing FIR (``taps - 1`` frames)."""
     receptive_field_ms: float
     """Total span of audio one output frame depends on, in milliseconds."""
     history_samples: int

@@ -36,10 +36,22 @@ makes ``L`` piecewise quadratic and C1. Two minimisers:
   reduced Hessians invertible when shapes look alike in 2D. With ``smooth > 0`` the
   frames are coupled; red-black block coordinate descent then solves even and odd
   frames alternately, exactly, with their neighbours held fixed.
+
+  The same method also exists as a compiled kernel (``SolverConfig.kernel``, default
+  ``"auto"``): when numba imports (it is optional, imported lazily, never required),
+  frames are solved one after another in compiled code, each from its predecessor's
+  minimiser and free set, refactorising the free Hessian block (Cholesky) every step.
+  Vectorised numpy spends ~5 us of call overhead per frame-iteration; the kernel needs
+  ~1 us per frame-iteration and fewer iterations (the previous frame is the nearest
+  start), about 5x faster on one core. Both stop on the same KKT test, so they return
+  the same minimiser up to ``tol``. :func:`prepare_kernel` loads it ahead of a timed
+  run (numba compiles once per machine and caches the result next to this file or in
+  its user cache).
 """
 from __future__ import annotations
 
 import dataclasses
+import time
 import weakref
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -50,6 +62,7 @@ from .errors import AnyTalkError
 from .landmarks import N_TALK, OPEN_PAIR_TALK, TALK_LANDMARKS
 
 METHODS = ("fast", "adam")
+KERNELS = ("auto", "numba", "numpy")
 
 
 @dataclass
@@ -80,11 +93,15 @@ class SolverConfig:
     adam_lr: float = 5e-3
     """Adam: learning rate."""
     max_iter: int = 100
-    """fast: most active-set iterations per batch of frames; a frame still failing the
-    KKT test then is returned as it is (feasible, better than its start) and counted in
-    ``SolveResult.converged``."""
+    """fast: most active-set iterations per batch of frames (numpy) or per frame (numba);
+    a frame still failing the KKT test then is returned as it is (feasible, better than
+    its start) and counted in ``SolveResult.converged``."""
     tol: float = 1e-7
     """fast: KKT tolerance on the projected gradient (objective units per unit weight)."""
+    kernel: str = "auto"
+    """fast: ``"auto"`` (the compiled numba kernel when numba imports, else numpy),
+    ``"numba"`` (error when numba is missing) or ``"numpy"``. Both reach the same
+    minimiser (up to ``tol``)."""
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of every field."""
@@ -110,6 +127,8 @@ class SolverConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise AnyTalkError(f"solver option {name} must be a finite number >= 0, got {v}")
+        if self.kernel not in KERNELS:
+            raise AnyTalkError(f"solver kernel must be one of {', '.join(KERNELS)}, got '{self.kernel}'")
         if self.unit_px is not None and not (np.isfinite(self.unit_px) and self.unit_px > 0):
             raise AnyTalkError(f"solver option unit_px must be > 0, got {self.unit_px}")
         if self.adam_iters < 0 or self.max_iter < 1:
@@ -165,6 +184,8 @@ class _Model:
         self.c = cfg.w_reg / self.n_reg
         self.lam = cfg.smooth
         self.P = 2 * self.kt * self.A @ self.A.T  # Hessian of the talk term
+        self.Pc = np.ascontiguousarray(self.P)  # for the compiled kernel
+        self.oc = np.ascontiguousarray(self.o)
         # A tiny ridge keeps reduced Hessians invertible when shapes look alike in 2D;
         # it moves the objective by < 1e-9 (weights are <= 1).
         self.ridge = 1e-12 * max(float(np.trace(self.P)), 1.0) / max(n, 1)
@@ -203,7 +224,14 @@ def _resolve_mask(rl, cfg: SolverConfig, mask: np.ndarray | None) -> np.ndarray:
         for name in cfg.shapes:
             m[rl.rig.index(name)] = True
         return m
-    return rl.rig.speech_mask()
+    # The rig's speech mask is cached with the rig's models (name matching costs ~1 ms).
+    try:
+        per_rl = _MODELS.setdefault(rl, {})
+    except TypeError:  # not weak-referenceable: no cache
+        return rl.rig.speech_mask()
+    if "speech_mask" not in per_rl:
+        per_rl["speech_mask"] = rl.rig.speech_mask()
+    return per_rl["speech_mask"].copy()
 
 
 # Per-RigLandmarks cache of models so repeated solves (one per clip) share the reduced
@@ -220,7 +248,10 @@ def _model_for(rl, cfg: SolverConfig, mask: np.ndarray) -> _Model:
     m = per_rl.get(key)
     if m is None:
         if len(per_rl) > 8:
+            mask_ = per_rl.get("speech_mask")
             per_rl.clear()
+            if mask_ is not None:
+                per_rl["speech_mask"] = mask_
         m = per_rl[key] = _Model(rl, cfg, mask)
     return m
 
@@ -564,6 +595,9 @@ def _solve_batch(m: _Model, q, d, shift, tol, max_iter):
 def _solve_fast(m: _Model, r, d, cfg: SolverConfig):
     F = len(r)
     q = 2 * m.kt * r @ m.A.T
+    kern = _select_kernel(cfg.kernel)
+    if kern is not None:
+        return _solve_fast_kernel(kern, m, q, d, cfg)
     if m.lam <= 0 or F < 2:
         w, conv, its = _solve_independent(m, q, d, np.zeros(F), cfg.tol, cfg.max_iter)
         return w, float(conv.mean()) if F else 1.0, its
@@ -584,6 +618,267 @@ def _solve_fast(m: _Model, r, d, cfg: SolverConfig):
             break
     pg = _projected_gradient(w, _full_gradient(m, w, q, d))
     return w, float((pg <= cfg.tol * 10).mean()), its
+
+
+# ------------------------------------------------------------------ compiled kernel
+# The same active-set method, one frame at a time in compiled code (numba, optional):
+# each frame starts from the previous frame's minimiser and free set, so most frames
+# need one or two Newton steps, and the free block is simply refactorised (Cholesky)
+# every iteration, which is cheap at these sizes and avoids drift of updated inverses.
+# Written as one plain function so numba can compile and cache it without helpers;
+# used only when numba imports (see :func:`kernel_name`).
+
+
+def _frames_kernel(P, o, c, wo, asym, ridge, q, d, shift, w0, chain, tol, max_iter,
+                   w_out, conv_out):  # pragma: no cover - runs compiled
+    """Minimise every frame (rows of ``q``/``d``/``shift``) in place into ``w_out``.
+
+    ``w0`` (R,n) are feasible starts; with ``chain`` frame i > 0 starts from frame i-1's
+    minimiser and free set instead. Returns the total number of iterations."""
+    R, n = q.shape
+    wo2 = 2.0 * wo
+    w = np.zeros(n)
+    g = np.zeros(n)
+    p = np.zeros(n)
+    free = np.zeros(n, dtype=np.bool_)
+    fidx = np.zeros(n, dtype=np.int64)
+    L = np.zeros((n, n))
+    y = np.zeros(n)
+    its_total = 0
+    for f in range(R):
+        if not chain or f == 0:
+            for j in range(n):
+                w[j] = w0[f, j]
+                free[j] = False
+        for j in range(n):  # weights strictly inside the box start free
+            if w[j] > 0.0 and w[j] < 1.0:
+                free[j] = True
+        sh = shift[f] + ridge
+        conv = False
+        for _it in range(max_iter):
+            its_total += 1
+            s = -d[f]
+            for j in range(n):
+                s += o[j] * w[j]
+            a = asym if s < 0.0 else 1.0
+            gmax = 0.0
+            for i in range(n):
+                acc = sh * w[i] - q[f, i] + c + wo2 * a * s * o[i]
+                for j in range(n):
+                    acc += P[i, j] * w[j]
+                g[i] = acc
+                if free[i] and abs(acc) > gmax:
+                    gmax = abs(acc)
+            if gmax <= tol:  # at the minimiser of the face: free the worst multipliers
+                added = 0
+                for _add in range(2):
+                    vmax = tol
+                    jmax = -1
+                    for j in range(n):
+                        if not free[j]:
+                            v = -g[j] if w[j] <= 0.0 else g[j]
+                            if v > vmax:
+                                vmax = v
+                                jmax = j
+                    if jmax < 0:
+                        break
+                    free[jmax] = True
+                    added += 1
+                if added == 0:  # KKT conditions hold: done
+                    conv = True
+                    break
+            # Newton step on the free weights: Cholesky of the free Hessian block.
+            k = 0
+            for j in range(n):
+                if free[j]:
+                    fidx[k] = j
+                    k += 1
+            for ii in range(k):
+                i = fidx[ii]
+                for jj in range(ii + 1):
+                    j = fidx[jj]
+                    h = P[i, j] + wo2 * a * o[i] * o[j]
+                    if ii == jj:
+                        h += sh
+                    for m_ in range(jj):
+                        h -= L[ii, m_] * L[jj, m_]
+                    if ii == jj:
+                        floor = 1e-14 * (P[i, i] + sh + wo2 * a * o[i] * o[i])
+                        L[ii, ii] = np.sqrt(h if h > floor else floor)
+                    else:
+                        L[ii, jj] = h / L[jj, jj]
+            for ii in range(k):
+                acc = -g[fidx[ii]]
+                for m_ in range(ii):
+                    acc -= L[ii, m_] * y[m_]
+                y[ii] = acc / L[ii, ii]
+            for ii in range(k - 1, -1, -1):
+                acc = y[ii]
+                for m_ in range(ii + 1, k):
+                    acc -= L[m_, ii] * y[m_]
+                y[ii] = acc / L[ii, ii]
+            # Ratio test against the box, then the exact line search through the kink.
+            t_ratio = np.inf
+            bs = -1
+            G0 = 0.0
+            op = 0.0
+            for j in range(n):
+                p[j] = 0.0
+            for ii in range(k):
+                j = fidx[ii]
+                pj = y[ii]
+                p[j] = pj
+                G0 += g[j] * pj
+                op += o[j] * pj
+                if pj < 0.0:
+                    tr = w[j] / -pj
+                elif pj > 0.0:
+                    tr = (1.0 - w[j]) / pj
+                else:
+                    tr = np.inf
+                if tr < t_ratio:
+                    t_ratio = tr
+                    bs = j
+            Cq = 0.0
+            for ii in range(k):
+                i = fidx[ii]
+                acc = sh * p[i]
+                for jj in range(k):
+                    acc += P[i, fidx[jj]] * p[fidx[jj]]
+                Cq += p[i] * acc
+            neg0 = s < 0.0 or (s == 0.0 and op < 0.0)
+            a0 = asym if neg0 else 1.0
+            a1 = 1.0 if neg0 else asym
+            curv0 = max(Cq + wo2 * a0 * op * op, 1e-300)
+            t0 = -G0 / curv0 if G0 < 0.0 else 0.0
+            tb = np.inf
+            if (s < 0.0 and op > 0.0) or (s > 0.0 and op < 0.0):
+                tb = -s / op
+            if t0 > tb:
+                curv1 = max(Cq + wo2 * a1 * op * op, 1e-300)
+                tstar = tb - (G0 + tb * curv0) / curv1
+            else:
+                tstar = t0
+            blocked = t_ratio <= tstar
+            t = t_ratio if blocked else tstar
+            if t < 0.0:
+                t = 0.0
+            for ii in range(k):
+                j = fidx[ii]
+                v = w[j] + t * p[j]
+                w[j] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+            if blocked and bs >= 0:  # the first weight to hit a bound leaves the free set
+                w[bs] = 0.0 if p[bs] < 0.0 else 1.0
+                free[bs] = False
+        for j in range(n):
+            w_out[f, j] = w[j]
+        conv_out[f] = conv
+    return its_total
+
+
+_KERNEL: dict[str, Any] = {}
+
+
+def _select_kernel(choice: str):
+    """The compiled kernel for ``SolverConfig.kernel``, or None for the numpy path."""
+    if choice == "numpy":
+        return None
+    fn = _compiled_kernel()
+    if fn is None and choice == "numba":
+        from .errors import MissingDependency
+
+        raise MissingDependency(f"solver kernel 'numba' is unavailable: {_KERNEL.get('error')}; "
+                                "pip install numba (or use kernel='auto' / 'numpy')")
+    return fn
+
+
+def _call_kernel(kern, m: _Model, q, d, shift, w0, chain: bool, cfg: SolverConfig):
+    """Run the compiled kernel; returns (w (R,n), converged (R,), iterations)."""
+    R = len(q)
+    w = np.zeros((R, m.n))
+    conv = np.zeros(R, dtype=np.bool_)
+    f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731 - one compiled signature
+    its = kern(m.Pc, m.oc, float(m.c), float(m.wo), float(m.asym), float(m.ridge), f64(q), f64(d),
+               f64(shift), f64(w0), bool(chain), float(cfg.tol), int(cfg.max_iter), w, conv)
+    return w, conv, int(its)
+
+
+def _solve_fast_kernel(kern, m: _Model, q, d, cfg: SolverConfig):
+    """The fast method with the compiled kernel: frames in order, each from its
+    predecessor's minimiser; with ``smooth > 0`` red-black sweeps from the last sweep."""
+    F = len(q)
+    w, conv, its = _call_kernel(kern, m, q, d, np.zeros(F), np.zeros((F, m.n)), True, cfg)
+    if m.lam <= 0 or F < 2:
+        return w, float(conv.mean()) if F else 1.0, its
+    k = np.full(F, 2.0)
+    k[0] = k[-1] = 1.0
+    for _sweep in range(1000):
+        for parity in (0, 1):
+            rows = np.arange(parity, F, 2)
+            nb = _neighbours(w)[rows]
+            sub, _, it = _call_kernel(kern, m, q[rows] + 2 * m.lam * nb, d[rows],
+                                      2 * m.lam * k[rows], w[rows], False, cfg)
+            w[rows] = sub
+            its += it
+        if _projected_gradient(w, _full_gradient(m, w, q, d)).max() <= cfg.tol * 10:
+            break
+    pg = _projected_gradient(w, _full_gradient(m, w, q, d))
+    return w, float((pg <= cfg.tol * 10).mean()), its
+
+
+def kernel_name(config: SolverConfig | None = None) -> str:
+    """``"numba"`` or ``"numpy"``: which implementation the fast method uses."""
+    cfg = config or SolverConfig()
+    return "numpy" if _select_kernel(cfg.kernel) is None else "numba"
+
+
+def prepare_kernel(config: SolverConfig | None = None) -> dict[str, Any]:
+    """Load (or, the first time on a machine, compile and cache) the compiled kernel now,
+    so that a timed solve does not pay for it. Only the first call in a process costs.
+
+    Returns ``{"kernel": "numba"|"numpy", "seconds": s, "compiled": bool}`` where
+    ``compiled`` is True when numba had to compile (no usable on-disk cache).
+    """
+    cfg = config or SolverConfig()
+    t0 = time.perf_counter()
+    kern = _select_kernel(cfg.kernel)
+    if kern is None:
+        return {"kernel": "numpy", "seconds": time.perf_counter() - t0, "compiled": False}
+    misses = sum(kern.stats.cache_misses.values()) if hasattr(kern, "stats") else 0
+    return {"kernel": "numba", "seconds": time.perf_counter() - t0, "compiled": bool(misses)}
+
+
+def _compiled_kernel():
+    """The numba-compiled :func:`_frames_kernel`, or None when numba is not importable
+    or cannot build it (the reason is kept in ``_KERNEL["error"]``).
+
+    Compiled once per machine (``cache=True``); the first call in a process loads it.
+    """
+    if "fn" not in _KERNEL:
+        fn, error = None, "numba is not installed"
+        try:
+            import numba
+        except Exception:  # ImportError, or a numba broken by its own dependencies
+            numba = None
+        if numba is not None:
+            try:
+                fn = numba.njit(cache=True, nogil=True)(_frames_kernel)
+                _run_tiny(fn)  # compile (or load from the cache) now, not mid-solve
+                error = ""
+            except Exception as exc:  # no writable cache, numba/numpy mismatch...
+                import warnings
+
+                fn, error = None, f"numba could not build the solver kernel ({exc})"
+                warnings.warn(f"{error}; using the numpy solver", RuntimeWarning, stacklevel=2)
+        _KERNEL["fn"], _KERNEL["error"] = fn, error
+    return _KERNEL["fn"]
+
+
+def _run_tiny(kern) -> None:
+    """Call the kernel on a one-weight problem, with the argument types solves use."""
+    z1, z2 = np.zeros(1), np.zeros((1, 1))
+    kern(z2, z1, 0.0, 0.0, 1.0, 0.0, z2, z1, z1, z2, True, 1e-7, 1, np.zeros((1, 1)),
+         np.zeros(1, dtype=np.bool_))
 
 
 # ---------------------------------------------------------------------- Adam

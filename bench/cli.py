@@ -1,8 +1,9 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver`` and ``student``.
+"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student`` and ``live``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student`` is dispatched to
-:mod:`anytalk_rt.bench.student` (its own ``add_arguments``/``run``). Both are imported
-only as far as needed to build their options; heavy work happens in ``run``.
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student`` and ``live`` are
+dispatched to :mod:`anytalk_rt.bench.student` / :mod:`anytalk_rt.bench.live` (their own
+``add_arguments``/``run``). Modules are imported only as far as needed to build their
+options; heavy work happens in ``run``.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from anytalk_rt.errors import AnyTalkError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the ``solver`` and ``student`` benchmarks."""
+    """Register the ``solver``, ``student`` and ``live`` benchmarks."""
     sub = parser.add_subparsers(dest="bench", metavar="BENCH")
     p = sub.add_parser("solver", help="synthetic round trip: homography + fast vs Adam solver",
                        description="Synthetic clips on a rig: random speech weights -> landmarks "
@@ -29,28 +30,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma", type=float, default=None,
                    help="solver Gaussian filter in frames (default: the solver's default)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--kernel", choices=("auto", "numba", "numpy"), default="auto",
+                   help="fast solver implementation (default auto: numba when installed)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.set_defaults(_bench_run=_run_solver)
 
-    try:
-        student = importlib.import_module("anytalk_rt.bench.student")
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("anytalk_rt.bench.student",):
-            raise
-        student = None
-    ps = sub.add_parser("student", help="student speed: onnxruntime vs PyTorch",
-                        description="Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student).")
-    if student is None:
-        ps.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-        ps.set_defaults(_bench_run=_missing_student)
-    else:
-        student.add_arguments(ps)
-        ps.set_defaults(_bench_run=student.run)
+    for name, (help_, desc) in _PLUGINS.items():
+        _add_plugin(sub, name, help_, desc)
     parser.set_defaults(_bench_parser=parser)
 
 
-def _missing_student(args: argparse.Namespace) -> int:
-    raise AnyTalkError("the student bench is not installed (module anytalk_rt.bench.student is missing)")
+#: Benchmarks that live in their own module ``anytalk_rt.bench.<name>`` (each exposes
+#: ``add_arguments(parser)`` and ``run(args)``): name -> (help, description).
+_PLUGINS = {
+    "student": ("student speed: onnxruntime vs PyTorch",
+                "Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student)."),
+    "live": ("live pipeline latency, CPU and frame-clock drift",
+             "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
+}
+
+
+def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
+    """Register ``bench NAME`` from its module, or a stub that explains it is missing."""
+    module = f"anytalk_rt.bench.{name}"
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name != module:  # a broken dependency inside the module: show it
+            raise
+        mod = None
+    p = sub.add_parser(name, help=help_, description=desc)
+    if mod is None:
+        p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+        def missing(args: argparse.Namespace) -> int:
+            raise AnyTalkError(f"the {name} bench is not installed (module {module} is missing)")
+
+        p.set_defaults(_bench_run=missing)
+    else:
+        mod.add_arguments(p)
+        p.set_defaults(_bench_run=mod.run)
 
 
 def _run_solver(args: argparse.Namespace) -> int:
@@ -65,7 +84,9 @@ def _run_solver(args: argparse.Namespace) -> int:
         raise AnyTalkError("--noise-px must be >= 0")
     rig = load_rig(args.rig)
     rig.require_mouth_opening()
-    cfg = SolverConfig() if args.sigma is None else SolverConfig(sigma=args.sigma)
+    cfg = SolverConfig(kernel=args.kernel)
+    if args.sigma is not None:
+        cfg.sigma = args.sigma
     cfg.validate()
     res = run_bench(rig, clips=args.clips, frames=args.frames, noise_px=args.noise_px,
                     seed=args.seed, motion=args.motion, config=cfg)

@@ -8,7 +8,10 @@ methods (fast and the paper's Adam) on the same targets, in one run.
 
 Timing uses CPU time of this process (``time.process_time``), so with one BLAS thread
 it is the one-core rate; BLAS is limited to one thread while timing when
-``threadpoolctl`` is installed.
+``threadpoolctl`` is installed. Each clip is one ``solve`` call, timed whole (target
+checks, model look-up, solve, objective, Gaussian filter). The fast method's compiled
+kernel (numba, when installed) is loaded -- or compiled and cached, the first time on a
+machine -- before timing; that one-off cost is reported apart as ``kernel_load_s``.
 """
 from __future__ import annotations
 
@@ -149,6 +152,7 @@ def run_bench(rig, clips: int = 8, frames: int = 1000, noise_px: float = 0.5, se
     cfg_fast = solver.SolverConfig.from_dict({**cfg.to_dict(), "method": "fast"})
     cfg_adam = solver.SolverConfig.from_dict({**cfg.to_dict(), "method": "adam"})
     solver.clear_cache()
+    kernel = solver.prepare_kernel(cfg_fast)  # one-off load/compile, not timed
     t_fast = t_adam = t_h = 0.0
     ratios, frame_ratio_max, maes, maes_raw, maes_adam = [], [], [], [], []
     rmse_obs, rmse_true, rmse_true_adam, gap_err, n_interp, h_err = [], [], [], [], 0, []
@@ -212,6 +216,9 @@ def run_bench(rig, clips: int = 8, frames: int = 1000, noise_px: float = 0.5, se
         "homography_interpolated": int(n_interp),
         "worst_shapes_mae": [[n, round(float(e), 4)] for n, e in worst],
         "identifiability": ident,
+        "fast_kernel": kernel["kernel"],
+        "kernel_load_s": kernel["seconds"],
+        "kernel_compiled": kernel["compiled"],
         "solver_config": cfg.to_dict(),
         "timer": "process_time",
     }
@@ -251,4 +258,7 @@ def format_table(res: dict[str, Any]) -> str:
     if ident["weak_shapes"]:
         lines.append("move talk landmarks < 1 px: " + ", ".join(ident["weak_shapes"]))
     lines.append(f"talk-landmark basis condition number: {ident['basis_condition']:.3g}")
+    lines.append(f"fast kernel: {res['fast_kernel']} (load {res['kernel_load_s']:.2f} s, "
+                 f"{'compiled now' if res['kernel_compiled'] else 'from cache'}, not in frames/s)"
+                 if res["fast_kernel"] == "numba" else "fast kernel: numpy (numba not installed)")
     return "\n".join(lines)

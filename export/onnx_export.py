@@ -98,7 +98,7 @@ def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> M
     return ModelCard(
         sample_rate=cfg.sample_rate, hop=cfg.hop, n_fft=cfg.n_fft,
         lookahead_ms=float(cfg.lookahead_ms), lookahead_frames=cfg.lookahead_frames,
-        output_delay_frames=cfg.output_delay, receptive_field_frames=cfg.body_receptive_field,
+        output_delay_frames=cfg.output_delay, receptive_field_frames=cfg.receptive_field_frames,
         receptive_field_ms=cfg.receptive_field_ms, history_samples=cfg.history_samples,
         shape_names=list(cfg.shape_names), rig_id=cfg.rig_id,
         states={k: list(v) for k, v in streaming.state_shapes().items()},

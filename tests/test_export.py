@@ -29,7 +29,8 @@ def test_exported_graph_is_valid_small_and_carries_its_card(exported_model, rand
     assert side.lookahead_ms == cfg.lookahead_ms and side.lookahead_frames == cfg.lookahead_frames
     assert side.shape_names == cfg.shape_names and side.rig_id == cfg.rig_id
     assert side.feature_std == pytest.approx(cfg.feat_std)
-    assert side.receptive_field_frames == cfg.body_receptive_field
+    assert side.receptive_field_frames == cfg.receptive_field_frames == cfg.body_receptive_field + 4
+    assert side.states["state_smooth"] == [1, cfg.channels, 4]
     assert side.states["state_pcm"] == [1, cfg.history_samples]
     names_in = [i.name for i in proto.graph.input]
     names_out = [o.name for o in proto.graph.output]

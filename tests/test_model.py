@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 from anytalk_rt.errors import ModelError  # noqa: E402
 from anytalk_rt.export.onnx_export import speech_like_signal as speechlike  # noqa: E402
 from anytalk_rt.train_distill.model import (  # noqa: E402
-    StreamingStudent, Student, StudentConfig, load_checkpoint, save_checkpoint)
+    CausalSmoother, StreamingStudent, Student, StudentConfig, load_checkpoint, save_checkpoint, smoothing_taps)
 from fixtures_model import make_random_student  # noqa: E402
 
 
@@ -27,9 +27,13 @@ def test_config_roundtrip_and_unknown_keys():
 def test_defaults_and_low_latency_variant():
     cfg, low = StudentConfig(), StudentConfig.low_latency()
     assert cfg.sample_rate == 16000 and cfg.frame_rate == 100 and cfg.n_mels == 80
-    assert cfg.lookahead_ms <= 100 and low.lookahead_ms <= 40
-    assert (cfg.lookahead_frames, cfg.output_delay) == (8, 7)
-    assert (low.lookahead_frames, low.output_delay) == (4, 3)
+    assert (cfg.lookahead_ms, low.lookahead_ms) == (70, 20)
+    # live algorithmic latency = lookahead + ~23 ms of capture/batching must stay <= 100 ms
+    assert cfg.lookahead_ms + 23 <= 100 and low.lookahead_ms + 23 <= 45
+    assert (cfg.lookahead_frames, cfg.output_delay) == (7, 6)
+    assert (low.lookahead_frames, low.output_delay) == (2, 1)
+    assert (cfg.smooth_sigma_frames, cfg.smooth_half_width, cfg.smooth_taps) == (1.0, 2, 5)
+    assert cfg.receptive_field_frames == cfg.body_receptive_field + 4
 
 
 def test_shapes_range_and_param_count():
@@ -64,7 +68,7 @@ def test_front_end_matches_librosa_power_mel():
     np.testing.assert_allclose(lm[:n], ref[:n], atol=2e-3)
 
 
-@pytest.mark.parametrize("lookahead_ms", [80, 40])
+@pytest.mark.parametrize("lookahead_ms", [70, 20])
 def test_lookahead_is_exact(lookahead_ms):
     """Frame i changes when audio at i*hop + lookahead - 1 changes, never for later audio."""
     m = make_random_student(1, lookahead_ms=lookahead_ms)
@@ -114,6 +118,68 @@ def test_streaming_matches_offline_in_torch():
     assert shapes["state_pcm"] == (1, cfg.history_samples)
     assert [shapes[f"state_{i}"][2] for i in range(len(cfg.dilations))] == \
         [(cfg.kernel_size - 1) * d for d in cfg.dilations]
+    assert shapes["state_smooth"] == (1, cfg.channels, 2 * cfg.smooth_half_width)
+    assert list(shapes)[-1] == "state_smooth"
+
+
+def test_smoothing_config_validation_and_off():
+    with pytest.raises(ModelError, match="smooth_sigma_frames"):
+        StudentConfig.from_dict({**StudentConfig().to_dict(), "smooth_sigma_frames": -1})
+    with pytest.raises(ModelError, match="smooth_half_width"):
+        StudentConfig.from_dict({**StudentConfig().to_dict(), "smooth_half_width": 1.5})
+    for off in ({"smooth_sigma_frames": 0.0}, {"smooth_half_width": 0}):
+        cfg = StudentConfig(**off)
+        m = Student(cfg)
+        assert m.smooth is None and cfg.smooth_taps == 1
+        assert cfg.receptive_field_frames == cfg.body_receptive_field
+        assert "state_smooth" not in StreamingStudent(m).state_shapes()
+
+
+def test_smoothing_taps_are_causal_gaussian_and_keep_closures():
+    taps = smoothing_taps(1.0, 2)
+    assert taps.shape == (5,) and abs(float(taps.sum()) - 1.0) < 1e-6
+    np.testing.assert_allclose(taps, taps[::-1], atol=1e-7)  # linear phase: delay exactly 2 frames
+    np.testing.assert_allclose(taps / taps[2], np.exp(-0.5 * np.arange(-2, 3) ** 2), rtol=1e-5)
+    # A 60 ms bilabial closure (6 frames at 100 Hz) still reaches full closure.
+    for n_closed in (6, 10):
+        gap = np.ones(40, np.float32)
+        gap[15:15 + n_closed] = 0.0
+        out = np.convolve(gap, taps[::-1])[: len(gap)]  # causal: y[t] = sum_j taps[j] gap[t-4+j]
+        closed = np.flatnonzero(out < 1e-6)
+        assert len(closed) == n_closed - 4, (n_closed, out.min())
+        assert closed.mean() - (15 + (n_closed - 1) / 2) == pytest.approx(2.0)  # group delay w = 2 frames
+
+
+def test_smoothing_stage_is_frozen_and_reduces_high_frequencies():
+    smooth, raw = make_random_student(5), make_random_student(5, smooth_sigma_frames=0.0)
+    assert isinstance(smooth.smooth, CausalSmoother) and raw.smooth is None
+    assert list(smooth.smooth.parameters()) == []  # nothing for the optimiser to move
+    assert smooth.n_parameters() == raw.n_parameters()
+    assert not any(k.startswith("smooth") for k in smooth.state_dict())  # rebuilt from the config
+    # same seed, same weights: the smoother draws no random numbers
+    assert all(torch.equal(a, b) for a, b in zip(smooth.state_dict().values(), raw.state_dict().values()))
+    smooth.train()
+    x = torch.from_numpy(speechlike(2.0, seed=6))[None]
+    smooth(x)[1].sum().backward()
+    assert smooth.smooth.weight.grad is None and not smooth.smooth.weight.requires_grad
+    smooth.eval()
+
+    def hf_fraction(w):  # share of the (mean-removed) weight-track energy above 25 Hz
+        w = w[0].numpy().astype(np.float64)
+        spec = np.abs(np.fft.rfft(w - w.mean(0), axis=0)) ** 2
+        freqs = np.fft.rfftfreq(w.shape[0], d=0.01)
+        return spec[freqs > 25].sum() / spec.sum()
+
+    def jerk(w):
+        return float(np.abs(np.diff(w[0].numpy(), n=3, axis=0)).mean())
+
+    with torch.no_grad():
+        ws, wr = smooth(x)[1], raw(x)[1]
+        fs, fr = smooth(x)[0], raw(x)[0]
+    assert hf_fraction(ws) < 0.2 * hf_fraction(wr), (hf_fraction(ws), hf_fraction(wr))
+    assert jerk(ws) < 0.3 * jerk(wr), (jerk(ws), jerk(wr))
+    assert float(np.abs(np.diff(fs[0].numpy(), n=3, axis=0)).mean()) < \
+        0.3 * float(np.abs(np.diff(fr[0].numpy(), n=3, axis=0)).mean())
 
 
 def test_checkpoint_roundtrip_and_errors(tmp_path):
@@ -137,3 +203,18 @@ def test_checkpoint_roundtrip_and_errors(tmp_path):
     torch.save(payload, tmp_path / "mismatch.pt")
     with pytest.raises(ModelError, match="do not match"):
         load_checkpoint(tmp_path / "mismatch.pt")
+
+
+def test_version1_checkpoint_loads_without_smoothing(tmp_path):
+    """Students saved before the smoothing stage existed keep behaving as trained."""
+    m = make_random_student(4)
+    save_checkpoint(tmp_path / "checkpoint.pt", m)
+    payload = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    payload["version"] = 1
+    for k in ("smooth_sigma_frames", "smooth_half_width"):
+        payload["config"].pop(k)
+    torch.save(payload, tmp_path / "v1.pt")
+    old, cfg, _ = load_checkpoint(tmp_path / "v1.pt")
+    assert old.smooth is None and cfg.smooth_sigma_frames == 0.0
+    new, cfg2, _ = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert new.smooth is not None and cfg2 == m.cfg

@@ -88,13 +88,17 @@ def _tiny_problem(rig, seed, n_frames=6, n_shapes=6):
     return rl, mask, target
 
 
+KERNELS = ["numpy", "auto"]  # "auto" is the compiled kernel where numba is installed
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fast_is_optimal_against_lbfgsb(synth_rig, seed):
+def test_fast_is_optimal_against_lbfgsb(synth_rig, seed, kernel):
     """KKT check and a brute-force reference (L-BFGS-B per frame) on tiny problems."""
     from scipy.optimize import minimize
 
     rl, mask, target = _tiny_problem(synth_rig, seed)
-    cfg = SolverConfig(sigma=0.0, tol=1e-9)
+    cfg = SolverConfig(sigma=0.0, tol=1e-9, kernel=kernel)
     res = solve(rl, target, cfg, mask=mask)
     assert res.converged == 1.0
     assert kkt_residual(rl, target, res.raw_weights.astype(np.float64), cfg, mask).max() < 1e-3
@@ -109,6 +113,58 @@ def test_fast_is_optimal_against_lbfgsb(synth_rig, seed):
                              options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000}).fun
                     for x0 in (np.zeros(len(idx)), np.full(len(idx), 0.5))))
         assert res.objective[f] <= best + 1e-8 * max(1.0, abs(best))
+
+
+def _bench_targets(rig, seed, frames):
+    rl = RigLandmarks(rig)
+    clip = make_clip(rl, frames, np.random.default_rng(seed), 0.5, rig.speech_mask())
+    hr = estimate_homographies(clip.observed, rl.base, stable_landmarks(rl))
+    return rl, warp_points(hr.H, clip.observed[:, TALK])
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_kkt_at_default_tolerance(builtin_rig, kernel):
+    """Every frame of a bench-like clip meets the KKT test at tol = 1e-7 (float64 minimiser)."""
+    rl, target = _bench_targets(builtin_rig, 11, 400)
+    cfg = SolverConfig(sigma=0.0, kernel=kernel)
+    m = solver._model_for(rl, cfg, builtin_rig.speech_mask())
+    r, d = m.targets(target)
+    w, conv, _ = solver._solve_fast(m, r, d, cfg)
+    assert conv == 1.0
+    full = np.zeros((len(target), builtin_rig.n_shapes))
+    full[:, m.idx] = w
+    assert kkt_residual(rl, target, full, cfg).max() <= 1e-7
+
+
+@pytest.mark.parametrize("smooth", [0.0, 1.0])
+def test_compiled_kernel_matches_numpy(builtin_rig, smooth):
+    """The numba kernel and the numpy path return the same minimiser."""
+    pytest.importorskip("numba")
+    assert solver.kernel_name() == "numba"
+    rl, target = _bench_targets(builtin_rig, 12, 300 if smooth == 0 else 80)
+    a = solve(rl, target, SolverConfig(sigma=0.0, smooth=smooth, kernel="numpy"))
+    b = solve(rl, target, SolverConfig(sigma=0.0, smooth=smooth, kernel="numba"))
+    assert a.converged == b.converged == 1.0
+    # Coupled frames (smooth > 0) stop at a looser joint KKT test (10 tol).
+    np.testing.assert_allclose(b.objective, a.objective, rtol=1e-9 if smooth == 0 else 1e-6)
+    np.testing.assert_allclose(b.raw_weights, a.raw_weights, atol=1e-5)
+
+
+def test_kernel_fallback_without_numba(synth_rig, monkeypatch):
+    """Without numba, "auto" uses numpy and "numba" is a clear error."""
+    from anytalk_rt.errors import MissingDependency
+
+    monkeypatch.setitem(solver._KERNEL, "fn", None)  # as if numba did not import
+    rl = RigLandmarks(synth_rig)
+    target = rl.talk_px(np.zeros((3, synth_rig.n_shapes)))
+    assert solver.kernel_name() == "numpy"
+    assert solver.prepare_kernel()["kernel"] == "numpy"
+    assert solve(rl, target).converged == 1.0
+    monkeypatch.setitem(solver._KERNEL, "error", "numba is not installed")
+    with pytest.raises(MissingDependency, match="pip install numba"):
+        solve(rl, target, SolverConfig(kernel="numba"))
+    with pytest.raises(AnyTalkError, match="kernel"):
+        solve(rl, target, SolverConfig(kernel="cuda"))
 
 
 def test_asymmetric_opening_term(synth_rig):
@@ -227,15 +283,17 @@ def test_bench_json(builtin_rig):
               "landmark_rmse_px", "noise_px", "lip_gap_err_px"):
         assert k in res
     assert res["objective_ratio"] <= 1.0
+    assert res["fast_kernel"] in ("numba", "numpy") and res["kernel_load_s"] >= 0
     json.dumps(res)
 
 
 def test_bench_cli(capsys):
     from anytalk_rt.cli import main
 
-    assert main(["bench", "solver", "--json", "--clips", "1", "--frames", "40"]) == 0
+    assert main(["bench", "solver", "--json", "--clips", "1", "--frames", "40", "--kernel", "numpy"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["frames"] == 40 and res["objective_ratio"] <= 1.0
+    assert res["fast_kernel"] == "numpy" and res["solver_config"]["kernel"] == "numpy"
     assert main(["bench", "solver", "--clips", "0"]) == 2
     assert "error:" in capsys.readouterr().err
 

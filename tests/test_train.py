@@ -145,7 +145,7 @@ def test_seal_cue_matches_rig_gap():
 
     cue = T.SealCue(rig, list(ARKIT_52))
     w = np.random.default_rng(0).uniform(0, 0.5, (6, 52)).astype(np.float32)
-    rl = M._landmarks(rig)
+    rl = M.rig_landmarks(rig)
     expect = M.inner_lip_gap(rl, M.to_rig_weights(w, list(ARKIT_52), rig)) / M.jaw_gap(rl)
     got = cue.g0 + torch.from_numpy(w) @ cue.g
     np.testing.assert_allclose(got.numpy(), expect, atol=1e-4)

@@ -14,6 +14,13 @@ Design (streaming-exact by construction):
   the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
   audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
   ``lookahead_ms`` after the frame's time, and nothing later.
+* **Fixed causal smoothing.** Before both heads the body's hidden sequence goes through a
+  frozen depthwise FIR: a Gaussian (``smooth_sigma_frames``) truncated to
+  ``2*smooth_half_width + 1`` taps that only reach back in time. It damps frame-to-frame
+  jitter of the outputs (jerk) that a short training run leaves; its group delay
+  (``smooth_half_width`` frames) is learned away end to end, and because it uses past
+  frames only the total lookahead stays ``lookahead_ms``. In streaming it is one more
+  cached conv (state ``state_smooth``).
 * **Heads.** Audio2Feat: 1x1 conv -> normalised features ``z`` (F,14,2); the physical
   features are ``z * feat_std``. Feat2BS: a per-frame MLP on ``z`` (optionally plus the
   body's hidden state) -> sigmoid -> N weights in [0,1]. Feat2BS only sees features, so
@@ -42,7 +49,7 @@ from ..arkit import ARKIT_52
 from ..errors import ModelError
 
 CHECKPOINT_FORMAT = "anytalk-student"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the smoothing stage (version-1 checkpoints load with it off)
 N_TALK = 14  # talk landmarks (iBUG 48..59 + 7, 9)
 
 
@@ -54,8 +61,10 @@ class StudentConfig:
     """Input sample rate in Hz (audio at other rates is resampled before the network)."""
     hop: int = 160
     """Hop in samples between output frames (160 at 16 kHz -> 100 Hz)."""
-    n_fft: int = 400
-    """Analysis window and DFT length in samples (periodic Hann window)."""
+    n_fft: int = 320
+    """Analysis window and DFT length in samples (periodic Hann window). 320 (20 ms, 50 Hz
+    bins) still gives every one of the 80 mel bands at least one bin, and costs 40% fewer
+    multiplies than 400 (the front end is the largest single cost of the graph)."""
     n_mels: int = 80
     """Number of mel bands (librosa Slaney mel filterbank)."""
     fmin: float = 20.0
@@ -77,8 +86,9 @@ class StudentConfig:
     dilations: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
     """Dilation of each residual block (one block per entry). The default body (6 blocks,
     ~120k parameters, 2.5 s receptive field) is sized for rtf >= 2000 on one CPU thread."""
-    lookahead_ms: int = 80
-    """Audio after a frame's time that its output may use; a multiple of hop (10 ms)."""
+    lookahead_ms: int = 70
+    """Audio after a frame's time that its output may use; a multiple of hop (10 ms).
+    70 ms keeps the live algorithmic latency (lookahead + ~23 ms) within 100 ms."""
     feat2bs_hidden: int = 128
     """Hidden units of the Feat2BS MLP."""
     feat2bs_skip: bool = False
@@ -91,6 +101,11 @@ class StudentConfig:
     """Names of the N output weights, in output order."""
     rig_id: str = "facecap"
     """Identifier of the rig the weights drive."""
+    smooth_sigma_frames: float = 1.0
+    """Std (frames) of the fixed causal Gaussian FIR over the body's hidden sequence
+    before both heads; 0 = off. 1 frame leaves 60-100 ms bilabial closures fully closed."""
+    smooth_half_width: int = 2
+    """Half width of that FIR in frames (``2*w + 1`` taps, all in the past); 0 = off."""
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -109,9 +124,19 @@ class StudentConfig:
         return 1 + sum((self.kernel_size - 1) * d for d in self.dilations)
 
     @property
+    def smooth_taps(self) -> int:
+        """Taps of the causal smoothing FIR (1 = off)."""
+        return 2 * int(self.smooth_half_width) + 1 if self.smooth_sigma_frames > 0 else 1
+
+    @property
+    def receptive_field_frames(self) -> int:
+        """Body frames one output frame depends on: the body's field widened by the FIR."""
+        return self.body_receptive_field + self.smooth_taps - 1
+
+    @property
     def receptive_field_ms(self) -> float:
         """Total span of audio one output frame depends on, in milliseconds."""
-        samples = (self.body_receptive_field - 1) * self.hop + self.n_fft
+        samples = (self.receptive_field_frames - 1) * self.hop + self.n_fft
         return 1000.0 * samples / self.sample_rate
 
     @property
@@ -142,6 +167,11 @@ class StudentConfig:
                 f"({1000 * self.hop / self.sample_rate:g} ms)")
         if not self.dilations or any(int(d) < 1 for d in self.dilations) or self.kernel_size < 1:
             bad("dilations must be a non-empty list of positive ints and kernel_size >= 1")
+        sigma = self.smooth_sigma_frames
+        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma >= 0):
+            bad(f"smooth_sigma_frames must be a finite number >= 0 (0 = off), got {sigma!r}")
+        if not isinstance(self.smooth_half_width, int) or not 0 <= self.smooth_half_width <= 50:
+            bad(f"smooth_half_width must be an int in 0..50 (0 = off), got {self.smooth_half_width!r}")
         if len(self.shape_names) != self.n_shapes:
             bad(f"{len(self.shape_names)} shape_names for n_shapes={self.n_shapes}")
         for name, vals, n in (("mel_mean", self.mel_mean, self.n_mels), ("mel_std", self.mel_std, self.n_mels),
@@ -168,33 +198,45 @@ class StudentConfig:
         cfg = cls(**data)
         cfg.dilations = [int(d) for d in cfg.dilations]
         cfg.shape_names = [str(n) for n in cfg.shape_names]
+        if isinstance(cfg.smooth_sigma_frames, int) and not isinstance(cfg.smooth_sigma_frames, bool):
+            cfg.smooth_sigma_frames = float(cfg.smooth_sigma_frames)
         cfg.validate()
         return cfg
 
     @classmethod
     def low_latency(cls, **overrides: Any) -> "StudentConfig":
-        """The low-latency variant: 40 ms lookahead, otherwise the defaults."""
-        overrides.setdefault("lookahead_ms", 40)
+        """The low-latency variant: 20 ms lookahead (live path ~43 ms), otherwise the defaults."""
+        overrides.setdefault("lookahead_ms", 20)
         return cls(**overrides)
 
 
 # --------------------------------------------------------------------------- front end
-def _dft_bases(n_fft: int) -> tuple[np.ndarray, np.ndarray]:
-    """Hann-windowed real-DFT bases folded by the window's symmetry.
+def mel_bin_range(cfg: StudentConfig) -> tuple[int, int]:
+    """First and last+1 DFT bin strictly inside (fmin, fmax): the bins a Slaney mel
+    filterbank can weight (its triangles are zero at and beyond the outer edges)."""
+    lo = int(math.floor(cfg.fmin * cfg.n_fft / cfg.sample_rate)) + 1
+    hi = int(math.ceil(cfg.fmax * cfg.n_fft / cfg.sample_rate))  # exclusive
+    return max(lo, 0), min(hi, cfg.n_fft // 2 + 1)
+
+
+def dft_bases(cfg: StudentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Hann-windowed real-DFT bases folded by the window's symmetry, mel-weighted bins only.
 
     With a periodic Hann window ``w[0] = 0`` and ``w[n] = w[N-n]``, so for
     ``s[n] = x[n] + x[N-n]`` (n = 1..N/2-1, plus ``x[N/2]``) and ``d[n] = x[n] - x[N-n]``:
-    ``Re X_k = cos_basis @ s`` and ``Im X_k = -sin_basis @ d`` -- half the multiplies of
-    the plain (N/2+1, N) DFT matrix.
+    ``Re X_k = s @ cos_basis`` and ``-Im X_k = d @ sin_basis`` -- half the multiplies of
+    the plain DFT matrix. Only the K bins of :func:`mel_bin_range` are kept (the
+    filterbank gives DC and Nyquist zero weight). Returns ``(cos (N/2, K), sin (N/2-1, K))``.
     """
-    half = n_fft // 2
-    n = np.arange(n_fft, dtype=np.float64)
-    window = 0.5 - 0.5 * np.cos(2 * np.pi * n / n_fft)
-    k = np.arange(half + 1, dtype=np.float64)[:, None]
-    ns = np.arange(1, half + 1, dtype=np.float64)[None, :]  # 1..N/2
-    cos_b = window[1:half + 1][None, :] * np.cos(2 * np.pi * k * ns / n_fft)
-    nd = np.arange(1, half, dtype=np.float64)[None, :]  # 1..N/2-1
-    sin_b = window[1:half][None, :] * np.sin(2 * np.pi * k * nd / n_fft)
+    half = cfg.n_fft // 2
+    n = np.arange(cfg.n_fft, dtype=np.float64)
+    window = 0.5 - 0.5 * np.cos(2 * np.pi * n / cfg.n_fft)
+    lo, hi = mel_bin_range(cfg)
+    k = np.arange(lo, hi, dtype=np.float64)[None, :]
+    ns = np.arange(1, half + 1, dtype=np.float64)[:, None]  # 1..N/2
+    cos_b = window[1:half + 1, None] * np.cos(2 * np.pi * ns * k / cfg.n_fft)
+    nd = np.arange(1, half, dtype=np.float64)[:, None]  # 1..N/2-1
+    sin_b = window[1:half, None] * np.sin(2 * np.pi * nd * k / cfg.n_fft)
     return cos_b.astype(np.float32), sin_b.astype(np.float32)
 
 
@@ -216,14 +258,20 @@ class FrontEnd(nn.Module):
 
     def __init__(self, cfg: StudentConfig):
         super().__init__()
-        self.half = cfg.n_fft // 2
         self.log_eps = float(cfg.log_eps)
-        cos_b, sin_b = _dft_bases(cfg.n_fft)
+        self.lo, self.hi = mel_bin_range(cfg)
+        self.half = cfg.n_fft // 2
+        cos_b, sin_b = dft_bases(cfg)
         # Deterministic from the config: not saved in checkpoints.
-        self.register_buffer("cos_t", torch.from_numpy(cos_b.T.copy()), persistent=False)
-        self.register_buffer("sin_t", torch.from_numpy(sin_b.T.copy()), persistent=False)
+        self.register_buffer("cos_t", torch.from_numpy(cos_b), persistent=False)
+        self.register_buffer("sin_t", torch.from_numpy(sin_b), persistent=False)
         # The mel filterbank is saved so a librosa upgrade cannot silently change a model.
-        self.register_buffer("mel_t", torch.from_numpy(mel_filterbank(cfg).T.copy()))
+        fb = mel_filterbank(cfg)
+        outside = np.delete(fb, np.arange(self.lo, self.hi), axis=1)
+        if outside.size and float(np.abs(outside).max()) > 0:
+            raise ModelError("student config: the mel filterbank weights DFT bins outside (fmin, fmax); "
+                             "check fmin/fmax/n_fft")
+        self.register_buffer("mel_t", torch.from_numpy(fb.T.copy()))
         mean = np.zeros(cfg.n_mels, np.float32) if cfg.mel_mean is None else np.asarray(cfg.mel_mean, np.float32)
         std = np.ones(cfg.n_mels, np.float32) if cfg.mel_std is None else np.asarray(cfg.mel_std, np.float32)
         self.register_buffer("mel_mean", torch.from_numpy(mean.copy()).view(1, -1, 1), persistent=False)
@@ -237,8 +285,8 @@ class FrontEnd(nn.Module):
         s = torch.cat([a + b, frames[..., h:h + 1]], dim=-1)
         re = s @ self.cos_t
         im = (a - b) @ self.sin_t
-        power = re * re + im * im
-        return torch.log(power @ self.mel_t + self.log_eps)
+        # the slice of the saved filterbank is constant-folded on export
+        return torch.log((re * re + im * im) @ self.mel_t[self.lo:self.hi] + self.log_eps)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """Frames (B, T, n_fft) -> normalised log-mel (B, n_mels, T)."""
@@ -246,6 +294,41 @@ class FrontEnd(nn.Module):
 
 
 # --------------------------------------------------------------------------- body
+def smoothing_taps(sigma_frames: float, half_width: int) -> np.ndarray:
+    """Taps (2w+1,) of the causal Gaussian FIR, oldest frame first, summing to 1.
+
+    ``y[t] = sum_j taps[j] * h[t - 2w + j]``: a Gaussian centred ``w`` frames back,
+    so its group delay is exactly ``w`` frames and it never looks ahead.
+    ``sigma_frames == 0`` or ``half_width == 0`` -> ``[1.0]`` (identity).
+    """
+    if sigma_frames <= 0 or half_width <= 0:
+        return np.ones(1, np.float32)
+    k = np.arange(-half_width, half_width + 1, dtype=np.float64)
+    taps = np.exp(-0.5 * (k / float(sigma_frames)) ** 2)
+    return (taps / taps.sum()).astype(np.float32)
+
+
+class CausalSmoother(nn.Module):
+    """Fixed depthwise causal FIR (B, C, T) -> (B, C, T); frozen (a buffer, no parameters)."""
+
+    def __init__(self, channels: int, taps: np.ndarray):
+        super().__init__()
+        self.channels = int(channels)
+        self.context = len(taps) - 1  # past frames it needs
+        w = torch.from_numpy(np.asarray(taps, np.float32).copy()).view(1, 1, -1).repeat(self.channels, 1, 1)
+        # Deterministic from the config (like the DFT bases): not saved, cannot drift.
+        self.register_buffer("weight", w, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Offline: zero history before the first frame (as a fresh stream)."""
+        return nn.functional.conv1d(nn.functional.pad(x, (self.context, 0)), self.weight, groups=self.channels)
+
+    def step(self, x: torch.Tensor, cache: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Streaming: x (B, C, k) plus the previous ``context`` inputs -> (out, new cache)."""
+        full = torch.cat([cache, x], dim=2)
+        return nn.functional.conv1d(full, self.weight, groups=self.channels), full[:, :, -self.context:]
+
+
 class ResBlock(nn.Module):
     """Causal residual block: depthwise dilated conv -> BN -> 1x1 expand -> ReLU -> 1x1 project."""
 
@@ -286,6 +369,10 @@ class Student(nn.Module):
         self.in_proj = nn.Conv1d(cfg.n_mels, cfg.channels, 1)
         self.blocks = nn.ModuleList(
             ResBlock(cfg.channels, cfg.expand, cfg.kernel_size, int(d)) for d in cfg.dilations)
+        taps = smoothing_taps(cfg.smooth_sigma_frames, cfg.smooth_half_width)
+        # Smoothing the hidden sequence (not the outputs) keeps weights == Feat2BS(feat)
+        # frame by frame, so Feat2BS stays a retargetable per-frame map.
+        self.smooth = CausalSmoother(cfg.channels, taps) if len(taps) > 1 else None
         self.feat_head = nn.Conv1d(cfg.channels, N_TALK * 2, 1)
         f2b_in = N_TALK * 2 + (cfg.channels if cfg.feat2bs_skip else 0)
         self.feat2bs = nn.Sequential(
@@ -334,11 +421,26 @@ class Student(nn.Module):
         return x.unfold(1, cfg.n_fft, cfg.hop)
 
     def body(self, logmel: torch.Tensor) -> torch.Tensor:
-        """Normalised log-mel (B, n_mels, T) -> hidden (B, C, T), causal."""
-        h = self.in_proj(logmel)
+        """Normalised log-mel (B, n_mels, T) -> hidden (B, C, T), causal, smoothed if enabled."""
+        return self.trunk(self.in_proj(logmel))
+
+    def project_in(self, log_mel: torch.Tensor) -> torch.Tensor:
+        """Un-normalised log-mel (B, T, n_mels) -> in_proj of the normalised log-mel (B, C, T).
+
+        The mel normalisation is folded into ``in_proj``'s weight and bias (the same
+        function as ``in_proj(frontend(frames))``, up to float rounding): the exported
+        graph then has no separate subtract/scale/transpose of the 80-band input.
+        """
+        fe = self.frontend
+        w = self.in_proj.weight[:, :, 0] * fe.mel_inv_std.view(1, -1)
+        b = self.in_proj.bias - w @ fe.mel_mean.view(-1)
+        return nn.functional.linear(log_mel, w, b).transpose(1, 2)
+
+    def trunk(self, h: torch.Tensor) -> torch.Tensor:
+        """``in_proj`` output (B, C, T) -> hidden (B, C, T): residual blocks, then smoothing."""
         for blk in self.blocks:
             h = blk(h)
-        return h
+        return self.smooth(h) if self.smooth is not None else h
 
     def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Hidden (B, C, F) -> (physical feat (B,F,14,2), weights (B,F,N))."""
@@ -356,7 +458,7 @@ class Student(nn.Module):
         the frame at time ``i * hop / sample_rate``.
         """
         fr = self.frames(pcm, n_frames)
-        h = self.body(self.frontend(fr))
+        h = self.trunk(self.project_in(self.frontend.log_mel(fr)))
         d = self.cfg.output_delay
         return self.heads(h[:, :, d:])
 
@@ -368,7 +470,9 @@ class StreamingStudent(nn.Module):
     ``forward(pcm (1, k*hop), state_pcm, state_0..state_{L-1})`` ->
     ``(feat (1,k,14,2), weights (1,k,N), state_pcm_out, state_0_out, ...)``.
     ``state_pcm`` (1, history_samples) holds the last PCM samples; ``state_i``
-    (1, channels, (kernel_size-1)*dilation_i) the last inputs of block i's causal conv.
+    (1, channels, (kernel_size-1)*dilation_i) the last inputs of block i's causal conv;
+    ``state_smooth`` (1, channels, smooth_taps-1), present when smoothing is on, the last
+    inputs of the smoothing FIR.
     All states start as zeros. The outputs of call after call form the body's frame
     sequence: the first ``output_delay`` frames ever emitted belong to negative times and
     are dropped by the caller; frame ``n`` of the sequence is output frame ``n - D``.
@@ -389,6 +493,8 @@ class StreamingStudent(nn.Module):
         shapes = {"state_pcm": (1, self.hist)}
         for i, blk in enumerate(self.student.blocks):
             shapes[f"state_{i}"] = (1, cfg.channels, blk.context)
+        if self.student.smooth is not None:
+            shapes["state_smooth"] = (1, cfg.channels, self.student.smooth.context)
         return shapes
 
     def initial_state(self) -> list[torch.Tensor]:
@@ -402,12 +508,17 @@ class StreamingStudent(nn.Module):
         blocks = buf.reshape(1, -1, self.hop)  # (1, k + n_parts - 1, hop)
         last = self.n_parts - 1
         parts = [blocks[:, i:i - last, :] if i < last else blocks[:, i:, :] for i in range(self.n_parts)]
-        frames = torch.cat(parts, dim=2)[:, :, self.offset:]  # (1, k, n_fft)
+        frames = torch.cat(parts, dim=2)  # (1, k, hist + hop)
+        if self.offset:  # no no-op slice (a copy in onnxruntime) when n_fft = hist + hop
+            frames = frames[:, :, self.offset:]  # (1, k, n_fft)
         new_pcm = buf[:, -self.hist:]
-        h = s.in_proj(s.frontend(frames))
+        h = s.project_in(s.frontend.log_mel(frames))
         new_states = []
         for blk, cache in zip(s.blocks, states):
             h, c = blk.step(h, cache)
+            new_states.append(c)
+        if s.smooth is not None:
+            h, c = s.smooth.step(h, states[len(s.blocks)])
             new_states.append(c)
         feat, weights = s.heads(h)
         return (feat, weights, new_pcm, *new_states)
@@ -462,7 +573,11 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[Student, StudentConfig, di
         raise ModelError(f"{path}: not a readable student checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(payload, dict) or "config" not in payload or "state_dict" not in payload:
         raise ModelError(f"{path}: not a student checkpoint (missing 'config'/'state_dict')")
-    cfg = StudentConfig.from_dict(payload["config"])
+    config = dict(payload["config"]) if isinstance(payload["config"], dict) else payload["config"]
+    if isinstance(config, dict) and int(payload.get("version", 1)) < 2:
+        # Version-1 students were trained without the smoothing stage: keep them as trained.
+        config.setdefault("smooth_sigma_frames", 0.0)
+    cfg = StudentConfig.from_dict(config)
     model = Student(cfg)
     try:
         model.load_state_dict(payload["state_dict"])

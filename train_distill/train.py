@@ -206,9 +206,9 @@ class SealCue:
     def __init__(self, rig, shape_names: list[str], margin: float = 0.05):
         import torch
 
-        from .metrics import inner_lip_gap, jaw_gap, to_rig_weights, _landmarks
+        from .metrics import inner_lip_gap, jaw_gap, rig_landmarks, to_rig_weights
 
-        rl = _landmarks(rig)
+        rl = rig_landmarks(rig)
         n = len(shape_names)
         eye = np.vstack([np.zeros((1, n)), np.eye(n)])
         g = inner_lip_gap(rl, to_rig_weights(eye, shape_names, rl.rig)) / jaw_gap(rl)
