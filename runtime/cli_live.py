@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--model", metavar="PATH", default=None,
                        help="student ONNX model (default: the built-in model)")
     model.add_argument("--lookahead", choices=("default", "low"), default=None,
-                       help="built-in variant: 'default' (<= 100 ms lookahead) or 'low' (<= 40 ms)")
+                       help="built-in variant: 'default' (70 ms lookahead) or 'low' (20 ms)")
     model.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
     model.add_argument("--frames-per-call", type=int, default=1, metavar="K",
                        help="model frames per inference call: 1 = lowest latency (default); "

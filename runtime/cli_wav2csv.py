@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="student ONNX model (default: the built-in model)")
     parser.add_argument("--lookahead", choices=("default", "low"), default=None,
                         help="built-in model variant: 'default' (<= 100 ms lookahead) or "
-                             "'low' latency (<= 40 ms); not with --model")
+                             "'low' latency (20 ms lookahead); not with --model")
     parser.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
     parser.add_argument("--format", choices=("llf", "plain", "json"), default="llf",
                         help="llf: Live Link Face CSV (default); plain: time + ARKit columns; json")

@@ -62,6 +62,9 @@ def load_session(path: str | os.PathLike, threads: int = 1):
     so.intra_op_num_threads = int(threads)
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL  # conv+BN/activation fusion
+    # Idle worker threads must not busy-wait: the live budget is one core shared with audio I/O.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.log_severity_level = 3
     try:
         session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])

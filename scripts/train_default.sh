@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 80 ms, seed 0)
-#   anytalk_rt/models/lowlatency.onnx  (lookahead 40 ms, seed 1)
+#   anytalk_rt/models/default.onnx     (lookahead 70 ms, seed 0)
+#   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed 1)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
@@ -36,9 +36,9 @@ train_variant() {  # name lookahead_ms seed
         > "$RUNS/$name.log" 2>&1
 }
 
-echo "training default (80 ms) and lowlatency (40 ms) in parallel; logs in $RUNS/*.log"
-train_variant default 80 0 & pid_default=$!
-train_variant lowlatency 40 1 & pid_low=$!
+echo "training default (70 ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
+train_variant default 70 0 & pid_default=$!
+train_variant lowlatency 20 1 & pid_low=$!
 rc=0
 wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
 wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }

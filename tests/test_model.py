@@ -52,9 +52,11 @@ def test_shapes_range_and_param_count():
     assert n * 4 < 2_000_000
 
 
-def test_front_end_matches_librosa_power_mel():
+@pytest.mark.parametrize("n_fft", [320, 400])
+def test_front_end_matches_librosa_power_mel(n_fft):
+    """Only bins the filterbank gives zero weight are dropped from the DFT."""
     librosa = pytest.importorskip("librosa")
-    m = make_random_student(0)
+    m = make_random_student(0, n_fft=n_fft)
     cfg = m.cfg
     x = speechlike(0.5, seed=2)
     with torch.no_grad():
@@ -88,8 +90,10 @@ def test_lookahead_is_exact(lookahead_ms):
     assert not torch.equal(w0[0, i], w2[0, i])
 
 
-def test_streaming_matches_offline_in_torch():
-    m = make_random_student(2)
+@pytest.mark.parametrize("overrides", [{}, {"n_fft": 400, "lookahead_ms": 20}])
+def test_streaming_matches_offline_in_torch(overrides):
+    """Both streaming framings: PCM blocks as frame halves (n_fft = 2 hop) and general frames."""
+    m = make_random_student(2, **overrides)
     cfg = m.cfg
     x = torch.from_numpy(speechlike(1.3, seed=5))[None]
     T = x.shape[1]

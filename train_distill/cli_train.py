@@ -3,7 +3,7 @@
 Examples::
 
     anytalk-rt train --data teacher/ --out runs/default --epochs 20 --max-minutes 25
-    anytalk-rt train --data teacher/ --out runs/ll --lookahead-ms 40 --seed 1
+    anytalk-rt train --data teacher/ --out runs/ll --lookahead-ms 20 --seed 1
     anytalk-rt train --out runs/default --resume          # continue an interrupted run
     anytalk-rt train --config my.json --out runs/x        # JSON TrainConfig (CLI options win)
 """
@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, metavar="M",
                         help="wall-clock budget; the one-cycle schedule is compressed to fit")
     parser.add_argument("--lookahead-ms", type=int, metavar="L",
-                        help="student lookahead in ms, a multiple of 10 (default 80; 40 = low latency)")
+                        help="student lookahead in ms, a multiple of 10 (default 70; 20 = low latency)")
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, help="torch threads (default 1)")
     parser.add_argument("--batch", type=int, help="crops per step (default 128)")

@@ -280,9 +280,17 @@ class FrontEnd(nn.Module):
     def log_mel(self, frames: torch.Tensor) -> torch.Tensor:
         """Frames (B, T, n_fft) -> un-normalised log-mel (B, T, n_mels)."""
         h = self.half
-        a = frames[..., 1:h]
-        b = torch.flip(frames[..., h + 1:], dims=[-1])
-        s = torch.cat([a + b, frames[..., h:h + 1]], dim=-1)
+        return self.log_mel_folded(frames[..., 1:h], frames[..., h + 1:], frames[..., h:h + 1])
+
+    def log_mel_folded(self, a: torch.Tensor, c: torch.Tensor, mid: torch.Tensor) -> torch.Tensor:
+        """:meth:`log_mel` from a frame's pieces: samples ``1..N/2-1`` (``a``), ``N/2+1..N-1``
+        (``c``) and ``N/2`` (``mid``), each (B, T, .).
+
+        The streaming step slices these straight out of its PCM blocks when
+        ``n_fft == 2 * hop``, so no (T, n_fft) frame matrix is ever copied together.
+        """
+        b = torch.flip(c, dims=[-1])
+        s = torch.cat([a + b, mid], dim=-1)
         re = s @ self.cos_t
         im = (a - b) @ self.sin_t
         # the slice of the saved filterbank is constant-folded on export
@@ -444,10 +452,15 @@ class Student(nn.Module):
 
     def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Hidden (B, C, F) -> (physical feat (B,F,14,2), weights (B,F,N))."""
-        z = self.feat_head(h).transpose(1, 2)  # (B, F, 28) normalised features
-        f2b_in = torch.cat([z, h.transpose(1, 2)], dim=2) if self.cfg.feat2bs_skip else z
-        weights = torch.sigmoid(self.feat2bs(f2b_in))
-        feat = (z * self.feat_std).reshape(z.shape[0], z.shape[1], N_TALK, 2)
+        z = self.feat_head(h)  # (B, 28, F) normalised features
+        f2b_in = torch.cat([z, h], dim=1) if self.cfg.feat2bs_skip else z
+        # Feat2BS is a per-frame MLP (nn.Linear weights); applied as 1x1 convolutions on the
+        # channels-first sequence so onnxruntime fuses bias + activation into each conv.
+        l0, l2 = self.feat2bs[0], self.feat2bs[2]
+        hid = torch.relu(nn.functional.conv1d(f2b_in, l0.weight.unsqueeze(-1), l0.bias))
+        weights = torch.sigmoid(nn.functional.conv1d(hid, l2.weight.unsqueeze(-1), l2.bias)).transpose(1, 2)
+        zt = z.transpose(1, 2)
+        feat = (zt * self.feat_std).reshape(zt.shape[0], zt.shape[1], N_TALK, 2)
         return feat, weights
 
     def forward(self, pcm: torch.Tensor, n_frames: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -501,18 +514,24 @@ class StreamingStudent(nn.Module):
         """Zero states in :meth:`state_shapes` order."""
         return [torch.zeros(s) for s in self.state_shapes().values()]
 
+    def _frames(self, blocks: torch.Tensor) -> torch.Tensor:
+        """PCM blocks (1, k + n_parts - 1, hop) -> analysis frames (1, k, n_fft)."""
+        last = self.n_parts - 1
+        parts = [blocks[:, i:i - last, :] if i < last else blocks[:, i:, :] for i in range(self.n_parts)]
+        frames = torch.cat(parts, dim=2)  # (1, k, hist + hop)
+        return frames[:, :, self.offset:] if self.offset else frames
+
     def forward(self, pcm: torch.Tensor, state_pcm: torch.Tensor, *states: torch.Tensor):
         """One streaming step over ``k = pcm.shape[1] // hop`` frames (see class doc)."""
         s = self.student
         buf = torch.cat([state_pcm, pcm], dim=1)  # (1, hist + k*hop)
         blocks = buf.reshape(1, -1, self.hop)  # (1, k + n_parts - 1, hop)
-        last = self.n_parts - 1
-        parts = [blocks[:, i:i - last, :] if i < last else blocks[:, i:, :] for i in range(self.n_parts)]
-        frames = torch.cat(parts, dim=2)  # (1, k, hist + hop)
-        if self.offset:  # no no-op slice (a copy in onnxruntime) when n_fft = hist + hop
-            frames = frames[:, :, self.offset:]  # (1, k, n_fft)
         new_pcm = buf[:, -self.hist:]
-        h = s.project_in(s.frontend.log_mel(frames))
+        if self.n_parts == 2 and self.offset == 0:  # n_fft == 2 * hop: frame j = blocks j, j+1
+            lm = s.frontend.log_mel_folded(blocks[:, :-1, 1:], blocks[:, 1:, 1:], blocks[:, 1:, :1])
+        else:
+            lm = s.frontend.log_mel(self._frames(blocks))
+        h = s.project_in(lm)
         new_states = []
         for blk, cache in zip(s.blocks, states):
             h, c = blk.step(h, cache)
