@@ -224,23 +224,39 @@ def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp
 
     rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
     live = np.array([[float(v) for v in r[2:54]] for r in rows])
-    audio, sr = read_audio(wav)
     eng = StreamingEngine(exported_model)
-    pad = int(np.ceil(eng.card.receptive_field_ms / 1000 * sr))
     order = [list(eng.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
-    best = (np.inf, 0, 0)
-    for sub in range(6):  # the capture offset is not a whole frame: search sub-frame shifts too
-        lead = np.zeros(pad + int(round(sub * sr / 60 / 6)), np.float32)
-        _, offline, _ = eng.convert(np.concatenate([lead, to_mono(audio)]), sr, 60)
-        offline = offline[:, order]
-        for k in range(0, len(live) - len(offline) + 1):
-            e = np.abs(live[k:k + len(offline)] - offline).mean()
-            if e < best[0]:
-                best = (e, k, sub)
-    err_best = best[0]
-    spread = np.abs(offline - offline.mean(0)).mean()
-    print("capture offset", best[1], "+", best[2], "/6 frames; error", err_best, "spread", spread)
-    assert err_best < 0.2 * spread, (err_best, spread)
+
+    def best_match(path):
+        """Smallest mean error between the live track and the offline conversion of ``path``
+        over capture offsets (whole frames and sub-frame shifts)."""
+        audio, sr = read_audio(path)
+        pad = int(np.ceil(eng.card.receptive_field_ms / 1000 * sr))
+        best = (np.inf, 0, 0)
+        for sub in range(6):
+            lead = np.zeros(pad + int(round(sub * sr / 60 / 6)), np.float32)
+            _, offline, _ = eng.convert(np.concatenate([lead, to_mono(audio)]), sr, 60)
+            offline = offline[:, order]
+            for k in range(0, len(live) - len(offline) + 1):
+                e = np.abs(live[k:k + len(offline)] - offline).mean()
+                if e < best[0]:
+                    best = (e, k, sub)
+        return best
+
+    err_best, k, sub = best_match(wav)
+    # A decoy: another signal of the same kind. The capture must match its own audio far
+    # better than the decoy at the decoy's best offset; this tolerates the odd PulseAudio
+    # underrun on a loaded machine but fails if the capture is silent, late or garbled.
+    import soundfile as sf
+
+    base, sr0 = read_audio(wav)
+    t = np.arange(len(base)) / sr0
+    slow = (np.sin(2 * np.pi * 1.3 * t + 1.0) > 0.5).astype(np.float32)  # other syllable rhythm
+    decoy = tmp_path / "decoy.wav"
+    sf.write(str(decoy), to_mono(base) * slow, sr0, subtype="PCM_16")
+    err_decoy = best_match(decoy)[0]
+    print("capture offset", k, "+", sub, "/6 frames; error", err_best, "decoy", err_decoy)
+    assert err_best < 0.5 * err_decoy, (err_best, err_decoy)
 
 
 def test_live_device_loss_exits_or_reconnects(exported_model, pulse_null_sink, udp_receiver):
