@@ -37,7 +37,7 @@ _BIN_CHUNK = 0x004E4942
 
 def load_rig(spec: str | os.PathLike, landmark_vertices: str | os.PathLike | Sequence[int] | None = None
              ) -> Rig:
-    """Load a rig from ``"builtin"``, a ``.npz``, a ``.glb``/``.gltf`` file or an OBJ folder.
+    """Load a rig from ``"builtin"``, a ``.npz``, a ``.glb``/``.gltf``/``.vrm`` file or an OBJ folder.
 
     ``landmark_vertices`` (68 vertex ids, or a JSON file holding them) overrides the
     ids stored with the rig. Raises :class:`RigError` with a one-line message on bad input.
@@ -58,9 +58,13 @@ def load_rig(spec: str | os.PathLike, landmark_vertices: str | os.PathLike | Seq
             rig = Rig.load_npz(path)
         elif path.suffix.lower() in (".glb", ".gltf"):
             rig = load_gltf(path)
+        elif path.suffix.lower() == ".vrm":
+            from .vrm import load_vrm
+
+            return load_vrm(path, landmark_vertices)  # keeps the VRM expression rig type
         else:
             raise RigError(f"{path}: unknown rig format '{path.suffix}' "
-                           "(use .glb/.gltf, .npz, an OBJ folder or 'builtin')")
+                           "(use .glb/.gltf/.vrm, .npz, an OBJ folder or 'builtin')")
     if landmark_vertices is not None:
         rig = _with_landmarks(rig, landmark_vertices)
     return rig

@@ -50,14 +50,14 @@ makes ``L`` piecewise quadratic and C1. Two minimisers:
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 import weakref
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from .config import check_config_keys, config_to_dict
 from .errors import AnyTalkError
 from .landmarks import N_TALK, OPEN_PAIR_TALK, TALK_LANDMARKS
 
@@ -105,17 +105,12 @@ class SolverConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of every field."""
-        return dataclasses.asdict(self)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SolverConfig":
         """Build from :meth:`to_dict` output; unknown keys are an error."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise AnyTalkError(f"unknown solver config key(s): {', '.join(unknown)} "
-                               f"(known: {', '.join(sorted(known))})")
-        cfg = cls(**d)
+        cfg = cls(**check_config_keys(cls, d, "solver config"))
         cfg.validate()
         return cfg
 

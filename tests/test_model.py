@@ -16,7 +16,7 @@ from fixtures_model import make_random_student  # noqa: E402
 def test_config_roundtrip_and_unknown_keys():
     cfg = StudentConfig(lookahead_ms=40, dilations=[1, 2])
     assert StudentConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ModelError, match="unknown keys"):
+    with pytest.raises(ModelError, match="unknown key"):
         StudentConfig.from_dict({**cfg.to_dict(), "chanels": 3})
     with pytest.raises(ModelError, match="multiple of the hop"):
         StudentConfig.from_dict({**cfg.to_dict(), "lookahead_ms": 45})

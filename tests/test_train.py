@@ -36,7 +36,7 @@ def test_config_roundtrip_and_unknown_key(tmp_path):
     assert T.TrainConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(T.TrainError, match="unknown key"):
         T.TrainConfig.from_dict({"data": "d", "epoch": 3})
-    with pytest.raises(Exception, match="unknown augmentation"):
+    with pytest.raises(Exception, match="augmentation settings: unknown key"):
         T.TrainConfig.from_dict({"augment": {"p_nosie": 0.1}})
     with pytest.raises(T.TrainError, match="norm"):
         T.TrainConfig.from_dict({"norm": "huber"})

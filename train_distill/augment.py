@@ -39,6 +39,7 @@ import numpy as np
 from scipy import signal
 
 from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.config import check_config_keys, config_to_dict
 
 SR = 16000
 HOP = 160
@@ -85,15 +86,12 @@ class AugmentConfig:
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "AugmentConfig":
         """Build from a dict; unknown keys and probabilities outside [0, 1] are errors."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise AugmentConfigError(f"unknown augmentation setting(s) {unknown}; known: {sorted(names)}")
+        check_config_keys(cls, d, "augmentation settings", AugmentConfigError)
         kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in d.items()}
         cfg = cls(**kw)
         cfg.validate()

@@ -32,8 +32,6 @@ same zeros, produces the same frames.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
 import tempfile
@@ -47,6 +45,7 @@ from torch import nn
 
 from ..arkit import ARKIT_52
 from ..errors import ModelError
+from ..config import check_config_keys, config_to_dict
 
 CHECKPOINT_FORMAT = "anytalk-student"
 CHECKPOINT_VERSION = 2  # 2: the smoothing stage (version-1 checkpoints load with it off)
@@ -184,18 +183,12 @@ class StudentConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict of every field."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "StudentConfig":
         """Build a config from :meth:`to_dict` output; unknown keys are an error."""
-        if not isinstance(data, dict):
-            raise ModelError(f"student config must be a JSON object, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ModelError(f"student config: unknown keys {unknown} (known: {sorted(known)})")
-        cfg = cls(**data)
+        cfg = cls(**check_config_keys(cls, data, "student config", ModelError))
         cfg.dilations = [int(d) for d in cfg.dilations]
         cfg.shape_names = [str(n) for n in cfg.shape_names]
         if isinstance(cfg.smooth_sigma_frames, int) and not isinstance(cfg.smooth_sigma_frames, bool):

@@ -21,7 +21,6 @@ Run directory: ``config.json`` (resolved train + student + augmentation config, 
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -36,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import AnyTalkError
+from ..config import check_config_keys, config_to_dict
 from .augment import HOP, SR, AugmentConfig, Augmenter
 from .store import DatasetError
 
@@ -115,18 +115,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         """Build from a dict; unknown keys and bad values are a :class:`TrainError`."""
-        if not isinstance(d, dict):
-            raise TrainError(f"training config must be a JSON object, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise TrainError(f"training config: unknown key(s) {unknown}; known: {sorted(known)}")
-        cfg = cls(**d)
+        cfg = cls(**check_config_keys(cls, d, "training config", TrainError))
         cfg.validate()
         return cfg
 

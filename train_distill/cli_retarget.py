@@ -1,0 +1,90 @@
+"""``anytalk-rt retarget``: make a student model for a new character (glTF/GLB, VRM, OBJ folder, .npz).
+
+Examples::
+
+    anytalk-rt retarget --rig avatar.vrm --data sets/phonetic1600 --run runs/default --out models/avatar
+    anytalk-rt wav2csv speech.wav -o speech.csv --model models/avatar --format plain
+    anytalk-rt retarget --rig head.glb --write-map head_map.json   # name map only, no training
+
+The model folder gets ``model.onnx`` + ``model.json`` (card with the rig's own shape
+names), ``retarget_report.json`` and ``run/`` (the retargeted checkpoint).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import AnyTalkError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``anytalk-rt retarget``."""
+    parser.add_argument("--rig", required=True, metavar="CHAR",
+                        help="the character: .vrm, .glb/.gltf, .npz, an OBJ folder or 'builtin'")
+    parser.add_argument("--data", metavar="TEACHER_SET", help="teacher set whose feature tracks are re-solved")
+    parser.add_argument("--out", metavar="MODEL_DIR", help="folder for model.onnx + model.json")
+    parser.add_argument("--run", metavar="RUN",
+                        help="trained student run (folder with checkpoint.pt) whose Audio2Feat is kept")
+    parser.add_argument("--landmark-vertices", metavar="IDS.json",
+                        help="68 iBUG landmark vertex ids of the rig (JSON list)")
+    parser.add_argument("--minutes", type=float, default=4.0, metavar="M",
+                        help="time budget for fitting Feat2BS (default 4; solving/export come on top)")
+    parser.add_argument("--max-clips", type=int, default=None, help="use only the first N clips (quick tests)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--write-map", metavar="MAP.json",
+                        help="only write the automatic name map (rig name -> ARKit sources) for "
+                             "'wav2csv --map' and exit")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _write_map(rig, path: str) -> int:
+    import os
+
+    from ..runtime.namemap import auto_name_map
+
+    mapping, unmatched = auto_name_map(rig.names)
+    if not mapping:
+        raise AnyTalkError(f"{rig.source or rig.rig_id}: no shape name looks like an ARKit shape or a VRM "
+                           "preset; write the map by hand (docs/RETARGET.md) or retarget instead")
+    p = Path(path)
+    if not (p.parent if str(p.parent) else Path(".")).is_dir():
+        raise AnyTalkError(f"{p}: output folder does not exist; create it first")
+    tmp = p.with_name(f".{p.name}.tmp")
+    tmp.write_text(json.dumps(mapping, indent=2) + "\n")
+    os.replace(tmp, p)
+    print(f"wrote {p}: {len(mapping)} of {len(rig.names)} shapes mapped"
+          + (f"; unmatched: {', '.join(unmatched)}" if unmatched else ""), file=sys.stderr)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Retarget (or with ``--write-map`` only write the name map); returns the exit code."""
+    from ..rig_io import load_rig
+
+    rig = load_rig(args.rig, args.landmark_vertices)
+    if args.write_map:
+        return _write_map(rig, args.write_map)
+    if not args.data or not args.out:
+        raise AnyTalkError("retarget needs --data TEACHER_SET and --out MODEL_DIR (or --write-map MAP.json)")
+    if args.minutes < 0:
+        raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
+    from .retarget import RetargetConfig, retarget
+
+    cfg = RetargetConfig(minutes=args.minutes, seed=args.seed, threads=args.threads, max_clips=args.max_clips)
+    res = retarget(rig, args.data, args.out, args.run, cfg, progress=not args.no_progress,
+                   log=lambda s: print(s, file=sys.stderr, flush=True))
+    r = res.report
+    ph = r["phonetic"]
+
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.1f}%"
+
+    print(f"solved on the rig: closure {pct(ph['closure'])}, opening {pct(ph['opening'])}, "
+          f"silence {pct(ph['silence'])}; fit: {r['fit']['steps']} steps, held-out lip-gap corr "
+          f"{r['fit'].get('val_lip_gap_corr')}", file=sys.stderr)
+    print(f"wrote {res.onnx_path} (+ model.json, retarget_report.json) in {res.timings['total_s']:.0f} s",
+          file=sys.stderr)
+    return 0

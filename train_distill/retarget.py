@@ -1,0 +1,486 @@
+"""Retarget a trained student to a new rig on a CPU: re-solve the teacher features, refit Feat2BS.
+
+Audio2Feat predicts character-agnostic talk-landmark features (see
+:mod:`anytalk_rt.landmarks`), so a new character needs only a new Feat2BS:
+
+1. **Rig checks.** The rig needs 68 landmark vertices (its own, ``--landmark-vertices``
+   or the automatic dlib assignment) and at least one solved shape that opens the lips
+   (moves inner-lip landmark 66 away from 62); otherwise :class:`RigError` says why.
+2. **Solve.** Every clip's teacher features are solved on the new rig with the core
+   solver (:func:`anytalk_rt.solver.solve_features`) over its speech shapes only
+   (``rig.speech_mask()``; VRM rigs: the A/I/U/E/O expressions). The solver's unit is
+   scaled with the rig's mouth so that the paper's loss weights mean the same on a
+   face that fills the frame and on a full-body mesh where the mouth is tiny.
+3. **Report.** Shapes the solution never uses, landmark residuals (RMS per talk
+   landmark, in mouth widths) and the phonetic checks of the solved weights on the rig.
+   A rig whose lips cannot close (bilabial closure below :data:`CLOSURE_FLAG`) or open
+   is *flagged* in the report and on the console, never silently mis-fit.
+4. **Fit.** A new Feat2BS (same MLP layout as the run's) is fitted on (teacher features
+   -> solved weights) directly, no audio pass: a weight loss plus a landmark loss through
+   the rig's linear landmark model, under a time budget, with a progress bar.
+5. **Export.** The run's Audio2Feat (frozen, unchanged) plus the new Feat2BS is saved as
+   a run (``MODEL_DIR/run/checkpoint.pt``) and exported with
+   :func:`anytalk_rt.export.onnx_export.export_run` to ``MODEL_DIR/model.onnx`` +
+   ``model.json`` (card with the rig's own shape names and ``rig_id``), verified by its
+   streaming parity check. ``MODEL_DIR/retarget_report.json`` holds the report.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..errors import ModelError, RigError
+from ..landmarks import INNER_PAIR, TALK_LANDMARKS, RigLandmarks
+from ..rig import Rig
+
+#: A solved rig whose bilabial closure rate is below this is flagged "lips do not close".
+CLOSURE_FLAG = 0.90
+#: ... and one whose open-vowel opening rate is below this "mouth does not open".
+OPENING_FLAG = 0.90
+#: Smallest inner-lip opening (mouth widths) a shape at weight 1 must produce to count
+#: as mouth-opening.
+MIN_OPENING = 0.02
+#: A solved shape whose weight never exceeds this is reported as unused.
+UNUSED_BELOW = 0.02
+#: Names that mark eye/brow shapes on rigs without ARKit names (kept out of the solve).
+_NON_SPEECH_WORDS = ("eye", "blink", "brow", "wink", "look", "lid")
+
+
+@dataclass
+class RetargetConfig:
+    """Options of :func:`retarget`."""
+
+    minutes: float = 4.0
+    """Wall-clock budget for fitting Feat2BS (solving and export come on top)."""
+    max_steps: int = 6000
+    """Most optimiser steps of the fit."""
+    min_steps: int = 300
+    """Fewest optimiser steps, whatever the budget."""
+    batch: int = 2048
+    """Frames per optimiser step."""
+    lr: float = 3e-3
+    """Peak learning rate (AdamW, cosine decay)."""
+    landmark_weight: float = 4.0
+    """Weight of the landmark loss (MSE of the rig's talk + inner-lip landmarks, mouth
+    widths) next to the weight MSE."""
+    max_frames: int = 600_000
+    """Most training frames kept (a seeded random subset of the train split)."""
+    seed: int = 0
+    """Seed of the frame subset and the initialisation."""
+    threads: int = 1
+    """torch threads."""
+    max_clips: int | None = None
+    """Use only the first N clips of the teacher set (quick tests)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict of every field."""
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class SolvedSet:
+    """The teacher set solved on a rig: per clip features, weights and phones."""
+
+    ids: list[str]
+    splits: list[str]
+    feats: list[np.ndarray]
+    weights: list[np.ndarray]
+    phones: list[list[tuple[str, float, float]]]
+    fps: float
+    seconds: float
+
+
+@dataclass
+class RetargetResult:
+    """What :func:`retarget` wrote and measured."""
+
+    out_dir: Path
+    onnx_path: Path
+    report: dict[str, Any]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------- rig checks
+def ensure_landmarks(rig: Rig, progress: bool = False) -> tuple[Rig, str]:
+    """``rig`` with landmark vertices: its own, else the automatic dlib assignment.
+
+    Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"``; raises
+    :class:`RigError` naming the ways to provide them when neither works.
+    """
+    if rig.landmark_vertices is not None:
+        return rig, "given"
+    how = ("give 68 iBUG vertex ids with --landmark-vertices ids.json, 'landmark_vertices' in the "
+           "glTF mesh extras, or landmarks.json in an OBJ folder")
+    try:
+        from .auto_landmarks import auto_landmark_vertices
+        from .landmark_detect import get_detector
+
+        detector = get_detector("dlib")
+    except Exception as exc:  # dlib / predictor / renderer missing: say how to do it by hand
+        raise RigError(f"{rig.source or rig.rig_id}: rig has no landmark vertices and the automatic "
+                       f"assignment is unavailable ({str(exc).splitlines()[0][:120]}); {how}") from None
+    found = auto_landmark_vertices(rig, detector)
+    return dataclasses.replace(rig, landmark_vertices=found.ids), "auto (dlib)"
+
+
+def solve_mask(rig: Rig) -> np.ndarray:
+    """Shapes to solve: the rig's speech mask; on rigs without ARKit names, minus
+    shapes whose names say eye/brow/blink (they must not mimic mouth motion)."""
+    mask = rig.speech_mask().copy()
+    if not rig.arkit_coverage() and not hasattr(rig, "presets"):
+        for i, n in enumerate(rig.names):
+            if any(w in n.lower() for w in _NON_SPEECH_WORDS):
+                mask[i] = False
+    return mask
+
+
+def opening_per_shape(rl: RigLandmarks) -> np.ndarray:
+    """(N,) inner-lip opening (62 -> 66, mouth widths) each shape makes alone at weight 1."""
+    up, lo = INNER_PAIR
+    return (rl.basis[:, lo, 1] - rl.basis[:, up, 1]) / rl.width_px
+
+
+def check_rig(rig: Rig, rl: RigLandmarks, mask: np.ndarray) -> None:
+    """Refuse rigs that cannot speak: no solved shape opens the lips (RigError)."""
+    if not mask.any():
+        raise RigError(f"{rig.source or rig.rig_id}: rig has no speech shapes to solve (no mouth/jaw "
+                       "blendshapes or VRM A/I/U/E/O expressions); add them to the rig")
+    opening = opening_per_shape(rl)
+    if not np.any(opening[mask] > MIN_OPENING):
+        raise RigError(
+            f"{rig.source or rig.rig_id}: rig has no mouth-opening shape: none of its "
+            f"{int(mask.sum())} speech shape(s) moves the lower lip away from the upper lip "
+            f"(inner-lip landmarks 62/66) by {MIN_OPENING} mouth widths, so vowels cannot be "
+            "animated; add a jawOpen / mouth-open blendshape (or VRM 'A'/'aa' expression), or "
+            "check the landmark vertices")
+
+
+def solver_config(rl: RigLandmarks):
+    """Paper solver options with the unit scaled to this rig's mouth (see module doc)."""
+    from ..builtin import builtin_rig
+    from ..solver import SolverConfig
+
+    ref = RigLandmarks(builtin_rig())
+    ref_mouth = ref.width_px / float(max(ref.camera.width, ref.camera.height))
+    # unit_px = pixels per unit such that the mouth spans as many units as facecap's does.
+    return SolverConfig(unit_px=rl.width_px / ref_mouth, sigma=0.0)
+
+
+# ----------------------------------------------------------------------- solving
+def _read_clip_arrays(ts, cid: str) -> tuple[np.ndarray, list[tuple[str, float, float]]]:
+    """feat and phones of one clip without loading its audio (the solve needs neither)."""
+    path = ts.dir / ts.entry(cid)["file"]
+    from .store import DatasetError
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            feat = z["feat"].astype(np.float32)
+            phones = [(str(a), float(b), float(c))
+                      for a, b, c in zip(z["phone_labels"], z["phone_start"], z["phone_end"])]
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise DatasetError(f"{path}: cannot read clip ({exc}); rebuild it") from None
+    return feat, phones
+
+
+def solve_set(rl: RigLandmarks, ts, mask: np.ndarray, ids: Sequence[str], progress: bool = True
+              ) -> SolvedSet:
+    """Solve every clip's teacher features on ``rl``'s rig (speech shapes ``mask`` only)."""
+    from tqdm import tqdm
+
+    from ..solver import solve_features
+
+    cfg = solver_config(rl)
+    t0 = time.perf_counter()
+    out = SolvedSet([], [], [], [], [], float(ts.fps), 0.0)
+    for cid in tqdm(list(ids), desc="solve", unit="clip", disable=not progress, leave=False):
+        feat, phones = _read_clip_arrays(ts, cid)
+        res = solve_features(rl, feat, cfg, mask=mask)
+        out.ids.append(cid)
+        out.splits.append(str(ts.entry(cid).get("split", "train")))
+        out.feats.append(feat)
+        out.weights.append(res.raw_weights.astype(np.float32))
+        out.phones.append(phones)
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray) -> dict[str, Any]:
+    """Shapes never used, landmark residuals and phonetic checks of the solved weights."""
+    from .metrics import merge_reports, phonetic_report
+
+    W = np.concatenate(solved.weights)
+    F = np.concatenate(solved.feats)
+    peak = W.max(axis=0) if len(W) else np.zeros(rig.n_shapes)
+    fitted = rl.features(W)  # (M,14,2) mouth widths
+    res = np.linalg.norm(fitted - F, axis=2)  # (M,14)
+    talk_names = [f"lm{k}" for k in TALK_LANDMARKS]
+    i51, i57 = TALK_LANDMARKS.index(51), TALK_LANDMARKS.index(57)
+    # outer lip gap error (model - target, mouth widths): < 0 = mouth more closed than asked
+    gap_err = (F[:, i51, 1] - F[:, i57, 1]) - (fitted[:, i51, 1] - fitted[:, i57, 1])
+    reports = [phonetic_report(w, rig.names, ph, solved.fps, rig)
+               for w, ph in zip(solved.weights, solved.phones)]
+    phon = merge_reports(reports)
+    bil_err = []
+    for w, f, ph in zip(solved.weights, solved.feats, solved.phones):
+        for p, s, e in ph:
+            if p in ("P", "B", "M"):
+                k = min(max(int(round(0.5 * (s + e) * solved.fps)), 0), len(w) - 1)
+                g_fit = rl.features(w[k:k + 1])[0]
+                bil_err.append(float((g_fit[i51, 1] - g_fit[i57, 1]) - (f[k, i51, 1] - f[k, i57, 1])))
+    flags = []
+    clo, opn = phon["closure"].get("fraction"), phon["opening"].get("fraction")
+    if clo is not None and clo < CLOSURE_FLAG:
+        flags.append(f"lips do not close: only {100 * clo:.1f}% of P/B/M frames reach a closed inner-lip "
+                     f"gap on this rig (need >= {100 * CLOSURE_FLAG:.0f}%); add a mouthClose/lips-together "
+                     "shape or check the inner-lip landmark vertices 60-67")
+    if opn is not None and opn < OPENING_FLAG:
+        flags.append(f"mouth opens too little: only {100 * opn:.1f}% of open vowels reach a quarter of "
+                     "the jaw's opening on this rig")
+    solved_names = [n for n, m in zip(rig.names, mask) if m]
+    return {
+        "n_clips": len(solved.ids), "n_frames": int(len(W)), "solve_seconds": round(solved.seconds, 2),
+        "solved_shapes": solved_names,
+        "not_solved_shapes": [n for n, m in zip(rig.names, mask) if not m],
+        "unused_shapes": [n for n, m, p in zip(rig.names, mask, peak) if m and p < UNUSED_BELOW],
+        "shape_peak": {n: round(float(p), 4) for n, p, m in zip(rig.names, peak, mask) if m},
+        "landmark_rms": {n: round(float(np.sqrt(np.mean(res[:, k] ** 2))), 5) for k, n in enumerate(talk_names)},
+        "landmark_rms_all": round(float(np.sqrt(np.mean(res ** 2))), 5),
+        "landmark_p95": round(float(np.percentile(res, 95)), 5),
+        "lip_gap_error_mean": round(float(np.mean(gap_err)), 5),
+        "bilabial_lip_gap_residual": round(float(np.mean(bil_err)), 5) if bil_err else None,
+        "phonetic": _phon_summary(phon),
+        "flags": flags,
+    }
+
+
+def _phon_summary(r: dict) -> dict[str, Any]:
+    out = {k: r[k].get("fraction") for k in ("closure", "opening", "silence")}
+    out["n"] = {k: r[k]["n"] for k in ("closure", "opening", "silence")}
+    out["jerk_lip_gap"] = r["jerk"].get("lip_gap")
+    return out
+
+
+# ----------------------------------------------------------------------- fitting
+def _landmark_basis(rl: RigLandmarks) -> np.ndarray:
+    """(N, L*2) basis of the talk + inner-lip landmarks in mouth widths (for the fit loss)."""
+    ids = list(TALK_LANDMARKS) + list(range(60, 68))
+    return (rl.basis[:, ids, :] / rl.width_px).reshape(rl.basis.shape[0], -1)
+
+
+def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig,
+                progress: bool = True) -> tuple[Any, dict[str, Any]]:
+    """Fit a new Feat2BS MLP (source's layout) on (teacher features -> solved weights).
+
+    ``source`` is the run's :class:`~anytalk_rt.train_distill.model.Student`; its
+    ``feat_std`` normalises the features exactly as its Audio2Feat head does.
+    Returns ``(feat2bs nn.Sequential, fit stats)``.
+    """
+    import torch
+    from torch import nn
+    from tqdm import tqdm
+
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(int(cfg.threads), 1))
+    rng = np.random.default_rng(cfg.seed)
+    std = source.feat_std.detach().cpu().numpy().astype(np.float32).reshape(-1)
+    train = [i for i, s in enumerate(solved.splits) if s != "val"] or list(range(len(solved.ids)))
+    val = [i for i, s in enumerate(solved.splits) if s == "val"]
+    X = np.concatenate([solved.feats[i].reshape(len(solved.feats[i]), -1) for i in train]) / std
+    Y = np.concatenate([solved.weights[i] for i in train])
+    if len(X) > cfg.max_frames:
+        keep = np.sort(rng.choice(len(X), cfg.max_frames, replace=False))
+        X, Y = X[keep], Y[keep]
+    Xt, Yt = torch.from_numpy(X.astype(np.float32)), torch.from_numpy(Y.astype(np.float32))
+    B = torch.from_numpy(_landmark_basis(rl).astype(np.float32))  # (N, L*2)
+    n = Y.shape[1]
+    hidden = source.cfg.feat2bs_hidden
+    net = nn.Sequential(nn.Linear(Xt.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, n))
+    with torch.no_grad():
+        # Start where the run's Feat2BS reads the features; outputs start at the mean pose.
+        net[0].load_state_dict(source.feat2bs[0].state_dict())
+        net[2].weight.mul_(0.1)
+        mean = Yt.mean(0).clamp(1e-3, 1 - 1e-3)
+        net[2].bias.copy_(torch.log(mean / (1 - mean)))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+
+    def loss_fn(xb, yb):
+        pred = torch.sigmoid(net(xb))
+        lw = torch.mean((pred - yb) ** 2)
+        ll = torch.mean(((pred - yb) @ B) ** 2)
+        return lw + cfg.landmark_weight * ll, lw, ll
+
+    budget = max(cfg.minutes, 0.0) * 60.0
+    t0 = time.perf_counter()
+    steps, probe = cfg.max_steps, 20
+    bar = tqdm(total=steps, desc="fit Feat2BS", unit="step", disable=not progress, leave=False)
+    step, last = 0, (0.0, 0.0, 0.0)
+    while step < steps:
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = torch.from_numpy(rng.integers(0, len(Xt), cfg.batch))
+        loss, lw, ll = loss_fn(Xt[idx], Yt[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        last = (float(loss), float(lw), float(ll))
+        if step == probe:  # size the schedule to the budget from the measured step time
+            per = (time.perf_counter() - t0) / probe
+            steps = int(min(cfg.max_steps, max(cfg.min_steps, budget / max(per, 1e-6))))
+            bar.total = steps
+            bar.refresh()
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{last[0]:.2e}", refresh=False)
+    bar.close()
+    stats: dict[str, Any] = {"steps": step, "train_frames": int(len(Xt)), "fit_seconds":
+                             round(time.perf_counter() - t0, 2), "final_loss": last[0],
+                             "final_weight_mse": last[1], "final_landmark_mse": last[2]}
+    if val:
+        Xv = np.concatenate([solved.feats[i].reshape(len(solved.feats[i]), -1) for i in val]) / std
+        Yv = np.concatenate([solved.weights[i] for i in val])
+        with torch.no_grad():
+            pv = torch.sigmoid(net(torch.from_numpy(Xv.astype(np.float32)))).numpy()
+        g_pred, g_sol = rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv)
+        stats["val_weight_mse"] = float(np.mean((pv - Yv) ** 2))
+        stats["val_lip_gap_corr"] = _corr(g_pred, g_sol)
+    return net, stats
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    if np.std(a) < 1e-12 or np.std(b) < 1e-12:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+# ----------------------------------------------------------------------- assembling
+def retargeted_student(source, feat2bs, rig: Rig):
+    """A Student with ``source``'s Audio2Feat and ``feat2bs`` for ``rig``'s shapes."""
+    from .model import Student, StudentConfig
+
+    d = source.cfg.to_dict()
+    d.update(n_shapes=rig.n_shapes, shape_names=list(rig.names), rig_id=rig.rig_id)
+    model = Student(StudentConfig.from_dict(d))
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith("feat2bs.")}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("feat2bs.") for k in missing):
+        raise ModelError(f"retarget: run weights do not fit the student layout ({missing[:3]} {unexpected[:3]})")
+    model.feat2bs.load_state_dict(feat2bs.state_dict())
+    return model.eval()
+
+
+def load_source_run(run: str | os.PathLike | None):
+    """The run's student (checkpoint.pt in a run directory, or the file itself)."""
+    from .model import load_checkpoint
+
+    if run is None:
+        raise ModelError("retarget needs the trained student's run directory (its checkpoint.pt) for "
+                         "Audio2Feat: pass --run RUN (the run the built-in default model was exported "
+                         "from, or your own 'anytalk-rt train --out RUN')")
+    p = Path(run)
+    ckpt = p if p.is_file() else p / "checkpoint.pt"
+    model, cfg, extra = load_checkpoint(ckpt)
+    if cfg.feat2bs_skip:
+        raise ModelError(f"{ckpt}: this student's Feat2BS also reads Audio2Feat's hidden state "
+                         "(feat2bs_skip=true), so it cannot be refitted from features; retrain with "
+                         "feat2bs_skip=false")
+    return model, extra
+
+
+def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
+             run: str | os.PathLike | None, config: RetargetConfig | None = None,
+             progress: bool = True, log: Callable[[str], None] | None = None) -> RetargetResult:
+    """Retarget ``run``'s student to ``rig`` using the teacher set ``data_dir`` (module doc)."""
+    import torch
+
+    from ..export.onnx_export import export_run
+    from .model import save_checkpoint
+    from .store import TeacherSet
+
+    cfg = config or RetargetConfig()
+    say = log or (lambda s: None)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    if len(set(rig.names)) != len(rig.names):
+        dup = sorted({n for n in rig.names if rig.names.count(n) > 1})
+        raise RigError(f"{rig.source or rig.rig_id}: shape names must be distinct for a model card "
+                       f"(duplicates: {', '.join(dup[:5])}); rename them in the rig")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ModelError(f"{out}: exists and is not a folder; give a new or existing folder for the model")
+    source, extra = load_source_run(run)
+    ts = TeacherSet(data_dir)
+    ids = ts.ids()[: cfg.max_clips] if cfg.max_clips else ts.ids()
+    if not ids:
+        raise ModelError(f"{data_dir}: teacher set has no clips")
+    rig, lm_how = ensure_landmarks(rig, progress)
+    rl = RigLandmarks(rig)
+    mask = solve_mask(rig)
+    check_rig(rig, rl, mask)
+
+    t0 = time.perf_counter()
+    solved = solve_set(rl, ts, mask, ids, progress)
+    timings["solve_s"] = time.perf_counter() - t0
+    report = solve_report(rig, rl, solved, mask)
+    report.update(rig_id=rig.rig_id, rig_source=rig.source, n_shapes=rig.n_shapes,
+                  shape_names=list(rig.names), landmarks=lm_how, teacher_set=str(data_dir),
+                  run=str(run), config=cfg.to_dict())
+    say(f"solved {report['n_clips']} clips ({report['n_frames']} frames) in {timings['solve_s']:.1f} s; "
+        f"landmark RMS {report['landmark_rms_all']:.4f} mouth widths")
+    for f in report["flags"]:
+        say(f"warning: {f}")
+    if report["unused_shapes"]:
+        say(f"shapes never used: {', '.join(report['unused_shapes'])}")
+
+    t0 = time.perf_counter()
+    feat2bs, fit = fit_feat2bs(source, solved, rl, cfg, progress)
+    timings["fit_s"] = time.perf_counter() - t0
+    report["fit"] = fit
+    model = retargeted_student(source, feat2bs, rig)
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    run_dir = out / "run"
+    run_dir.mkdir(exist_ok=True)
+    save_checkpoint(run_dir / "checkpoint.pt", model,
+                    {"retargeted_from": str(run), "source_commit": extra.get("commit", "unknown"),
+                     "teacher_set": str(data_dir)})
+    (run_dir / "config.json").write_text(json.dumps(model.cfg.to_dict(), indent=2) + "\n")
+    summary = {"retarget": {"rig_id": rig.rig_id, "flags": report["flags"],
+                            "solved_phonetic": report["phonetic"],
+                            "landmark_rms_all": report["landmark_rms_all"],
+                            "val_lip_gap_corr": fit.get("val_lip_gap_corr"),
+                            "source_run": str(run)}}
+    _write_json(run_dir / "metrics.json", summary)
+    with torch.no_grad():
+        exp = export_run(run_dir, out / "model.onnx")
+    timings["export_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_all
+    report["export"] = {"onnx": str(exp.onnx_path), "card": str(exp.card_path),
+                        "parity_max_abs": exp.parity_max_abs, "size_bytes": exp.size_bytes}
+    report["timings"] = {k: round(v, 2) for k, v in timings.items()}
+    _write_json(out / "retarget_report.json", report)
+    return RetargetResult(out, exp.onnx_path, report, timings)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    os.replace(tmp, path)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
