@@ -29,8 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="built-in model variant: 'default' (<= 100 ms lookahead) or "
                              "'low' latency (20 ms lookahead); not with --model")
     parser.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
-    parser.add_argument("--format", choices=("llf", "plain", "json"), default="llf",
-                        help="llf: Live Link Face CSV (default); plain: time + ARKit columns; json")
+    parser.add_argument("--format", choices=("llf", "plain", "json"), default=None,
+                        help="llf: Live Link Face CSV (default for ARKit models); plain: time + one "
+                             "column per shape (default for models with the rig's own names); json")
+    parser.add_argument("--map", metavar="MAP.json", default=None,
+                        help="rename/mix an ARKit model's output into a rig's own shape names "
+                             "(target -> {ARKit source: weight}; see docs/RETARGET.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -102,6 +106,21 @@ def _model_path(args: argparse.Namespace) -> Path:
     return builtin_model_path("lowlatency" if args.lookahead == "low" else "default")
 
 
+def _format_for(requested: str | None, names: list[str]) -> str:
+    """The output format: as requested, else llf for ARKit names and plain for a rig's own."""
+    from anytalk_rt.errors import AnyTalkError
+
+    from .writers import is_arkit_model
+
+    arkit = is_arkit_model(names)
+    if requested is None:
+        return "llf" if arkit else "plain"
+    if requested == "llf" and not arkit:
+        raise AnyTalkError("--format llf writes the 52 ARKit columns, but this model's shapes are the rig's "
+                           f"own ({', '.join(names[:4])}...); use --format plain or json")
+    return requested
+
+
 def run(args: argparse.Namespace) -> int:
     """Convert every input; returns 0 if all converted, :data:`EXIT_FAILED` otherwise."""
     from tqdm import tqdm
@@ -110,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .audio_io import read_audio, to_mono
     from .engine import StreamingEngine
+    from .namemap import apply_name_map
     from .writers import FORMATS, write_curves
 
     if not (0 < args.fps <= 1000):
@@ -119,8 +139,16 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError("; ".join(problems) or "no input files given")
     model = _model_path(args)
     engine = StreamingEngine(model)  # a bad model stops everything (ModelError), before any output
-    outputs = plan_outputs(files, args.output, FORMATS[args.format], folder_given)
     names = list(engine.card.shape_names)
+    mapping = None
+    if args.map is not None:
+        from .namemap import load_name_map, map_matrix
+
+        mapping = load_name_map(args.map)
+        map_matrix(mapping, names)  # a map naming shapes the model lacks fails before any output
+        names = list(mapping)
+    fmt = _format_for(args.format, names)
+    outputs = plan_outputs(files, args.output, FORMATS[fmt], folder_given)
 
     failed = len(problems)
     for msg in problems:
@@ -132,8 +160,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             audio, sr = read_audio(src)
             times, weights, _feats = engine.convert(to_mono(audio), sr, args.fps)
+            if mapping is not None:
+                weights, _ = apply_name_map(weights, engine.card.shape_names, mapping)
             meta = {"source": src.name, "model": model.name, "duration_s": round(len(audio) / sr, 6)}
-            write_curves(dst, args.format, times, weights, names, args.fps, meta)
+            write_curves(dst, fmt, times, weights, names, args.fps, meta)
         except AnyTalkError as exc:
             failed += 1
             tqdm.write(f"error: {exc}", file=sys.stderr)

@@ -178,3 +178,26 @@ def test_cli_trains(train_teacher_set, tmp_path, capsys):
     assert "run:" in capsys.readouterr().out
     saved = json.loads((out / T.CONFIG_FILE).read_text())
     assert saved["train"]["seed"] == 3 and saved["student"]["lookahead_ms"] == 40
+
+
+def test_gap_term_penalises_an_under_open_mouth_more(train_teacher_set):
+    """The asymmetric lip-gap term: under-opening by d costs gap_asym times over-opening by d."""
+    import torch
+
+    rig = T.load_rig_for("facecap")
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    from anytalk_rt.arkit import ARKIT_52
+
+    cue = T.SealCue(rig, list(ARKIT_52))
+    jaw = list(ARKIT_52).index("jawOpen")
+    tw = torch.zeros(1, 1, 52)
+    tw[..., jaw] = 0.5
+    lo, hi = tw.clone(), tw.clone()
+    lo[..., jaw], hi[..., jaw] = 0.4, 0.6
+    d_lo = cue.gap(lo) - cue.gap(tw)
+    d_hi = cue.gap(hi) - cue.gap(tw)
+    assert float(d_lo) < 0 < float(d_hi)
+    cfg = T.TrainConfig(data="x", out="y", gap_weight=1.0, gap_asym=3.0)
+    cost = [float((1.0 + (cfg.gap_asym - 1.0) * (d < 0).float()) * d.square()) for d in (d_lo, d_hi)]
+    assert cost[0] == pytest.approx(3.0 * cost[1], rel=1e-3)

@@ -689,6 +689,7 @@ _DRIVER = r"""#!/usr/bin/env bash
 #   train       character-specific fine-tuning (train_csf.py) -> @NET_DIR@
 #   infer       one video per speech clip into BUNDLE/videos (pose @POSE@, face @FACE@, lip @LIP@),
 #               a log per clip in BUNDLE/logs; failures listed in BUNDLE/logs/failed.txt
+#               (exit status 1 when a clip failed; re-run to retry only the unfinished clips)
 # Environment: PYTHON (python), ACCELERATE (accelerate), SHARD/NSHARDS (split the clips over
 # several hosts by hand; or use 'anytalk-rt teacher anytalk-run' for a Ray fan-out).
 # One job per working copy: CsF's cache files collide across concurrent jobs.
@@ -723,7 +724,9 @@ case "$STEP" in static|preprocess|train|infer|all) ;; *) echo "run_csf.sh: unkno
 mkdir -p "$BUNDLE/logs" "$BUNDLE/videos"
 LOG="$BUNDLE/logs/run_csf.log"
 
-say() { echo "[$(date '+%F %T')] $*" | tee -a "$LOG" >&2; }
+say() {
+  if [ "$DRY" = 1 ]; then echo "# $*" >&2; else echo "[$(date '+%F %T')] $*" | tee -a "$LOG" >&2; fi
+}
 
 # run LOGFILE CMD...: print the exact command; execute it unless --dry-run, output to LOGFILE.
 run() {
@@ -731,7 +734,7 @@ run() {
   printf '%q ' "$@"; echo
   if [ "$DRY" = 1 ]; then return 0; fi
   { echo "[$(date '+%F %T')] $(printf '%q ' "$@")"; } >> "$logfile"
-  "$@" >> "$logfile" 2>&1
+  "$@" < /dev/null >> "$logfile" 2>&1  # stdin closed: ffmpeg & co. would eat the clip list
 }
 
 count() { find "$1" -maxdepth 1 -type f -name "$2" -size +0 2>/dev/null | wc -l | tr -d ' '; }
@@ -813,7 +816,7 @@ step_infer() {
   if [ "$DRY" = 0 ] && [ ! -s "$NET_DIR" ]; then say "infer: no $NET_DIR; run the train step first"; exit 1; fi
   local i=0 done=0 made=0 failed=0
   : > "$BUNDLE/logs/failed.txt.$SHARD"
-  while IFS=$'\t' read -r id audio output frames; do
+  while IFS=$'\t' read -r id audio output frames <&3; do
     [ -n "$id" ] || continue
     i=$((i + 1))
     [ $(( (i - 1) % NSHARDS )) = "$SHARD" ] || continue
@@ -832,9 +835,10 @@ step_infer() {
     failed=$((failed + 1))
     echo "$id" >> "$BUNDLE/logs/failed.txt.$SHARD"
     say "$id: FAILED (see $clog)"
-  done < "$BUNDLE/clips.tsv"
+  done 3< "$BUNDLE/clips.tsv"
   say "infer: $done already done, $made generated, $failed failed"
   cat "$BUNDLE"/logs/failed.txt.* > "$BUNDLE/logs/failed.txt" 2>/dev/null || true
+  [ "$failed" = 0 ]
 }
 
 case "$STEP" in

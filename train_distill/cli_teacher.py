@@ -3,6 +3,8 @@
     anytalk-rt teacher build --source phonetic --clips 1600 --out DIR [--engines piper,espeak,...]
                              [--voices SUBSTR,...] [--workers N] [--seed S] [--text FILE]
     anytalk-rt teacher build --source align --corpus DIR --out DIR
+    anytalk-rt teacher build --source video --videos DIR --rig R --out DIR
+    anytalk-rt teacher anytalk-bundle | anytalk-run | anytalk-ingest   (see cli_bundle.py)
     anytalk-rt teacher info DIR [--json]
     anytalk-rt teacher verify DIR
     anytalk-rt teacher plot DIR CLIP -o clip.png
@@ -24,8 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``teacher`` sub-commands."""
     sub = parser.add_subparsers(dest="teacher_cmd", metavar="ACTION")
     b = sub.add_parser("build", help="build (or resume) a teacher set")
-    b.add_argument("--source", choices=("phonetic", "align"), default="phonetic",
-                   help="phonetic: TTS with phone timings; align: real WAV+TXT via forced alignment")
+    b.add_argument("--source", choices=("phonetic", "align", "video"), default="phonetic",
+                   help="phonetic: TTS with phone timings; align: real WAV+TXT via forced alignment; "
+                        "video: frontal talking-head videos of the rig")
     b.add_argument("--clips", type=int, default=1600, help="number of clips (default 1600)")
     b.add_argument("--out", required=True, help="output set directory (re-run to resume)")
     b.add_argument("--engines", type=_csv, default=None,
@@ -37,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--seed", type=int, default=0, help="plan seed (default 0)")
     b.add_argument("--text", default=None, help="text file, one sentence per line (phonetic)")
     b.add_argument("--corpus", default=None, help="folder of WAV+TXT (or LibriSpeech) files (align)")
+    b.add_argument("--videos", default=None, help="folder of talking-head videos (video)")
+    b.add_argument("--rig", default="builtin", help="rig of the videos (video; default builtin)")
     b.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     i = sub.add_parser("info", help="summarise a teacher set")
     i.add_argument("dir")
@@ -48,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("dir")
     p.add_argument("clip")
     p.add_argument("-o", "--output", required=True, help="output image (.png)")
+    from . import cli_bundle
+
+    cli_bundle.add_parsers(sub)
     parser.set_defaults(_teacher_parser=parser)
 
 
@@ -60,6 +68,10 @@ def run(args: argparse.Namespace) -> int:
         return _info(args)
     if cmd == "verify":
         return _verify(args)
+    if cmd in ("anytalk-bundle", "anytalk-run", "anytalk-ingest"):
+        from . import cli_bundle
+
+        return cli_bundle.run(args)
     if cmd == "plot":
         from .plot import plot_clip
         from .store import TeacherSet
@@ -76,6 +88,8 @@ def _build(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise BuildError(f"--workers must be >= 1, got {args.workers}")
+    if args.source == "video":
+        return _build_video(args)
     if args.source == "align":
         if not args.corpus:
             raise BuildError("--source align needs --corpus DIR (a folder of WAV + TXT files)")
@@ -89,6 +103,19 @@ def _build(args: argparse.Namespace) -> int:
         print("error: no clip could be built (see the warnings above)", file=sys.stderr)
         return 2
     return 0
+
+
+def _build_video(args: argparse.Namespace) -> int:
+    from ..rig_io import load_rig
+    from .build import BuildError
+    from .video_teacher import build_video_set, find_videos
+
+    if not args.videos:
+        raise BuildError("--source video needs --videos DIR (a folder of talking-head videos)")
+    s = build_video_set(args.out, find_videos(args.videos), load_rig(args.rig), progress=not args.quiet)
+    for line in s.lines():
+        print(line)
+    return 0 if s.written or s.skipped else 2
 
 
 def set_info(path: str, checks: bool = True) -> dict:

@@ -18,7 +18,8 @@ from ..errors import AnyTalkError
 #: CLI option -> TrainConfig field, for options that map one to one.
 _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "max_minutes",
             "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
-            "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips"}
+            "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
+            "gap_weight": "gap_weight"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,6 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, help="crops per step (default 128)")
     parser.add_argument("--norm", choices=("mse", "l1"), help="loss distance (default mse)")
     parser.add_argument("--seal-weight", type=float, help="weight of the lip-sealing cue on P/B/M (default 0)")
+    parser.add_argument("--gap-weight", type=float,
+                        help="weight of the asymmetric inner-lip-gap term (default 0)")
+    parser.add_argument("--smooth-sigma", type=float, metavar="FRAMES",
+                        help="student's fixed causal smoothing, Gaussian sigma in 10 ms frames "
+                             "(default 1.0; 0 = off)")
+    parser.add_argument("--smooth-half-width", type=int, metavar="FRAMES",
+                        help="half-width of that smoothing kernel in frames (taps = 2*W+1; default 2)")
     parser.add_argument("--vel-weight", type=float, help="weight of the velocity-matching term (default 0)")
     parser.add_argument("--max-clips", type=int, help="use only the first N clips (quick tests)")
     parser.add_argument("--config", metavar="JSON", help="TrainConfig as JSON (a run's config.json works too)")
@@ -59,6 +67,10 @@ def resolve_config(args: argparse.Namespace):
             base[key] = v
     if args.no_progress:
         base["progress"] = False
+    for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width")):
+        v = getattr(args, opt, None)
+        if v is not None:
+            base["model"] = {**base.get("model", {}), key: v}
     cfg = TrainConfig.from_dict(base)
     if not cfg.data:
         raise TrainError("no teacher set given: pass --data DIR (a directory made by 'anytalk-rt teacher build')")

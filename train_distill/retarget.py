@@ -37,6 +37,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..config import check_config_keys, config_to_dict
 from ..errors import ModelError, RigError
 from ..landmarks import INNER_PAIR, TALK_LANDMARKS, RigLandmarks
 from ..rig import Rig
@@ -60,7 +61,7 @@ class RetargetConfig:
 
     minutes: float = 4.0
     """Wall-clock budget for fitting Feat2BS (solving and export come on top)."""
-    max_steps: int = 6000
+    max_steps: int = 20000
     """Most optimiser steps of the fit."""
     min_steps: int = 300
     """Fewest optimiser steps, whatever the budget."""
@@ -82,7 +83,12 @@ class RetargetConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of every field."""
-        return dataclasses.asdict(self)
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "RetargetConfig":
+        """Build from :meth:`to_dict` output; unknown keys are an error."""
+        return cls(**check_config_keys(cls, data, "retarget config", ModelError))
 
 
 @dataclass
@@ -96,6 +102,8 @@ class SolvedSet:
     phones: list[list[tuple[str, float, float]]]
     fps: float
     seconds: float
+    teacher_reports: list[dict] = field(default_factory=list)
+    """Phonetic reports of the set's own ``weights_resolved`` on its (built-in) rig."""
 
 
 @dataclass
@@ -109,7 +117,7 @@ class RetargetResult:
 
 
 # ----------------------------------------------------------------------- rig checks
-def ensure_landmarks(rig: Rig, progress: bool = False) -> tuple[Rig, str]:
+def ensure_landmarks(rig: Rig) -> tuple[Rig, str]:
     """``rig`` with landmark vertices: its own, else the automatic dlib assignment.
 
     Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"``; raises
@@ -163,6 +171,29 @@ def check_rig(rig: Rig, rl: RigLandmarks, mask: np.ndarray) -> None:
             "check the landmark vertices")
 
 
+@dataclass
+class _GeometricOpening(Rig):
+    """A rig whose mouth-opening shapes are found by geometry (for unnamed shapes)."""
+
+    opening_order: list[int] = field(default_factory=list)
+
+    def opening_shapes(self) -> list[int]:
+        """Shapes by decreasing inner-lip opening at weight 1."""
+        return list(self.opening_order)
+
+
+def measurement_rig(rig: Rig) -> Rig:
+    """``rig`` for the phonetic checks: as it is when its names identify a mouth-opening
+    shape, else a copy whose opening shapes are the ones that open the inner lips most
+    (the metrics' "jaw gap" is then that shape's gap at weight 1)."""
+    if rig.opening_shapes():
+        return rig
+    opening = opening_per_shape(RigLandmarks(rig))
+    order = [int(i) for i in np.argsort(-opening) if opening[i] > MIN_OPENING]
+    fields = {f.name: getattr(rig, f.name) for f in dataclasses.fields(Rig)}
+    return _GeometricOpening(**fields, opening_order=order)
+
+
 def solver_config(rl: RigLandmarks):
     """Paper solver options with the unit scaled to this rig's mouth (see module doc)."""
     from ..builtin import builtin_rig
@@ -175,19 +206,20 @@ def solver_config(rl: RigLandmarks):
 
 
 # ----------------------------------------------------------------------- solving
-def _read_clip_arrays(ts, cid: str) -> tuple[np.ndarray, list[tuple[str, float, float]]]:
-    """feat and phones of one clip without loading its audio (the solve needs neither)."""
+def _read_clip_arrays(ts, cid: str) -> tuple[np.ndarray, np.ndarray, list[tuple[str, float, float]]]:
+    """feat, weights_resolved and phones of one clip without loading its audio."""
     path = ts.dir / ts.entry(cid)["file"]
     from .store import DatasetError
 
     try:
         with np.load(path, allow_pickle=False) as z:
             feat = z["feat"].astype(np.float32)
+            resolved = z["weights_resolved"].astype(np.float32)
             phones = [(str(a), float(b), float(c))
                       for a, b, c in zip(z["phone_labels"], z["phone_start"], z["phone_end"])]
     except (OSError, ValueError, KeyError, EOFError) as exc:
         raise DatasetError(f"{path}: cannot read clip ({exc}); rebuild it") from None
-    return feat, phones
+    return feat, resolved, phones
 
 
 def solve_set(rl: RigLandmarks, ts, mask: np.ndarray, ids: Sequence[str], progress: bool = True
@@ -196,13 +228,21 @@ def solve_set(rl: RigLandmarks, ts, mask: np.ndarray, ids: Sequence[str], progre
     from tqdm import tqdm
 
     from ..solver import solve_features
+    from .metrics import phonetic_report
 
     cfg = solver_config(rl)
     t0 = time.perf_counter()
     out = SolvedSet([], [], [], [], [], float(ts.fps), 0.0)
+    base = None
+    if ts.rig_id == "facecap":  # the teacher's own rates on its rig, to judge the new rig's
+        from ..builtin import builtin_rig
+
+        base = builtin_rig()
     for cid in tqdm(list(ids), desc="solve", unit="clip", disable=not progress, leave=False):
-        feat, phones = _read_clip_arrays(ts, cid)
+        feat, resolved, phones = _read_clip_arrays(ts, cid)
         res = solve_features(rl, feat, cfg, mask=mask)
+        if base is not None:
+            out.teacher_reports.append(phonetic_report(resolved, ts.shape_names, phones, float(ts.fps), base))
         out.ids.append(cid)
         out.splits.append(str(ts.entry(cid).get("split", "train")))
         out.feats.append(feat)
@@ -225,7 +265,8 @@ def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray
     i51, i57 = TALK_LANDMARKS.index(51), TALK_LANDMARKS.index(57)
     # outer lip gap error (model - target, mouth widths): < 0 = mouth more closed than asked
     gap_err = (F[:, i51, 1] - F[:, i57, 1]) - (fitted[:, i51, 1] - fitted[:, i57, 1])
-    reports = [phonetic_report(w, rig.names, ph, solved.fps, rig)
+    mrig = measurement_rig(rig)
+    reports = [phonetic_report(w, rig.names, ph, solved.fps, mrig)
                for w, ph in zip(solved.weights, solved.phones)]
     phon = merge_reports(reports)
     bil_err = []
@@ -235,13 +276,18 @@ def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray
                 k = min(max(int(round(0.5 * (s + e) * solved.fps)), 0), len(w) - 1)
                 g_fit = rl.features(w[k:k + 1])[0]
                 bil_err.append(float((g_fit[i51, 1] - g_fit[i57, 1]) - (f[k, i51, 1] - f[k, i57, 1])))
+    ref = _teacher_phonetic(solved)
     flags = []
     clo, opn = phon["closure"].get("fraction"), phon["opening"].get("fraction")
-    if clo is not None and clo < CLOSURE_FLAG:
+    # Flag what the rig cannot do, not what the teacher did not do: compare with the teacher's
+    # own rate on its rig where that is known.
+    ref_clo = ref.get("closure") if ref else None
+    ref_opn = ref.get("opening") if ref else None
+    if clo is not None and clo < min(CLOSURE_FLAG, (ref_clo or 1.0) - 0.05):
         flags.append(f"lips do not close: only {100 * clo:.1f}% of P/B/M frames reach a closed inner-lip "
                      f"gap on this rig (need >= {100 * CLOSURE_FLAG:.0f}%); add a mouthClose/lips-together "
                      "shape or check the inner-lip landmark vertices 60-67")
-    if opn is not None and opn < OPENING_FLAG:
+    if opn is not None and opn < min(OPENING_FLAG, (ref_opn or 1.0) - 0.05):
         flags.append(f"mouth opens too little: only {100 * opn:.1f}% of open vowels reach a quarter of "
                      "the jaw's opening on this rig")
     solved_names = [n for n, m in zip(rig.names, mask) if m]
@@ -257,8 +303,16 @@ def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray
         "lip_gap_error_mean": round(float(np.mean(gap_err)), 5),
         "bilabial_lip_gap_residual": round(float(np.mean(bil_err)), 5) if bil_err else None,
         "phonetic": _phon_summary(phon),
+        "teacher_phonetic": ref,
         "flags": flags,
     }
+
+
+def _teacher_phonetic(solved: SolvedSet) -> dict[str, Any] | None:
+    """Phonetic checks of the set's own re-solved weights on its rig (built-in sets only)."""
+    from .metrics import merge_reports
+
+    return _phon_summary(merge_reports(solved.teacher_reports)) if solved.teacher_reports else None
 
 
 def _phon_summary(r: dict) -> dict[str, Any]:
@@ -332,7 +386,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         loss.backward()
         opt.step()
         step += 1
-        last = (float(loss), float(lw), float(ll))
+        last = (loss.item(), lw.item(), ll.item())
         if step == probe:  # size the schedule to the budget from the measured step time
             per = (time.perf_counter() - t0) / probe
             steps = int(min(cfg.max_steps, max(cfg.min_steps, budget / max(per, 1e-6))))
@@ -400,8 +454,6 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
              run: str | os.PathLike | None, config: RetargetConfig | None = None,
              progress: bool = True, log: Callable[[str], None] | None = None) -> RetargetResult:
     """Retarget ``run``'s student to ``rig`` using the teacher set ``data_dir`` (module doc)."""
-    import torch
-
     from ..export.onnx_export import export_run
     from .model import save_checkpoint
     from .store import TeacherSet
@@ -422,7 +474,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     ids = ts.ids()[: cfg.max_clips] if cfg.max_clips else ts.ids()
     if not ids:
         raise ModelError(f"{data_dir}: teacher set has no clips")
-    rig, lm_how = ensure_landmarks(rig, progress)
+    rig, lm_how = ensure_landmarks(rig)
     rl = RigLandmarks(rig)
     mask = solve_mask(rig)
     check_rig(rig, rl, mask)
@@ -454,15 +506,14 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     save_checkpoint(run_dir / "checkpoint.pt", model,
                     {"retargeted_from": str(run), "source_commit": extra.get("commit", "unknown"),
                      "teacher_set": str(data_dir)})
-    (run_dir / "config.json").write_text(json.dumps(model.cfg.to_dict(), indent=2) + "\n")
+    _write_json(run_dir / "config.json", model.cfg.to_dict())
     summary = {"retarget": {"rig_id": rig.rig_id, "flags": report["flags"],
                             "solved_phonetic": report["phonetic"],
                             "landmark_rms_all": report["landmark_rms_all"],
                             "val_lip_gap_corr": fit.get("val_lip_gap_corr"),
                             "source_run": str(run)}}
     _write_json(run_dir / "metrics.json", summary)
-    with torch.no_grad():
-        exp = export_run(run_dir, out / "model.onnx")
+    exp = export_run(run_dir, out / "model.onnx")
     timings["export_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
     report["export"] = {"onnx": str(exp.onnx_path), "card": str(exp.card_path),

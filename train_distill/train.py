@@ -89,6 +89,13 @@ class TrainConfig:
     """Distance for both losses: ``mse`` or ``l1``."""
     seal_weight: float = 0.0
     """Weight of the sealing cue on P/B/M frames (0 = off; needs the set's rig)."""
+    gap_weight: float = 0.0
+    """Weight of an asymmetric inner-lip-gap term on every frame (0 = off; needs the set's
+    rig): (gap_student - gap_teacher)^2 in jaw-gap units, times ``gap_asym`` where the
+    student's mouth is less open than the teacher's — the solver's w_asym idea, against
+    MSE's habit of under-shooting vowel peaks."""
+    gap_asym: float = 3.0
+    """Factor on the lip-gap term where the student's mouth is less open (paper's w_asym)."""
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
@@ -210,13 +217,17 @@ class SealCue:
         self.g = torch.tensor(g[1:] - g[0], dtype=torch.float32)
         self.margin = margin
 
+    def gap(self, weights):
+        """Inner-lip gap (jaw-gap units) of weights (..., N) as a torch tensor (...)."""
+        return self.g0 + weights @ self.g
+
     def __call__(self, weights, mask):
         """Cue for weights (B,F,N) and a bool mask (B,F) of bilabial frames."""
         import torch
 
         if not bool(mask.any()):
             return weights.sum() * 0.0
-        gap = self.g0 + weights[mask] @ self.g
+        gap = self.gap(weights[mask])
         return torch.relu(gap - self.margin).square().mean()
 
 
@@ -431,6 +442,10 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
     if cfg.vel_weight > 0:
         lv = distance(pw[:, 1:] - pw[:, :-1], tw[:, 1:] - tw[:, :-1], cfg.norm)
         total = total + cfg.vel_weight * cfg.recon_weight * lv
+    if seal is not None and cfg.gap_weight > 0:
+        d = seal.gap(pw) - seal.gap(tw)
+        asym = 1.0 + (cfg.gap_asym - 1.0) * (d < 0).to(d.dtype)
+        total = total + cfg.gap_weight * (asym * d.square()).mean()
     ls = None
     if seal is not None and cfg.seal_weight > 0:
         ls = seal(pw, torch.from_numpy(batch.bilabial))
@@ -483,9 +498,10 @@ def train(config: TrainConfig, resume: bool = False,
     scfg = student_config(data, config)
     model = Student(scfg)
     rig = load_rig_for(data.rig_id)
-    seal = SealCue(rig, data.shape_names) if (config.seal_weight > 0 and rig is not None) else None
-    if config.seal_weight > 0 and rig is None:
-        raise TrainError(f"seal_weight > 0 needs the rig of the set (rig_id {data.rig_id!r}); "
+    needs_rig = config.seal_weight > 0 or config.gap_weight > 0
+    seal = SealCue(rig, data.shape_names) if (needs_rig and rig is not None) else None
+    if needs_rig and rig is None:
+        raise TrainError(f"seal_weight/gap_weight > 0 need the rig of the set (rig_id {data.rig_id!r}); "
                          "only the built-in 'facecap' rig is known to training")
 
     crop = int(round(config.crop_s * 100))

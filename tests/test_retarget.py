@@ -1,0 +1,219 @@
+"""Retargeting the student to a new rig, the rig checks and runtime name maps."""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from anytalk_rt.errors import ModelError, RigError
+from anytalk_rt.landmarks import RigLandmarks
+from fixtures_retarget import rig_subset, write_vrm
+
+NO_OPENING = ["Smile", "Frown", "Wide", "LipsPress", "Jaw_Fwd", "CheekBlow", "Blink", "Brows_Up"]
+
+
+# ------------------------------------------------------------------ rig checks
+def test_rig_without_mouth_opening_is_refused(second_rig, tiny_teacher_set, random_run, tmp_path):
+    from anytalk_rt.train_distill.retarget import retarget
+
+    rig = rig_subset(second_rig, NO_OPENING, rig_id="noopen")
+    with pytest.raises(RigError, match="no mouth-opening shape.*lower lip") as exc:
+        retarget(rig, tiny_teacher_set, tmp_path / "m", random_run, progress=False)
+    assert "\n" not in str(exc.value)
+    assert not (tmp_path / "m").exists()  # refused before anything was written
+
+
+def test_rig_that_cannot_close_lips_is_flagged(second_rig, tiny_teacher_set):
+    from anytalk_rt.train_distill.retarget import solve_mask, solve_report, solve_set
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    keep = [n for n in second_rig.names if n not in ("lipsClosed", "LipsRollIn", "ChinRaise")]
+    rig = rig_subset(second_rig, keep, neutral_offset={"Mouth_Open": 0.5}, rig_id="agape")
+    ts = TeacherSet(tiny_teacher_set)
+    rl = RigLandmarks(rig)
+    mask = solve_mask(rig)
+    rep = solve_report(rig, rl, solve_set(rl, ts, mask, ts.ids()[:6], progress=False), mask)
+    assert any(f.startswith("lips do not close") for f in rep["flags"]), rep["flags"]
+    assert rep["bilabial_lip_gap_residual"] > 0.01  # outer lips stay more open than the teacher asks
+
+
+def test_solve_report_lists_unused_and_unsolved_shapes(retargeted_pair):
+    _ref, _tgt, _rr, rep = retargeted_pair
+    assert set(rep["not_solved_shapes"]) == {"Blink", "Brows_Up"}  # eye/brow names stay out
+    assert "Mouth_Open" in rep["solved_shapes"] and "Mouth_Open" not in rep["unused_shapes"]
+    assert set(rep["unused_shapes"]) <= set(rep["solved_shapes"])
+    assert rep["landmark_rms_all"] < 0.02  # mouth widths
+    assert rep["flags"] == []
+    assert rep["phonetic"]["closure"] >= 0.95
+    assert rep["fit"]["steps"] == 1500 and rep["fit"]["val_lip_gap_corr"] >= 0.95  # held-out teacher features
+
+
+# ------------------------------------------------------------------ retarget end to end
+def test_retargeted_model_card_uses_the_rigs_names(retargeted_pair, second_rig):
+    from anytalk_rt.modelcard import ModelCard
+
+    _ref, tgt, _rr, rep = retargeted_pair
+    card = ModelCard.load(tgt / "model.json")
+    assert card.shape_names == second_rig.names and card.rig_id == second_rig.rig_id
+    assert (tgt / "model.onnx").is_file() and (tgt / "run" / "checkpoint.pt").is_file()
+    saved = json.loads((tgt / "retarget_report.json").read_text())
+    assert saved["shape_names"] == second_rig.names and max(saved["export"]["parity_max_abs"].values()) < 1e-4
+    assert card.metrics["retarget"]["rig_id"] == second_rig.rig_id
+
+
+def test_lip_gap_on_new_rig_tracks_reference_on_held_out_audio(retargeted_pair, tiny_teacher_set,
+                                                                builtin_rig, second_rig):
+    """Both models share Audio2Feat; each Feat2BS was fitted on its own rig's solve."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    ref, tgt, _rr, _tr = retargeted_pair
+    ts = TeacherSet(tiny_teacher_set)
+    val = ts.ids("val")
+    assert val, "the tiny set has held-out clips"
+    e_ref, e_tgt = StreamingEngine(ref), StreamingEngine(tgt)
+    rl_ref, rl_tgt = RigLandmarks(builtin_rig), RigLandmarks(second_rig)
+    g_ref, g_tgt = [], []
+    for cid in val:
+        audio = ts.clip(cid).audio
+        fr_ref, fr_tgt = e_ref.frames(audio, 16000), e_tgt.frames(audio, 16000)
+        np.testing.assert_allclose(fr_ref.feat, fr_tgt.feat, atol=1e-5)  # same Audio2Feat
+        g_ref.append(rl_ref.inner_lip_gap(fr_ref.weights))
+        g_tgt.append(rl_tgt.inner_lip_gap(fr_tgt.weights))
+    corr = np.corrcoef(np.concatenate(g_ref), np.concatenate(g_tgt))[0, 1]
+    assert corr >= 0.9, corr
+
+
+def test_retarget_needs_a_run(second_rig, tiny_teacher_set, tmp_path):
+    from anytalk_rt.train_distill.retarget import retarget
+
+    with pytest.raises(ModelError, match="--run RUN"):
+        retarget(second_rig, tiny_teacher_set, tmp_path / "m", None, progress=False)
+
+
+def test_retarget_a_vrm_solves_over_its_groups(second_rig, tiny_teacher_set, tmp_path):
+    from anytalk_rt.rig_io import load_rig
+    from anytalk_rt.train_distill.retarget import check_rig, solve_mask, solve_report, solve_set
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    rig = load_rig(write_vrm(tmp_path / "av.vrm", second_rig, "1.0"))
+    rl = RigLandmarks(rig)
+    mask = solve_mask(rig)
+    check_rig(rig, rl, mask)
+    ts = TeacherSet(tiny_teacher_set)
+    rep = solve_report(rig, rl, solve_set(rl, ts, mask, ts.ids()[:4], progress=False), mask)
+    assert rep["solved_shapes"] == ["aa", "ih", "ou", "ee", "oh"] and rep["not_solved_shapes"] == ["blink"]
+    assert rep["phonetic"]["opening"] >= 0.8 and rep["phonetic"]["closure"] >= 0.9
+
+
+# ------------------------------------------------------------------ runtime
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "anytalk_rt", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_wav2csv_with_model_dir_writes_rig_names(retargeted_pair, tiny_teacher_set, tmp_path, second_rig):
+    import soundfile as sf
+
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    _ref, tgt, _rr, _tr = retargeted_pair
+    ts = TeacherSet(tiny_teacher_set)
+    wav = tmp_path / "a.wav"
+    sf.write(wav, ts.clip(ts.ids("val")[0]).audio, 16000)
+    r = _cli("wav2csv", wav, "-o", tmp_path / "a.csv", "--model", tgt, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.reader((tmp_path / "a.csv").open()))
+    assert rows[0] == ["time"] + second_rig.names  # plain is the default for non-ARKit models
+    r = _cli("wav2csv", wav, "-o", tmp_path / "b.csv", "--model", tgt, "--format", "llf")
+    assert r.returncode == 2 and "use --format plain" in r.stderr and not (tmp_path / "b.csv").exists()
+
+
+def test_name_map_applies_to_arkit_model_output(exported_model, tmp_path):
+    import soundfile as sf
+
+    from anytalk_rt.export.onnx_export import speech_like_signal
+
+    wav = tmp_path / "s.wav"
+    sf.write(wav, speech_like_signal(1.5), 16000)
+    mp = tmp_path / "map.json"
+    mp.write_text(json.dumps({"MTH_Open": {"jawOpen": 1.0}, "Smile": {"mouthSmile_L": 0.5, "MouthSmileRight": 0.5},
+                              "Blink_L": "eyeBlinkLeft"}))
+    assert _cli("wav2csv", wav, "-o", tmp_path / "src.csv", "--model", exported_model, "--format", "plain",
+                "--no-progress").returncode == 0
+    r = _cli("wav2csv", wav, "-o", tmp_path / "m.csv", "--model", exported_model, "--map", mp, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    src = list(csv.DictReader((tmp_path / "src.csv").open()))
+    got = list(csv.DictReader((tmp_path / "m.csv").open()))
+    assert list(got[0]) == ["time", "MTH_Open", "Smile", "Blink_L"]
+    for a, b in zip(src, got):
+        assert float(b["MTH_Open"]) == pytest.approx(float(a["jawOpen"]), abs=2e-6)
+        want = 0.5 * float(a["mouthSmileLeft"]) + 0.5 * float(a["mouthSmileRight"])
+        assert float(b["Smile"]) == pytest.approx(want, abs=2e-6)
+    mp.write_text(json.dumps({"X": {"notAShape": 1.0}}))
+    r = _cli("wav2csv", wav, "-o", tmp_path / "x.csv", "--model", exported_model, "--map", mp)
+    assert r.returncode == 2 and "not an ARKit blendshape" in r.stderr
+
+
+def test_auto_name_map_matches_common_spellings():
+    from anytalk_rt.runtime.namemap import apply_name_map, auto_name_map
+
+    mapping, unmatched = auto_name_map(["JawOpen", "mouthSmile_L", "A", "oh", "Blink_R", "Tail_Wag"])
+    assert mapping["JawOpen"] == {"jawOpen": 1.0} and mapping["mouthSmile_L"] == {"mouthSmileLeft": 1.0}
+    assert mapping["A"] == {"jawOpen": 1.0} and "mouthFunnel" in mapping["oh"]
+    assert mapping["Blink_R"] == {"eyeBlinkRight": 1.0} and unmatched == ["Tail_Wag"]
+    from anytalk_rt.arkit import ARKIT_52
+
+    w = np.zeros((2, 52), np.float32)
+    w[1, ARKIT_52.index("jawOpen")] = 0.7
+    out, names = apply_name_map(w, list(ARKIT_52), mapping)
+    assert names[:3] == ["JawOpen", "mouthSmile_L", "A"] and out[1, 0] == pytest.approx(0.7)
+    assert out[0].max() == 0.0
+
+
+def test_cli_write_map(tmp_path, second_rig):
+    vrm = write_vrm(tmp_path / "av.vrm", second_rig, "0.x")
+    r = _cli("retarget", "--rig", vrm, "--write-map", tmp_path / "map.json")
+    assert r.returncode == 0, r.stderr
+    mapping = json.loads((tmp_path / "map.json").read_text())
+    assert set(mapping) == {"A", "I", "U", "E", "O", "Blink"}
+    r = _cli("retarget", "--rig", vrm)
+    assert r.returncode == 2 and "--data" in r.stderr
+
+
+def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):
+    import dataclasses
+
+    from anytalk_rt.train_distill.retarget import ensure_landmarks
+
+    bare = dataclasses.replace(second_rig, landmark_vertices=None)
+    try:
+        import dlib  # noqa: F401
+    except ImportError:
+        with pytest.raises(RigError, match="--landmark-vertices"):
+            ensure_landmarks(bare)
+        return
+    rig, how = ensure_landmarks(bare)
+    assert how == "auto (dlib)"
+    a, b = RigLandmarks(second_rig), RigLandmarks(rig)
+    err = np.linalg.norm(a.base[48:68] - b.base[48:68], axis=1) / a.width_px
+    assert err.max() < 0.12  # every lip landmark within 12% of the mouth width of the true vertex
+
+
+def test_unnamed_rig_gets_geometric_opening_for_the_checks(second_rig):
+    from anytalk_rt.rig import Rig
+    from anytalk_rt.train_distill.metrics import jaw_gap
+    from anytalk_rt.train_distill.retarget import measurement_rig
+
+    anon = Rig(neutral=second_rig.neutral, deltas=second_rig.deltas,
+               names=[f"k{i:02d}" for i in range(second_rig.n_shapes)], faces=second_rig.faces,
+               landmark_vertices=second_rig.landmark_vertices, rig_id="anon")
+    assert anon.opening_shapes() == []
+    m = measurement_rig(anon)
+    assert m.opening_shapes()[0] == second_rig.names.index("Mouth_Open")
+    assert jaw_gap(m) == pytest.approx(jaw_gap(second_rig), rel=1e-6)
+    assert measurement_rig(second_rig) is second_rig
