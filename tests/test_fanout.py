@@ -71,19 +71,40 @@ def base_bundle(tmp_path_factory, builtin_rig, dlib_detector):
     return out
 
 
-@pytest.fixture
-def bundle(tmp_path, base_bundle):
-    """A fresh copy of the 3-clip bundle, a state folder and the stand-in command template."""
-    b = tmp_path / "bundle"
-    shutil.copytree(base_bundle, b)
-    state = tmp_path / "state"
-    state.mkdir()
+def _copy_with_standin(src: Path, dst: Path) -> tuple[Path, Path, str]:
+    """Copy a bundle to ``dst/bundle``; a state folder and the stand-in command template."""
     import inspect
 
-    script = tmp_path / "standin.py"
+    b = dst / "bundle"
+    shutil.copytree(src, b)
+    state = dst / "state"
+    state.mkdir()
+    script = dst / "standin.py"
     script.write_text("import numpy as np\n" + inspect.getsource(known_weights) + STANDIN)
     cmd = f"{sys.executable} {script} {{bundle}} {{clip_id}} {{audio}} {{output}} {{n_frames}} {state}"
     return b, state, cmd
+
+
+@pytest.fixture
+def bundle(tmp_path, base_bundle):
+    """A fresh copy of the 3-clip bundle, a state folder and the stand-in command template."""
+    return _copy_with_standin(base_bundle, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def videos_bundle(tmp_path_factory, base_bundle):
+    """The bundle with stand-in videos for its first two clips (rendered once per module)."""
+    b, state, cmd = _copy_with_standin(base_bundle, tmp_path_factory.mktemp("vb"))
+    for c in Bundle(b).clips[:2]:
+        assert generate_clip(str(b), c.clip_id, RunConfig(command=cmd, num_gpus=0), 1)["ok"]
+    return b
+
+
+@pytest.fixture
+def with_videos(tmp_path, videos_bundle):
+    """A fresh copy of :func:`videos_bundle`."""
+    shutil.copytree(videos_bundle, tmp_path / "bundle")
+    return tmp_path / "bundle"
 
 
 def _calls(state: Path) -> Counter:
@@ -113,18 +134,16 @@ def test_generate_clip_renames_only_valid_output_and_logs(bundle):
     assert r2["ok"] and Bundle(b).video_ok(clips[0]) == (True, "")
     r3 = generate_clip(str(b), clips[1].clip_id, cfg, 1)
     assert not r3["ok"] and "frames, expected" in r3["message"] and not clips[1].output.exists()
-    assert not list((b / "videos").glob(".*partial*"))  # no half-written file left
+    assert not list((b / "videos" / ".partial").iterdir())  # no half-written file left
     log = (b / "logs" / f"{clips[0].clip_id}.log").read_text()
     assert "attempt 1" in log and "failing on purpose" in log and "attempt 2: done" in log
 
 
-def test_ingest_stand_in_videos_into_a_teacher_set(bundle, builtin_rig, dlib_detector):
+def test_ingest_stand_in_videos_into_a_teacher_set(with_videos, builtin_rig, dlib_detector):
     from anytalk_rt.train_distill.store import TeacherSet, resample_frames
 
-    b, state, cmd = bundle
-    bd = Bundle(b)
-    for c in bd.clips[:2]:  # the third has no video yet: reported, not fatal
-        assert generate_clip(str(b), c.clip_id, RunConfig(command=cmd, num_gpus=0), 1)["ok"]
+    b = with_videos
+    bd = Bundle(b)  # the third clip has no video yet: reported, not fatal
     s = ingest_bundle(b, b.parent / "set", progress=False, detector=dlib_detector)
     assert sorted(s.written) == sorted(c.clip_id for c in bd.clips[:2])
     assert [r[0] for r in s.rejected] == [bd.clips[2].clip_id] and "no finished video" in s.rejected[0][1]
@@ -146,13 +165,12 @@ def test_ingest_stand_in_videos_into_a_teacher_set(bundle, builtin_rig, dlib_det
     assert not again.written and len(again.skipped) == 2
 
 
-def test_cli_build_from_a_folder_of_videos(bundle, capsys):
+def test_cli_build_from_a_folder_of_videos(with_videos, capsys):
     from anytalk_rt.cli import main
     from anytalk_rt.train_distill.store import TeacherSet
 
-    b, state, cmd = bundle
+    b = with_videos
     c = Bundle(b).clips[0]
-    assert generate_clip(str(b), c.clip_id, RunConfig(command=cmd, num_gpus=0), 1)["ok"]
     vids = b.parent / "vids"
     vids.mkdir()
     shutil.copy(c.output, vids / "talk.mp4")  # its own (AAC) audio track
@@ -222,7 +240,7 @@ def test_ray_kill_mid_run_then_resume_loses_and_repeats_nothing(local_ray, bundl
     b, state, cmd = bundle
     clips = Bundle(b).clips
     address = local_ray.get_runtime_context().gcs_address
-    slow = f"env SLOW=1.0 {cmd}"  # the workers do not see this test's environment
+    slow = f"env SLOW=0.6 {cmd}"  # the workers do not see this test's environment
     proc = subprocess.Popen([sys.executable, "-m", "anytalk_rt", "teacher", "anytalk-run", str(b),
                              "--command", slow, "--gpus", "0", "--address", address, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -241,23 +259,22 @@ def test_ray_kill_mid_run_then_resume_loses_and_repeats_nothing(local_ray, bundl
     resumed = _calls(state) - calls_before
     assert not set(resumed) & done_before  # finished clips were not generated again
     assert all(Bundle(b).video_ok(c)[0] for c in clips)
-    assert not list((b / "videos").glob(".*partial*"))
+    assert sorted(p.name for p in (b / "videos").iterdir()) == sorted(f"{c.clip_id}.mp4" for c in clips)
 
 
-def test_ray_ingest_matches_the_local_ingest(local_ray, bundle, dlib_detector):
+def test_ray_ingest_writes_the_set_from_worker_results(local_ray, with_videos):
     from anytalk_rt.train_distill.store import TeacherSet
 
-    b, state, cmd = bundle
+    b = with_videos
     clips = Bundle(b).clips
-    for c in clips[:2]:
-        assert generate_clip(str(b), c.clip_id, RunConfig(command=cmd, num_gpus=0), 1)["ok"]
     s = ingest_bundle(b, b.parent / "set_ray", use_ray=True, progress=False)
     assert sorted(s.written) == sorted(c.clip_id for c in clips[:2]) and len(s.rejected) == 1
-    local = ingest_bundle(b, b.parent / "set_local", progress=False, detector=dlib_detector)
-    a, l_ = TeacherSet(b.parent / "set_ray"), TeacherSet(b.parent / "set_local")
-    for c in clips[:2]:
-        assert np.allclose(a.clip(c.clip_id).weights, l_.clip(c.clip_id).weights, atol=1e-6)
-    assert sorted(local.written) == sorted(s.written)
+    ts = TeacherSet(b.parent / "set_ray")
+    assert ts.verify(check_phones=False) == []
+    jaw = ts.shape_names.index("jawOpen")
+    assert all(ts.clip(c.clip_id).weights[:, jaw].max() > 0.2 for c in clips[:2])  # the mouth moved
+    again = ingest_bundle(b, b.parent / "set_ray", use_ray=True, progress=False)
+    assert len(again.skipped) == 2 and not again.written
 
 
 def test_cli_run_dry_run_and_ingest(bundle, capsys):

@@ -217,3 +217,19 @@ def test_unnamed_rig_gets_geometric_opening_for_the_checks(second_rig):
     assert m.opening_shapes()[0] == second_rig.names.index("Mouth_Open")
     assert jaw_gap(m) == pytest.approx(jaw_gap(second_rig), rel=1e-6)
     assert measurement_rig(second_rig) is second_rig
+
+
+def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set, random_run, tmp_path):
+    from anytalk_rt.train_distill.retarget import RetargetConfig, retarget
+
+    cfg = RetargetConfig(minutes=0.0, min_steps=100, max_steps=100, max_clips=6)
+    res = retarget(second_rig, tiny_teacher_set, tmp_path / "m", random_run, cfg, progress=False)
+    fit = res.report["fit"]
+    assert fit["audio_pass"] and "audio_s" in res.report["timings"]
+    # both feature sources (teacher's and Audio2Feat's) feed the fit
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    ts = TeacherSet(tiny_teacher_set)
+    train_frames = sum(ts.entry(c)["n_frames"] for c in ts.ids()[:6] if ts.entry(c)["split"] != "val")
+    assert fit["train_frames"] == 2 * train_frames
+    assert (tmp_path / "m" / "model.onnx").is_file()

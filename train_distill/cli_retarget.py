@@ -37,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--write-map", metavar="MAP.json",
                         help="only write the automatic name map (rig name -> ARKit sources) for "
                              "'wav2csv --map' and exit")
+    parser.add_argument("--seal-weight", type=float, default=None, metavar="W",
+                        help="weight of the lip-sealing cue on P/B/M frames (default 16; 0 = off)")
+    parser.add_argument("--no-audio-pass", action="store_true",
+                        help="fit Feat2BS on the teacher's features only (skip running Audio2Feat "
+                             "over the set's audio; faster, closures less reliable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -73,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
     from .retarget import RetargetConfig, retarget
 
-    cfg = RetargetConfig(minutes=args.minutes, seed=args.seed, threads=args.threads, max_clips=args.max_clips)
+    extra = {} if args.seal_weight is None else {"seal_weight": args.seal_weight}
+    cfg = RetargetConfig(**extra, minutes=args.minutes, seed=args.seed, threads=args.threads, max_clips=args.max_clips,
+                         audio_pass=not args.no_audio_pass)
     res = retarget(rig, args.data, args.out, args.run, cfg, progress=not args.no_progress,
                    log=lambda s: print(s, file=sys.stderr, flush=True))
     r = res.report

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import time
 import uuid
@@ -38,6 +39,7 @@ DEFAULT_COMMAND = ("python scripts/inference.py --source_image {source} --drivin
                    "--lip_weight 2")
 PLACEHOLDERS = ("source", "audio", "output", "net_dir", "clip_id", "n_frames", "duration", "bundle", "gpu")
 FAILURES = "failures.jsonl"
+PARTIAL = ".partial"
 REPORT = "run_report.json"
 
 
@@ -135,8 +137,11 @@ def generate_clip(bundle_dir: str, clip_id: str, config: RunConfig, attempt: int
         except ImportError:
             pass
         out = clip.output
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.parent / f".{clip_id}.{uuid.uuid4().hex[:8]}.partial.mp4"
+        # Each attempt writes into its own folder, so whatever a killed command leaves
+        # behind (its output, encoder temp files) is removed with that folder.
+        tmp_dir = out.parent / PARTIAL / f"{clip_id}.{uuid.uuid4().hex[:8]}"
+        tmp_dir.mkdir(parents=True)
+        tmp = tmp_dir / out.name
         values = clip_values(bundle, clip, tmp, gpu)
         cmd = format_command(config.command, values)
         cwd = config.cwd.format_map(_Values({k: str(v) for k, v in values.items()})) if config.cwd else None
@@ -165,8 +170,7 @@ def generate_clip(bundle_dir: str, clip_id: str, config: RunConfig, attempt: int
                 fh.write(f"[{time.strftime('%F %T')}] attempt {attempt}: done\n")
             res["ok"] = True
         finally:
-            if tmp.exists():
-                tmp.unlink()
+            shutil.rmtree(tmp_dir, ignore_errors=True)
     except AnyTalkError as exc:
         res["message"] = str(exc)
         try:  # the reason belongs in the clip's log too
@@ -223,11 +227,14 @@ def pending_clips(bundle: Bundle) -> tuple[list[BundleClip], int, list[dict]]:
     return todo, done, rejected
 
 
+def _partial_dirs(bundle: Bundle) -> set[Path]:
+    return {c.output.parent / PARTIAL for c in bundle.clips if c.output is not None}
+
+
 def _remove_stale_partials(bundle: Bundle) -> None:
-    for d in {c.output.parent for c in bundle.clips if c.output is not None}:
-        if d.is_dir():
-            for p in d.glob(".*.partial.mp4"):
-                p.unlink(missing_ok=True)
+    """Delete the attempt folders a killed run left (one driver per bundle at a time)."""
+    for d in _partial_dirs(bundle):
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _init_ray(ray, address: str | None, num_cpus: int | None):
@@ -266,7 +273,12 @@ def run_bundle(bundle_dir: str | os.PathLike, config: RunConfig | None = None, a
     todo, report.already_done, report.rejected = pending_clips(bundle)
     if todo:
         _remove_stale_partials(bundle)
-        _fan_out(bundle, todo, config, address, progress, num_cpus, report)
+        try:
+            _fan_out(bundle, todo, config, address, progress, num_cpus, report)
+        finally:
+            for d in _partial_dirs(bundle):
+                if d.is_dir() and not any(d.iterdir()):
+                    d.rmdir()
     report.seconds = time.time() - t0
     failures = report.failed + report.rejected
     atomic_write_bytes(bundle.dir / FAILURES, "".join(json.dumps(f) + "\n" for f in failures).encode())

@@ -15,9 +15,11 @@ Audio2Feat predicts character-agnostic talk-landmark features (see
    landmark, in mouth widths) and the phonetic checks of the solved weights on the rig.
    A rig whose lips cannot close (bilabial closure below :data:`CLOSURE_FLAG`) or open
    is *flagged* in the report and on the console, never silently mis-fit.
-4. **Fit.** A new Feat2BS (same MLP layout as the run's) is fitted on (teacher features
-   -> solved weights) directly, no audio pass: a weight loss plus a landmark loss through
-   the rig's linear landmark model, under a time budget, with a progress bar.
+4. **Fit.** A new Feat2BS (same MLP layout as the run's) is fitted on features -> solved
+   weights: the teacher's features, plus (``audio_pass``, default) the features the run's
+   Audio2Feat predicts from the same clips' audio, paired with the same solved weights.
+   Weight loss plus a landmark loss through the rig's linear landmark model, under a time
+   budget, with a progress bar.
 5. **Export.** The run's Audio2Feat (frozen, unchanged) plus the new Feat2BS is saved as
    a run (``MODEL_DIR/run/checkpoint.pt``) and exported with
    :func:`anytalk_rt.export.onnx_export.export_run` to ``MODEL_DIR/model.onnx`` +
@@ -80,6 +82,14 @@ class RetargetConfig:
     """torch threads."""
     max_clips: int | None = None
     """Use only the first N clips of the teacher set (quick tests)."""
+    seal_weight: float = 16.0
+    """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
+    "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
+    audio_pass: bool = True
+    """Also fit on the features the run's Audio2Feat predicts from each clip's audio (paired
+    with the weights solved from the teacher's features), so Feat2BS learns to read the
+    student's own, imperfect features, as the jointly trained one did (it keeps bilabial
+    closures closed). False: teacher features only (no audio pass)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of every field."""
@@ -103,6 +113,8 @@ class SolvedSet:
     fps: float
     seconds: float
     teacher_reports: list[dict] = field(default_factory=list)
+    pred_feats: list[np.ndarray] = field(default_factory=list)
+    """Audio2Feat's features of each clip's audio (empty without the audio pass)."""
     """Phonetic reports of the set's own ``weights_resolved`` on its (built-in) rig."""
 
 
@@ -347,12 +359,20 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     std = source.feat_std.detach().cpu().numpy().astype(np.float32).reshape(-1)
     train = [i for i, s in enumerate(solved.splits) if s != "val"] or list(range(len(solved.ids)))
     val = [i for i, s in enumerate(solved.splits) if s == "val"]
-    X = np.concatenate([solved.feats[i].reshape(len(solved.feats[i]), -1) for i in train]) / std
-    Y = np.concatenate([solved.weights[i] for i in train])
+    sources = [solved.feats] + ([solved.pred_feats] if solved.pred_feats else [])
+    X = np.concatenate([f[i].reshape(len(f[i]), -1) for f in sources for i in train]) / std
+    Y = np.concatenate([solved.weights[i] for _f in sources for i in train])
+    S = np.concatenate([_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps)
+                        for _f in sources for i in train])
     if len(X) > cfg.max_frames:
         keep = np.sort(rng.choice(len(X), cfg.max_frames, replace=False))
-        X, Y = X[keep], Y[keep]
+        X, Y, S = X[keep], Y[keep], S[keep]
     Xt, Yt = torch.from_numpy(X.astype(np.float32)), torch.from_numpy(Y.astype(np.float32))
+    St = torch.from_numpy(S.astype(np.float32))
+    opening = opening_per_shape(rl)
+    gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
+    jaw = float(max(opening.max(), 1e-6))
+    Ot = torch.from_numpy(opening.astype(np.float32))
     B = torch.from_numpy(_landmark_basis(rl).astype(np.float32))  # (N, L*2)
     n = Y.shape[1]
     hidden = source.cfg.feat2bs_hidden
@@ -365,11 +385,12 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         net[2].bias.copy_(torch.log(mean / (1 - mean)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
 
-    def loss_fn(xb, yb):
+    def loss_fn(xb, yb, sb):
         pred = torch.sigmoid(net(xb))
         lw = torch.mean((pred - yb) ** 2)
         ll = torch.mean(((pred - yb) @ B) ** 2)
-        return lw + cfg.landmark_weight * ll, lw, ll
+        seal = torch.mean(sb * torch.relu(gap0 + pred @ Ot - 0.05 * jaw) ** 2)
+        return lw + cfg.landmark_weight * ll + cfg.seal_weight * seal, lw, ll
 
     budget = max(cfg.minutes, 0.0) * 60.0
     t0 = time.perf_counter()
@@ -381,7 +402,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         for g in opt.param_groups:
             g["lr"] = lr
         idx = torch.from_numpy(rng.integers(0, len(Xt), cfg.batch))
-        loss, lw, ll = loss_fn(Xt[idx], Yt[idx])
+        loss, lw, ll = loss_fn(Xt[idx], Yt[idx], St[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -399,15 +420,46 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     stats: dict[str, Any] = {"steps": step, "train_frames": int(len(Xt)), "fit_seconds":
                              round(time.perf_counter() - t0, 2), "final_loss": last[0],
                              "final_weight_mse": last[1], "final_landmark_mse": last[2]}
-    if val:
-        Xv = np.concatenate([solved.feats[i].reshape(len(solved.feats[i]), -1) for i in val]) / std
+    stats["audio_pass"] = bool(solved.pred_feats)
+    for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
+        if not val or not feats:
+            continue
+        Xv = np.concatenate([feats[i].reshape(len(feats[i]), -1) for i in val]) / std
         Yv = np.concatenate([solved.weights[i] for i in val])
         with torch.no_grad():
             pv = torch.sigmoid(net(torch.from_numpy(Xv.astype(np.float32)))).numpy()
-        g_pred, g_sol = rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv)
-        stats["val_weight_mse"] = float(np.mean((pv - Yv) ** 2))
-        stats["val_lip_gap_corr"] = _corr(g_pred, g_sol)
+        # held-out clips: weights from (teacher | predicted) features vs the solve of the teacher's
+        stats[f"val_{label}weight_mse"] = float(np.mean((pv - Yv) ** 2))
+        stats[f"val_{label}lip_gap_corr"] = _corr(rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv))
     return net, stats
+
+
+def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
+    """(n,) 1.0 on frames inside the middle half of P/B/M segments (the closure), else 0."""
+    out = np.zeros(n, np.float32)
+    for p, s, e in phones:
+        if p in ("P", "B", "M"):
+            q = 0.25 * (e - s)
+            out[max(int(np.ceil((s + q) * fps)), 0):max(int(np.floor((e - q) * fps)) + 1, 0)] = 1.0
+    return out
+
+
+def predict_features(source, ts, ids: Sequence[str], progress: bool = True) -> list[np.ndarray]:
+    """The run's Audio2Feat features (F,14,2) of each clip's audio, F = the teacher's frames."""
+    import torch
+    from tqdm import tqdm
+
+    out = []
+    with torch.no_grad():
+        for cid in tqdm(list(ids), desc="audio", unit="clip", disable=not progress, leave=False):
+            clip = ts.clip(cid)
+            if clip.sample_rate != source.cfg.sample_rate:
+                raise ModelError(f"{ts.dir}: clip {cid} is {clip.sample_rate} Hz but the student takes "
+                                 f"{source.cfg.sample_rate} Hz")
+            pcm = torch.from_numpy(np.ascontiguousarray(clip.audio, np.float32))[None]
+            feat, _ = source(pcm, n_frames=len(clip.feat))
+            out.append(feat[0].numpy().astype(np.float32))
+    return out
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -493,6 +545,10 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     if report["unused_shapes"]:
         say(f"shapes never used: {', '.join(report['unused_shapes'])}")
 
+    if cfg.audio_pass:
+        t0 = time.perf_counter()
+        solved.pred_feats = predict_features(source, ts, solved.ids, progress)
+        timings["audio_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     feat2bs, fit = fit_feat2bs(source, solved, rl, cfg, progress)
     timings["fit_s"] = time.perf_counter() - t0
