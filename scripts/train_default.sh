@@ -54,6 +54,8 @@ for name in default lowlatency; do
     anytalk-rt export "$RUNS/$name" -o "$MODELS/$name.onnx"
     # the validation report (held-out voices) that goes with the shipped model
     cp "$RUNS/$name/metrics.json" "$MODELS/$name.metrics.json"
+    # the trained checkpoint, so `anytalk-rt retarget` can refit Feat2BS for a new rig
+    cp "$RUNS/$name/checkpoint.pt" "$MODELS/$name.checkpoint.pt"
     echo "$name: $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["headline"])' \
         "$RUNS/$name/metrics.json")"
 done

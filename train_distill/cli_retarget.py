@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="TEACHER_SET", help="teacher set whose feature tracks are re-solved")
     parser.add_argument("--out", metavar="MODEL_DIR", help="folder for model.onnx + model.json")
     parser.add_argument("--run", metavar="RUN",
-                        help="trained student run (folder with checkpoint.pt) whose Audio2Feat is kept")
+                        help="trained student run (folder with checkpoint.pt) whose Audio2Feat is kept "
+                             "(default: the built-in default model's own checkpoint)")
     parser.add_argument("--landmark-vertices", metavar="IDS.json",
                         help="68 iBUG landmark vertex ids of the rig (JSON list)")
     parser.add_argument("--minutes", type=float, default=4.0, metavar="M",

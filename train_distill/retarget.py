@@ -489,9 +489,14 @@ def load_source_run(run: str | os.PathLike | None):
     from .model import load_checkpoint
 
     if run is None:
-        raise ModelError("retarget needs the trained student's run directory (its checkpoint.pt) for "
-                         "Audio2Feat: pass --run RUN (the run the built-in default model was exported "
-                         "from, or your own 'anytalk-rt train --out RUN')")
+        # The package ships the checkpoint the built-in default model was exported from.
+        from importlib import resources
+
+        run = Path(str(resources.files("anytalk_rt") / "models" / "default.checkpoint.pt"))
+        if not run.is_file():
+            raise ModelError("retarget needs the trained student's checkpoint for Audio2Feat and "
+                             "this installation has no built-in one: pass --run RUN (a folder made "
+                             "by 'anytalk-rt train --out RUN')")
     p = Path(run)
     ckpt = p if p.is_file() else p / "checkpoint.pt"
     model, cfg, extra = load_checkpoint(ckpt)
