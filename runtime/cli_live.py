@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     model = parser.add_argument_group("model")
     model.add_argument("--model", metavar="PATH", default=None,
-                       help="student ONNX model (default: the built-in model)")
+                       help="student ONNX model or model folder, e.g. a retargeted one with its "
+                            "rig's own shape names (default: the built-in model)")
     model.add_argument("--lookahead", choices=("default", "low"), default=None,
                        help="built-in variant: 'default' (70 ms lookahead) or 'low' (20 ms)")
     model.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
@@ -182,6 +183,11 @@ def run(args: argparse.Namespace) -> int:
     if args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
     engine = StreamingEngine(_model_path(args), frames_per_call=args.frames_per_call)
+    from .writers import is_arkit_model
+
+    if args.measure_latency and not is_arkit_model(engine.card.shape_names):
+        raise AnyTalkError("--measure-latency listens with a Live Link probe, which needs an "
+                           "ARKit model; leave it out for this model")
     sinks = [make_network_sink(p, t, args.fps, bundle=not args.no_bundle, vmc_shapes=args.vmc_shapes,
                                osc_mode=args.osc_mode, osc_address=args.osc_address,
                                livelink_subject=args.livelink_subject,
@@ -198,9 +204,16 @@ def run(args: argparse.Namespace) -> int:
         for s in sinks:
             s.close()
         raise
-    pipe = LivePipeline(source, engine, sinks, fps=args.fps, post=post, reconnect=args.reconnect,
-                        reconnect_timeout=args.reconnect_timeout,
-                        on_frame=probe.on_frame if probe else None)
+    try:  # a sink may refuse the model's shapes (Live Link needs ARKit names)
+        pipe = LivePipeline(source, engine, sinks, fps=args.fps, post=post, reconnect=args.reconnect,
+                            reconnect_timeout=args.reconnect_timeout,
+                            on_frame=probe.on_frame if probe else None)
+    except BaseException as exc:
+        for s in sinks:
+            s.close()
+        if probe:
+            probe.close()
+        raise
     if probe:
         probe.attach(pipe)
     show = args.status == "always" or (args.status == "auto" and sys.stderr.isatty())

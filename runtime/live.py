@@ -15,6 +15,15 @@ the capture time of the sample at the frame's time, so it includes the model's
 lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
 the part fixed by design (lookahead + one block + one engine frame + resampler delay).
 
+Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
+(model columns matched by name); any other model's (e.g. retargeted to a VRM's
+expressions) carry its own shapes in its own order. Each sink is told which by
+:meth:`~anytalk_rt.runtime.sinks.Sink.bind` and may refuse (Live Link: ARKit only).
+
+Cost per 10 ms block is kept small (the live budget is a few % of one core): the
+consumer blocks on the ring (no polling), the level meter is one dot product, the
+post-processing works in place and the sinks patch floats into precomputed datagrams.
+
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
 ``reconnect`` the pipeline warns once and retries every second (up to
 ``reconnect_timeout`` seconds, ``None`` = forever), otherwise it ends with that error.
@@ -61,7 +70,7 @@ class FrameResampler:
     def feed(self, times: np.ndarray, weights: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
         """Add engine frames; returns the output frames ``(index, time, weights)`` now due."""
         out = []
-        for t, w in zip(np.asarray(times, dtype=np.float64), np.asarray(weights, dtype=np.float32)):
+        for t, w in zip(np.asarray(times, dtype=np.float64).tolist(), np.asarray(weights, dtype=np.float32)):
             while self.next_index / self.fps <= t + 1e-9:
                 tj = self.next_index / self.fps
                 if self._prev_t is None or tj <= self._prev_t or t <= self._prev_t:
@@ -222,9 +231,24 @@ def arkit_index(shape_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     dst = np.array([k for k, i in enumerate(idx) if i is not None], dtype=np.int64)
     src = np.array([i for i in idx if i is not None], dtype=np.int64)
     if len(dst) == 0:
-        raise ModelError("the model's shapes are not ARKit blendshapes; live sinks (VMC, "
-                         "Live Link) need an ARKit model such as the built-in one")
+        raise ModelError("the model's shapes are not ARKit blendshapes")
     return dst, src
+
+
+def frame_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray | None]:
+    """(names of the live frames' columns, model column per frame column or None = as is).
+
+    ARKit models (every name an ARKit shape in any spelling) -> :data:`ARKIT_52` and
+    the column of each (-1 where the model lacks it); other models -> their own names."""
+    from .writers import is_arkit_model
+
+    names = list(shape_names)
+    if not is_arkit_model(names):
+        return names, None
+    idx = reorder_to(names, ARKIT_52)
+    if idx == list(range(len(ARKIT_52))):
+        return list(ARKIT_52), None
+    return list(ARKIT_52), np.array([-1 if i is None else i for i in idx], dtype=np.int64)
 
 
 def algorithmic_latency_ms(engine, source: Source) -> float:
@@ -258,9 +282,12 @@ class LivePipeline:
         self.sinks = list(sinks)
         self.fps = float(fps)
         self.resampler = FrameResampler(fps)
-        self.names = list(engine.card.shape_names)
-        self._dst, self._src = arkit_index(self.names)
-        self.post = PostProcessor(list(ARKIT_52), post or PostConfig())
+        self.model_names = list(engine.card.shape_names)
+        self.names, self._cols = frame_layout(self.model_names)
+        for sink in self.sinks:  # may refuse the layout (AnyTalkError) before anything starts
+            sink.bind(self.names)
+        self._missing = None if self._cols is None else (self._cols < 0)
+        self.post = PostProcessor(self.names, post or PostConfig())
         self.meter = LevelMeter(source.sample_rate)
         self.clock = CaptureClock(source.sample_rate)
         self.reconnect = reconnect
@@ -274,7 +301,6 @@ class LivePipeline:
         self._gate_ahead = min(0.03, float(getattr(engine.card, "lookahead_ms", 0.0)) / 1000.0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._w52 = np.zeros(len(ARKIT_52), dtype=np.float32)
 
     def _pending_s(self) -> float:
         """Audio at the end of the input that frames wait for (lookahead + resampler)."""
@@ -291,22 +317,24 @@ class LivePipeline:
         times, weights = _engine_frames(result)
         if len(times) == 0:
             return
+        if self._cols is not None:  # ARKit model in another column order
+            weights = weights[:, np.maximum(self._cols, 0)]
+            weights[:, self._missing] = 0.0
+        stats, sinks, post, meter = self.stats, self.sinks, self.post, self.meter
+        late_ms = stats.algorithmic_ms + stats.late_margin_ms
         for j, t, w in self.resampler.feed(times, weights):
-            w52 = np.zeros(len(ARKIT_52), dtype=np.float32)
-            w52[self._dst] = w[self._src]
-            level = self.meter.level(t - 0.01, t + self._gate_ahead)
-            w52 = self.post.process(t, w52, level)
-            frame = Frame(j, t, w52)
-            for sink in self.sinks:
+            w = post.process(t, w, meter.level(t - 0.01, t + self._gate_ahead))
+            frame = Frame(j, t, w)
+            for sink in sinks:
                 sink.send(frame)
             sent = time.monotonic()
-            self.stats.frames += 1
+            stats.frames += 1
             captured = self.clock.wall_of(t)
             if captured is not None:
                 lat = 1000.0 * (sent - captured)
-                self.stats.latencies_ms.append(lat)
-                if lat > self.stats.algorithmic_ms + self.stats.late_margin_ms:
-                    self.stats.late += 1
+                stats.latencies_ms.append(lat)
+                if lat > late_ms:
+                    stats.late += 1
             if self.on_frame is not None:
                 self.on_frame(frame, sent)
         if self.post.gate is not None:

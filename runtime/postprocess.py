@@ -74,6 +74,10 @@ GROUPS: dict[str, str] = {
 #: Shapes whose *decrease* closes the mouth (smoothing lets it through at once).
 OPENING_SHAPES = ("jawOpen", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                   "mouthUpperUpRight", "mouthFunnel")
+#: VRM 0.x / 1.0 vowel presets (models retargeted to VRM expressions): opening shapes too.
+VRM_VOWELS = ("a", "i", "u", "e", "o", "aa", "ih", "ou", "ee", "oh")
+#: Blink shapes of non-ARKit models (VRM presets), lower-case.
+VRM_BLINKS = ("blink", "blink_l", "blink_r", "blinkleft", "blinkright")
 #: Shapes whose *increase* seals the lips (smoothing lets it through at once).
 SEALING_SHAPES = ("mouthClose", "mouthPressLeft", "mouthPressRight", "mouthRollLower",
                   "mouthRollUpper")
@@ -136,7 +140,14 @@ class LevelMeter:
 
     def push(self, mono: np.ndarray) -> None:
         """Add samples (continuing the stream)."""
-        x = np.concatenate([self._pending, np.asarray(mono, dtype=np.float32)])
+        mono = np.asarray(mono, dtype=np.float32)
+        if len(self._pending) == 0 and len(mono) == self.hop:
+            # The live case: one source block = one hop; a dot product, no temporaries.
+            ms = float(np.dot(mono, mono)) / self.hop
+            self._levels.append(max(10.0 * math.log10(ms), -120.0) if ms > 0 else -120.0)
+            self._trim()
+            return
+        x = np.concatenate([self._pending, mono])
         n = len(x) // self.hop
         if n:
             hops = x[: n * self.hop].reshape(n, self.hop).astype(np.float64)
@@ -144,6 +155,9 @@ class LevelMeter:
             db = np.where(ms > 0, 10.0 * np.log10(np.maximum(ms, 1e-30)), -120.0)
             self._levels.extend(np.maximum(db, -120.0).tolist())
         self._pending = x[n * self.hop:]
+        self._trim()
+
+    def _trim(self) -> None:
         if len(self._levels) > 2 * self._keep:
             drop = len(self._levels) - self._keep
             del self._levels[:drop]
@@ -229,9 +243,14 @@ class ClosureSmoother:
             raise AnyTalkError(f"smoothing time constant must be >= 0 s, got {tau}")
         self.tau = float(tau)
         canon = [arkit_name(n) for n in shape_names]
-        self._fast_down = np.array([c in OPENING_SHAPES for c in canon])
-        self._fast_up = np.array([c in SEALING_SHAPES for c in canon])
+        self._fast_down = np.array([c in OPENING_SHAPES or (c is None and n.lower() in VRM_VOWELS)
+                                    for c, n in zip(canon, shape_names)], dtype=bool)
+        self._fast_up = np.array([c in SEALING_SHAPES for c in canon], dtype=bool)
         self._state: np.ndarray | None = None
+        self._sm = np.zeros(len(canon), dtype=np.float32)
+        self._mask = np.zeros(len(canon), dtype=bool)
+        self._tmp = np.zeros(len(canon), dtype=bool)
+        self._alpha_dt: tuple[float, float] = (-1.0, 0.0)
 
     def step(self, w: np.ndarray, dt: float) -> np.ndarray:
         """Smooth one frame ``w`` (N,) taken ``dt`` seconds after the previous one."""
@@ -239,11 +258,22 @@ class ClosureSmoother:
         if self._state is None or self.tau == 0:
             self._state = w.copy()
             return self._state.copy()
-        alpha = 1.0 - math.exp(-dt / self.tau)
-        sm = self._state + alpha * (w - self._state)
-        instant = (self._fast_down & (w < self._state)) | (self._fast_up & (w > self._state))
-        self._state = np.where(instant, w, sm).astype(np.float32)
-        return self._state.copy()
+        if self._alpha_dt[0] != dt:  # frames are evenly spaced: cache exp()
+            self._alpha_dt = (dt, 1.0 - math.exp(-dt / self.tau))
+        alpha = np.float32(self._alpha_dt[1])
+        st, sm, inst, tmp = self._state, self._sm, self._mask, self._tmp
+        # sm = st + alpha * (w - st), in place (this runs per output frame).
+        np.subtract(w, st, out=sm)
+        sm *= alpha
+        sm += st
+        np.less(w, st, out=inst)
+        inst &= self._fast_down
+        np.greater(w, st, out=tmp)
+        tmp &= self._fast_up
+        inst |= tmp
+        np.copyto(sm, w, where=inst)
+        st[:] = sm
+        return sm.copy()
 
 
 # ---------------------------------------------------------------- blinks
@@ -301,19 +331,25 @@ class PostProcessor:
         self.blinker = (BlinkGenerator(c.blink_seed, c.blink_interval, c.blink_duration,
                                        c.blink_peak) if c.blinks else None)
         canon = [arkit_name(n) for n in self.names]
-        self._blink_idx = [i for i, n in enumerate(canon) if n in ("eyeBlinkLeft", "eyeBlinkRight")]
+        self._blink_idx = [i for i, (c, n) in enumerate(zip(canon, self.names))
+                           if c in ("eyeBlinkLeft", "eyeBlinkRight")
+                           or (c is None and n.lower() in VRM_BLINKS)]
+        self._unit_gains = bool(np.all(self.gains == 1.0))
         self._last_t: float | None = None
 
     def process(self, t: float, weights: np.ndarray, level_db: float = 0.0) -> np.ndarray:
         """Post-process the frame at audio time ``t`` with input level ``level_db``."""
         dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
         self._last_t = t
-        w = np.asarray(weights, dtype=np.float32) * self.gains
+        w = np.asarray(weights, dtype=np.float32)
+        w = w.copy() if self._unit_gains else w * self.gains
         if self.smoother is not None:
             w = self.smoother.step(w, dt)
         if self.gate is not None:
-            w = w * np.float32(self.gate.step(level_db, dt))
-        w = np.clip(w, 0.0, 1.0)
+            g = self.gate.step(level_db, dt)
+            if g != 1.0:
+                w *= np.float32(g)
+        np.clip(w, 0.0, 1.0, out=w)
         if self.blinker is not None and self._blink_idx:
             b = self.blinker.value(t)
             if b > 0:

@@ -116,6 +116,14 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
     ``x`` must cover input indices ``hi(n) - Q + 1 .. hi(n)`` for every requested ``n``,
     where ``hi(n) = (n*down + K) // up``.
     """
+    if d.up == 1 and x.ndim == 1 and n1 > n0:
+        # One phase, outputs every `down` inputs: a strided window view built directly
+        # (no index arrays), copied for BLAS, times the taps. Hot in live capture (48 kHz).
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        lo0 = (n0 * d.down + d.half) - (d.ntaps - 1) - x_start
+        view = np.ndarray((n1 - n0, d.ntaps), np.float64, buffer=x, offset=8 * lo0,
+                          strides=(8 * d.down, 8))
+        return np.ascontiguousarray(view) @ d.table[0]
     n = np.arange(n0, n1, dtype=np.int64)
     t = n * d.down + d.half
     hi = t // d.up

@@ -10,6 +10,11 @@ enough for a lock-free SPSC queue of Python ints.
 When the consumer falls behind by more than ``capacity`` samples the oldest audio is
 overwritten; the reader notices, skips ahead and counts the lost samples in
 :attr:`RingBuffer.overrun_samples` (they are reported, never silently dropped).
+
+Waking: each side blocks on a bare lock used as a binary semaphore ("locked" = nothing
+new), released by the other side after it wrote / read. That is a single C-level
+futex wait, much cheaper per 10 ms block than :class:`threading.Event` (a Python
+``Condition`` that allocates a lock per wait), and nobody polls.
 """
 from __future__ import annotations
 
@@ -52,7 +57,17 @@ class RingBuffer:
         self._stamp_wall = np.zeros(stamp_slots, dtype=np.float64)
         self._stamps = 0
         self.overrun_samples = 0  # reader-owned
-        self._event = threading.Event()
+        self._data_ready = threading.Lock()  # released by the writer: new samples
+        self._data_ready.acquire()
+        self._space_ready = threading.Lock()  # released by the reader: room freed
+        self._space_ready.acquire()
+
+    @staticmethod
+    def _signal(lock: threading.Lock) -> None:
+        try:
+            lock.release()
+        except RuntimeError:  # already signalled and not consumed yet
+            pass
 
     # ---- producer side -------------------------------------------------
     def write(self, block: np.ndarray, wall: float | None = None) -> None:
@@ -82,7 +97,23 @@ class RingBuffer:
         self._stamp_wall[k] = wall
         self._stamps += 1
         self._written += n  # publish last: the reader only looks below this index
-        self._event.set()
+        self._signal(self._data_ready)
+
+    @property
+    def free(self) -> int:
+        """Samples the writer can add before it would overwrite unread audio."""
+        return self.capacity - (self._written - self._read)
+
+    def wait_space(self, n: int, timeout: float) -> bool:
+        """Writer side: block until at least ``n`` samples are free (or ``timeout``)."""
+        if self.free >= n:
+            return True
+        end = time.monotonic() + timeout
+        while self.free < n:
+            left = end - time.monotonic()
+            if left <= 0 or not self._space_ready.acquire(timeout=left):
+                return self.free >= n
+        return True
 
     # ---- consumer side -------------------------------------------------
     @property
@@ -97,12 +128,15 @@ class RingBuffer:
 
     def wait(self, timeout: float) -> bool:
         """Block until new data may be available or ``timeout`` seconds passed."""
-        got = self._event.wait(timeout)
-        self._event.clear()
-        return got
+        if self._written > self._read:
+            return True
+        return self._data_ready.acquire(timeout=max(0.0, timeout))
 
     def read(self, max_samples: int | None = None) -> Block | None:
         """Take up to ``max_samples`` (default: all) available samples, or ``None``."""
+        # Consume the wake-up first: a write after this line signals again, so a
+        # following wait() neither misses it nor wakes for data already taken.
+        self._data_ready.acquire(blocking=False)
         written = self._written
         if written - self._read > self.capacity:  # overwritten before we got to it
             lost = written - self._read - self.capacity
@@ -131,6 +165,7 @@ class RingBuffer:
                 return None
         begin = self._read
         self._read += n
+        self._signal(self._space_ready)
         return Block(out, begin, self._wall_of(begin + n))
 
     def _wall_of(self, end_index: int) -> float:

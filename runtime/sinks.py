@@ -34,6 +34,19 @@ The five vowels sum to at most 1 and are all 0 for a neutral face.
 ARKit shape (camelCase name, default ``/anytalk/{name}``); ``"single"`` sends one
 message ``/anytalk/weights`` with 52 floats in Apple's ARKit order.
 
+**Models with their own shape names** (retargeted rigs, ``docs/RETARGET.md``): the
+pipeline calls :meth:`Sink.bind` with the names of the frame's columns — the 52 ARKit
+names for ARKit models, otherwise the model's own names in its own order. VMC then
+sends the model's names (VRM preset names such as ``aa``/``blinkLeft`` in their VRM0
+spelling ``A``/``Blink_L``; ``--vmc-shapes vrm`` keeps only the presets), plain OSC
+sends its own names (``single``: the model's order), the CSV recorder writes the
+plain layout (``time`` + the model's names) and Live Link refuses with a one-line
+error (it only carries the 52 ARKit shapes).
+
+Speed: every datagram of a frame is a precomputed byte template; per frame only the
+big-endian floats are written into it (one numpy scatter) and it is sent with one
+``send`` — no per-shape Python work on the hot path.
+
 **Live Link Face** (Unreal, default 127.0.0.1:11111), DESIGN section 4:
 ``<I`` version 6, ``$`` + 36-character UUID, ``!i`` subject-name length + name,
 ``!II`` frame number + subframe, ``!II`` fps + denominator, ``!B`` 61, then 61 ``!f``
@@ -73,8 +86,9 @@ def _stderr_warn(msg: str) -> None:
 
 @dataclass(frozen=True)
 class Frame:
-    """One output frame: ``index`` at audio time ``time`` (s), ``weights`` (52,) float32
-    in Apple's ARKit order (:data:`anytalk_rt.arkit.ARKIT_52`)."""
+    """One output frame: ``index`` at audio time ``time`` (s), ``weights`` float32 over
+    the names the sinks were bound to (default: the 52 ARKit shapes in Apple's order,
+    :data:`anytalk_rt.arkit.ARKIT_52`)."""
 
     index: int
     time: float
@@ -122,20 +136,93 @@ def osc_bundle(messages: Sequence[bytes]) -> bytes:
     return b"".join(parts)
 
 
+_K = {n: i for i, n in enumerate(ARKIT_52)}
+_VRM_IDX = tuple(_K[n] for n in ("jawOpen", "mouthClose", "mouthFunnel", "mouthPucker",
+                                 "mouthStretchLeft", "mouthStretchRight", "mouthSmileLeft",
+                                 "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight"))
+
+
+def _clip01(v: float) -> float:
+    return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+
+
+def vrm0_presets_list(arkit_w: Sequence[float]) -> list[float]:
+    """:func:`vrm0_presets` as Python floats (the per-frame path: no numpy per value)."""
+    jaw, close, fun, puck, stl, st_r, sml, smr, bl, br = (float(arkit_w[i]) for i in _VRM_IDX)
+    opening = _clip01((jaw - close) / VRM_OPEN_FULL)
+    rnd = _clip01(max(fun, puck))
+    wide = _clip01(max((stl + st_r) / 2, (sml + smr) / 2))
+    out = [opening * (1 - rnd) * (1 - wide), (1 - opening) * (1 - rnd) * wide,
+           (1 - opening) * rnd, opening * (1 - rnd) * wide, opening * rnd, bl, br,
+           0.0, 0.0, 0.0, 0.0]
+    return [_clip01(v) for v in out]
+
+
 def vrm0_presets(arkit_w: np.ndarray) -> np.ndarray:
     """The 11 VRM0 preset weights (:data:`VRM0_PRESETS` order) from 52 ARKit weights."""
-    g = dict(zip(ARKIT_52, np.asarray(arkit_w, dtype=np.float64)))
-    opening = float(np.clip((g["jawOpen"] - g["mouthClose"]) / VRM_OPEN_FULL, 0.0, 1.0))
-    rnd = float(np.clip(max(g["mouthFunnel"], g["mouthPucker"]), 0.0, 1.0))
-    wide = float(np.clip(max((g["mouthStretchLeft"] + g["mouthStretchRight"]) / 2,
-                             (g["mouthSmileLeft"] + g["mouthSmileRight"]) / 2), 0.0, 1.0))
-    a = opening * (1 - rnd) * (1 - wide)
-    e = opening * (1 - rnd) * wide
-    i = (1 - opening) * (1 - rnd) * wide
-    o = opening * rnd
-    u = (1 - opening) * rnd
-    out = [a, i, u, e, o, g["eyeBlinkLeft"], g["eyeBlinkRight"], 0.0, 0.0, 0.0, 0.0]
-    return np.clip(np.asarray(out, dtype=np.float32), 0.0, 1.0)
+    return np.asarray(vrm0_presets_list(np.asarray(arkit_w, dtype=np.float64).tolist()),
+                      dtype=np.float32)
+
+
+#: VRM 1.0 preset expression names -> VMC's VRM0 preset names (case-insensitive keys).
+_VRM1_TO_VRM0 = {"aa": "A", "ih": "I", "ou": "U", "ee": "E", "oh": "O", "blinkleft": "Blink_L",
+                 "blinkright": "Blink_R", "blink": "Blink", "happy": "Joy", "angry": "Angry",
+                 "sad": "Sorrow", "relaxed": "Fun", "surprised": "Surprised", "neutral": "Neutral"}
+_VRM0_ALL = VRM0_PRESETS + ("Blink", "Neutral", "Surprised", "LookUp", "LookDown", "LookLeft",
+                            "LookRight")
+
+
+def vrm_preset_name(name: str) -> str | None:
+    """The VRM0 preset spelling VMC receivers use for ``name``, or None if it is not a
+    VRM 0.x / 1.0 preset (``aa`` -> ``A``, ``blink_l`` -> ``Blink_L``, ``happy`` -> ``Joy``)."""
+    low = name.strip().lower()
+    for p in _VRM0_ALL:
+        if p.lower() == low:
+            return p
+    return _VRM1_TO_VRM0.get(low)
+
+
+def is_arkit_layout(names: Sequence[str]) -> bool:
+    """True when ``names`` are exactly :data:`ARKIT_52` (the pipeline's ARKit frames)."""
+    return list(names) == list(ARKIT_52)
+
+
+# ---------------------------------------------------------------- templates
+class FloatTemplate:
+    """A datagram with float32 slots: constant bytes with big-endian floats patched in.
+
+    ``parts`` alternates constant ``bytes`` and the marker ``None`` (one float slot);
+    :meth:`fill` writes the values (in slot order) and returns the datagram's buffer.
+    """
+
+    def __init__(self, parts: Sequence[bytes | None]):
+        buf, pos = bytearray(), []
+        for p in parts:
+            if p is None:
+                pos.append(len(buf))
+                buf += b"\0\0\0\0"
+            else:
+                buf += p
+        self.buf = np.frombuffer(buf, dtype=np.uint8).copy()
+        self.n = len(pos)
+        self._pos = (np.asarray(pos, dtype=np.int64)[:, None] + np.arange(4)).reshape(-1)
+        self._be = np.zeros(self.n, dtype=">f4")
+
+    def fill(self, values: np.ndarray) -> memoryview:
+        """Patch ``values`` (n,) in; returns a view of the datagram (valid until the next fill)."""
+        self._be[:] = values
+        self.buf[self._pos] = self._be.view(np.uint8)
+        return memoryview(self.buf)
+
+
+def _bundle_parts(messages: Sequence[Sequence[bytes | None]]) -> list[bytes | None]:
+    """Template parts of an OSC bundle (time tag 1) of messages given as template parts."""
+    parts: list[bytes | None] = [b"#bundle\0", struct.pack(">Q", 1)]
+    for m in messages:
+        size = sum(4 if p is None else len(p) for p in m)
+        parts.append(struct.pack(">i", size))
+        parts.extend(m)
+    return parts
 
 
 # ---------------------------------------------------------------- transport
@@ -231,6 +318,15 @@ class Sink:
 
     label = "sink"
     frames = 0
+    #: Names of the frames' weight columns (set by :meth:`bind`).
+    names_in: list[str] = list(ARKIT_52)
+
+    def bind(self, shape_names: Sequence[str]) -> None:
+        """Declare the frames' columns: :data:`ARKIT_52` or a model's own names.
+
+        Called by the pipeline before the first frame; raises :class:`AnyTalkError`
+        when the sink cannot carry those shapes."""
+        self.names_in = list(shape_names)
 
     def send(self, frame: Frame) -> None:
         raise NotImplementedError
@@ -266,38 +362,61 @@ class VmcSink(_UdpSink):
         if shapes not in ("both", "vrm", "arkit"):
             raise AnyTalkError(f"--vmc-shapes {shapes!r}: choose both, vrm or arkit")
         self.bundle = bool(bundle)
-        self.use_vrm = shapes in ("both", "vrm")
-        self.use_arkit = shapes in ("both", "arkit")
-        names = (list(VRM0_PRESETS) if self.use_vrm else []) + \
-                ([pascal(n) for n in ARKIT_52] if self.use_arkit else [])
+        self.shapes = shapes
+        self._apply = osc_message("/VMC/Ext/Blend/Apply")
+        self.bind(ARKIT_52)
+
+    def bind(self, shape_names: Sequence[str]) -> None:
+        """ARKit frames: VRM0 presets and/or PascalCase ARKit; else the model's own names."""
+        super().bind(shape_names)
+        self.arkit = is_arkit_layout(shape_names)
+        if self.arkit:
+            self.use_vrm = self.shapes in ("both", "vrm")
+            self.use_arkit = self.shapes in ("both", "arkit")
+            self._cols = np.arange(len(ARKIT_52)) if self.use_arkit else np.zeros(0, np.int64)
+            names = (list(VRM0_PRESETS) if self.use_vrm else []) + \
+                    ([pascal(n) for n in ARKIT_52] if self.use_arkit else [])
+        else:
+            self.use_vrm = self.use_arkit = False
+            own = [vrm_preset_name(n) or n for n in shape_names]
+            cols = [i for i, n in enumerate(shape_names)
+                    if self.shapes != "vrm" or vrm_preset_name(n) is not None]
+            if not cols:
+                raise AnyTalkError("--vmc-shapes vrm: the model has no VRM preset shapes "
+                                   f"({', '.join(shape_names[:6])}...); use --vmc-shapes both")
+            self._cols = np.asarray(cols, dtype=np.int64)
+            names = [own[i] for i in cols]
         self.names = names
-        # Everything but the float is constant per shape: cache it.
+        # Everything but the float is constant per shape: one template per datagram.
         self._prefix = [osc_string("/VMC/Ext/Blend/Val") + osc_string(",sf") + osc_string(n)
                         for n in names]
-        self._apply = osc_message("/VMC/Ext/Blend/Apply")
+        msgs = [[p, None] for p in self._prefix] + [[self._apply]]
+        self._bundle_tmpl = FloatTemplate(_bundle_parts(msgs))
+        self._values = np.zeros(len(names), dtype=np.float32)
 
     def values(self, frame: Frame) -> np.ndarray:
         """The weights sent for ``frame``, aligned with :attr:`names`."""
-        parts = []
+        w = frame.weights
+        v = self._values
+        k = 0
         if self.use_vrm:
-            parts.append(vrm0_presets(frame.weights))
-        if self.use_arkit:
-            parts.append(np.clip(frame.weights, 0.0, 1.0).astype(np.float32))
-        return np.concatenate(parts)
+            v[:len(VRM0_PRESETS)] = vrm0_presets_list(w.tolist())
+            k = len(VRM0_PRESETS)
+        np.clip(w[self._cols] if not (self.arkit and self.use_arkit) else w, 0.0, 1.0, out=v[k:])
+        return v
 
     def messages(self, frame: Frame) -> list[bytes]:
         """The encoded OSC messages for one frame (Val..., Apply)."""
-        vals = self.values(frame)
-        msgs = [p + struct.pack(">f", float(v)) for p, v in zip(self._prefix, vals)]
+        raw = self.values(frame).astype(">f4").tobytes()
+        msgs = [p + raw[4 * k:4 * k + 4] for k, p in enumerate(self._prefix)]
         msgs.append(self._apply)
         return msgs
 
     def send(self, frame: Frame) -> None:
-        msgs = self.messages(frame)
         if self.bundle:
-            self.target.send(osc_bundle(msgs))
+            self.target.send(self._bundle_tmpl.fill(self.values(frame)))
         else:
-            for m in msgs:
+            for m in self.messages(frame):
                 self.target.send(m)
         self.frames += 1
 
@@ -318,12 +437,23 @@ class OscSink(_UdpSink):
             if "{name}" not in address:
                 raise AnyTalkError(f"--osc-address {address!r}: per-shape mode needs a "
                                    "'{name}' placeholder, e.g. /anytalk/{name}")
-            self._prefix = [osc_string(address.replace("{name}", n)) + osc_string(",f")
-                            for n in ARKIT_52]
         else:
             address = address or "/anytalk/weights"
-            self._single = osc_string(address) + osc_string("," + "f" * len(ARKIT_52))
         self.address = address
+        self.bind(ARKIT_52)
+
+    def bind(self, shape_names: Sequence[str]) -> None:
+        """Send the frame's own column names (ARKit camelCase or the model's names)."""
+        super().bind(shape_names)
+        names = list(shape_names)
+        self._values = np.zeros(len(names), dtype=np.float32)
+        if self.mode == "per-shape":
+            self._prefix = [osc_string(self.address.replace("{name}", n)) + osc_string(",f")
+                            for n in names]
+            self._bundle_tmpl = FloatTemplate(_bundle_parts([[p, None] for p in self._prefix]))
+        else:
+            self._single = osc_string(self.address) + osc_string("," + "f" * len(names))
+            self._single_tmpl = FloatTemplate([self._single] + [None] * len(names))
 
     def messages(self, frame: Frame) -> list[bytes]:
         """The encoded OSC messages for one frame."""
@@ -334,11 +464,11 @@ class OscSink(_UdpSink):
         return [p + raw[4 * k:4 * k + 4] for k, p in enumerate(self._prefix)]
 
     def send(self, frame: Frame) -> None:
-        msgs = self.messages(frame)
-        if self.bundle and len(msgs) > 1:
-            self.target.send(osc_bundle(msgs))
+        if self.mode == "single" or (self.bundle and len(self._prefix) > 1):
+            tmpl = self._single_tmpl if self.mode == "single" else self._bundle_tmpl
+            self.target.send(tmpl.fill(np.clip(frame.weights, 0.0, 1.0, out=self._values)))
         else:
-            for m in msgs:
+            for m in self.messages(frame):
                 self.target.send(m)
         self.frames += 1
 
@@ -379,7 +509,7 @@ def livelink_packet(device_id: str, subject: str, frame_number: int, fps: float,
 
 
 class LiveLinkSink(_UdpSink):
-    """Live Link Face UDP packets for Unreal, one per frame."""
+    """Live Link Face UDP packets for Unreal, one per frame (ARKit models only)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORTS["livelink"],
                  fps: float = 60.0, subject: str = "AnyTalk", device_id: str | None = None,
@@ -390,16 +520,36 @@ class LiveLinkSink(_UdpSink):
         self.device_id = livelink_device_id(device_id)
         self._values = np.zeros(LLF_VALUE_COUNT, dtype=np.float32)
         self._last_number = -1
+        # Precomputed packet: header, then the frame number and 61 floats patched in place.
+        head = livelink_packet(self.device_id, subject, 0, self.fps, self._values)
+        self._buf = bytearray(head)
+        self._num_at = len(head) - 4 * LLF_VALUE_COUNT - 1 - 16
+        self._vals = np.frombuffer(self._buf, dtype=">f4", offset=len(head) - 4 * LLF_VALUE_COUNT)
+
+    def bind(self, shape_names: Sequence[str]) -> None:
+        """Refuse anything but the 52 ARKit shapes (that is all the protocol carries)."""
+        if not is_arkit_layout(shape_names):
+            raise AnyTalkError(
+                f"{self.label}: Live Link Face carries the 52 ARKit blendshapes, but this model "
+                f"has its own shape names ({', '.join(list(shape_names)[:4])}...); "
+                "use --protocol vmc or osc for it")
+        super().bind(shape_names)
+
+    def _fill(self, frame: Frame) -> None:
+        number = max(int(frame.index), self._last_number + 1)
+        self._last_number = number
+        struct.pack_into("!I", self._buf, self._num_at, number & 0xFFFFFFFF)
+        np.clip(frame.weights, 0.0, 1.0, out=self._values[:52])
+        self._vals[:52] = self._values[:52]
 
     def packet(self, frame: Frame) -> bytes:
         """The encoded packet for ``frame`` (numbers forced to increase)."""
-        self._values[:52] = np.clip(frame.weights, 0.0, 1.0)
-        number = max(int(frame.index), self._last_number + 1)
-        self._last_number = number
-        return livelink_packet(self.device_id, self.subject, number, self.fps, self._values)
+        self._fill(frame)
+        return bytes(self._buf)
 
     def send(self, frame: Frame) -> None:
-        self.target.send(self.packet(frame))
+        self._fill(frame)
+        self.target.send(self._buf)
         self.frames += 1
 
 
@@ -419,7 +569,9 @@ def make_network_sink(protocol: str, target: str, fps: float, *, bundle: bool = 
 
 class CsvRecorder(Sink):
     """Records the live stream as Live Link Face CSV, the ``wav2csv`` layout
-    (:mod:`anytalk_rt.runtime.writers`: same header, timecodes and decimals).
+    (:mod:`anytalk_rt.runtime.writers`: same header, timecodes and decimals). Frames
+    bound to a model's own (non-ARKit) names are written in ``wav2csv``'s plain layout
+    instead: ``time`` in seconds, then one column per shape name.
 
     Rows are appended to a temporary file next to ``path`` as frames arrive and the
     file is moved into place by :meth:`close`, so ``path`` never holds a partial
@@ -450,12 +602,33 @@ class CsvRecorder(Sink):
         except OSError as exc:
             raise OutputError(f"{self.path}: cannot write to '{parent}' ({exc.strerror or exc})") from exc
         self._fh = os.fdopen(fd, "w", encoding="utf-8", newline="")
-        self._fh.write(",".join(LLF_CSV_COLUMNS) + "\n")
+        self._llf_header = ",".join(LLF_CSV_COLUMNS)
+        self._decimals = DECIMALS
         self._values = np.zeros(LLF_VALUE_COUNT, dtype=np.float64)
         self.frames = 0
         self._closed = False
+        self._plain = False
+        self._header_done = False
+
+    def bind(self, shape_names: Sequence[str]) -> None:
+        """ARKit frames -> Live Link Face CSV; a model's own names -> plain CSV."""
+        super().bind(shape_names)
+        self._plain = not is_arkit_layout(shape_names)
+        if self._plain:
+            self._fmt_plain = ",".join([f"%.{self._decimals}f"] * (1 + len(self.names_in)))
+
+    def _header(self) -> None:
+        self._header_done = True
+        self._fh.write((",".join(["time"] + self.names_in) if self._plain else self._llf_header) + "\n")
 
     def send(self, frame: Frame) -> None:
+        if not self._header_done:
+            self._header()
+        if self._plain:
+            w = np.clip(np.nan_to_num(frame.weights), 0.0, 1.0).tolist()
+            self._fh.write(self._fmt_plain % (max(0.0, frame.time), *w) + "\n")
+            self.frames += 1
+            return
         self._values[:52] = np.clip(np.nan_to_num(frame.weights[self._order]), 0.0, 1.0)
         row = f"{self._timecode(max(0.0, frame.time), self.fps)},{LLF_VALUE_COUNT},"
         self._fh.write(row + self._fmt % tuple(self._values) + "\n")

@@ -315,10 +315,9 @@ class WavSource(Source):
                 delay = due - time.monotonic()
                 if delay > 0:
                     self._stop.wait(delay)
-            else:  # as fast as possible, but never overrun the reader
-                while (self.ring.capacity - (self.ring.total_written - self.ring._read) < n
-                       and not self._stop.is_set()):
-                    time.sleep(0.0005)
+            else:  # as fast as possible, but never overrun the reader (blocking wait)
+                while not self.ring.wait_space(n, 0.1) and not self._stop.is_set():
+                    pass
             self.ring.write(self.data[pos:pos + n])
             pos += n
             sent += n
@@ -391,9 +390,8 @@ class StdinSource(Source):
                 raw, pending = pending[:usable], pending[usable:]
                 x = np.frombuffer(raw, dtype=self.dtype).reshape(-1, self.channels)
                 x = x.astype(np.float32) / self.scale
-                while (self.ring.capacity - (self.ring.total_written - self.ring._read) < len(x)
-                       and not self._stop.is_set()):
-                    time.sleep(0.001)
+                while not self.ring.wait_space(len(x), 0.1) and not self._stop.is_set():
+                    pass
                 self.ring.write(x)
         except (OSError, ValueError) as exc:
             self.error = exc

@@ -9,10 +9,12 @@
 # Environment: EPOCHS (default 26), MINUTES (wall-clock budget per run, default 28),
 #   SEAL (lip-sealing cue weight, default 4: on a 20-minute set it raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
-#   GAP (asymmetric inner-lip-gap term, default 100: the solver's w_asym = 3 against
-#   under-opened vowels). Smoothing: the default model's fixed causal Gaussian has
-#   sigma 2 frames / 9 taps, the low-latency one sigma 1.5 / 7 taps (first run with
-#   sigma 1 / 5 taps: jerk 4.2x the teacher's).
+#   GAP / GAP_ASYM (inner-lip-gap term on every frame, default weight 100, symmetric),
+#   VEL (velocity-matching term, default 0.5). Smoothing: the default model's fixed
+#   causal Gaussian has sigma 2 frames / 9 taps, the low-latency one sigma 1 / 5 taps.
+#   Rounds measured on the held-out voices (closure / opening / silence / jerk x teacher):
+#     sigma 1, seal 4, no gap term:            97.7% / 93.3% / 94.8% / 4.18x
+#     sigma 2, seal 4, gap 100 with asym 3:    71.8% / 99.9% / 88.3% / 1.29x (too open)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -25,8 +27,10 @@ DATA=${1:?usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]}
 RUNS=${2:-runs}
 EPOCHS=${EPOCHS:-26}
 MINUTES=${MINUTES:-28}
-SEAL=${SEAL:-4}
+SEAL=${SEAL:-8}
 GAP=${GAP:-100}
+GAP_ASYM=${GAP_ASYM:-1}
+VEL=${VEL:-0.5}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
 
@@ -37,14 +41,14 @@ train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
     local name=$1 la=$2 seed=$3 sigma=$4 hw=$5 resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
-        --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" \
+        --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" --gap-asym "$GAP_ASYM" --vel-weight "$VEL" \
         --smooth-sigma "$sigma" --smooth-half-width "$hw" --no-progress "${resume[@]}" \
         > "$RUNS/$name.log" 2>&1
 }
 
 echo "training default (70 ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
 train_variant default 70 0 2.0 4 & pid_default=$!
-train_variant lowlatency 20 1 1.5 3 & pid_low=$!
+train_variant lowlatency 20 1 1.0 2 & pid_low=$!
 rc=0
 wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
 wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }
