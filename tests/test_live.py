@@ -312,3 +312,76 @@ def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(exported_model, udp_r
     assert p.returncode == 0, p.stderr.decode()
     summary = json.loads(p.stdout.decode().strip().splitlines()[-1])
     assert summary["finished"] == "end of input" and summary["frames"] == 60
+
+
+# ---------------------------------------------------------------- models with their own names
+OWN_NAMES = ["aa", "ih", "ou", "ee", "oh", "blinkLeft", "blinkRight", "tongueCurl"]
+
+
+@pytest.fixture(scope="module")
+def own_names_model(tmp_path_factory):
+    """A small random-init student exported with VRM 1.0 expression names (not ARKit),
+    like a model retargeted to a VRM's expressions (docs/RETARGET.md)."""
+    import json as _json
+
+    from anytalk_rt.export.onnx_export import export_run
+    from anytalk_rt.train_distill.model import save_checkpoint
+    from fixtures_model import make_random_student
+
+    run = tmp_path_factory.mktemp("own_names_run")
+    model = make_random_student(3, n_shapes=len(OWN_NAMES), shape_names=OWN_NAMES, rig_id="vrm-test")
+    save_checkpoint(run / "checkpoint.pt", model, {"note": "random init, own names (tests)"})
+    (run / "config.json").write_text(_json.dumps(model.cfg.to_dict(), indent=2))
+    out = tmp_path_factory.mktemp("own_names_onnx") / "model.onnx"
+    export_run(run, out)
+    return out
+
+
+def test_live_model_with_own_shape_names(own_names_model, tmp_path, udp_receiver):
+    """VMC sends the model's names (VRM presets in VMC's VRM0 spelling), plain OSC its own
+    names, the recording is plain CSV with the model's names, Live Link is refused."""
+    from pythonosc.osc_message import OscMessage
+
+    from anytalk_rt.errors import AnyTalkError
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.sinks import LiveLinkSink, OscSink
+
+    wav = write_test_wav(tmp_path / "s.wav", 1.0, sr=16000)
+    engine = StreamingEngine(own_names_model, frames_per_call=1)
+    osc_rx = type(udp_receiver)()
+    rec = tmp_path / "rec.csv"
+    try:
+        sinks = [VmcSink("127.0.0.1", udp_receiver.port),
+                 OscSink("127.0.0.1", osc_rx.port, mode="single"), CsvRecorder(str(rec), 60)]
+        stats = LivePipeline(WavSource(wav, speed=0), engine, sinks, fps=60, post=OFF).run()
+        assert stats.error is None and stats.frames == 60
+        vmc = udp_receiver.wait_for(60)
+        single = osc_rx.wait_for(60)
+    finally:
+        osc_rx.close()
+    assert len(vmc) == 60 and len(single) == 60
+    want = ["A", "I", "U", "E", "O", "Blink_L", "Blink_R", "tongueCurl"]
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+
+    audio, sr = read_audio(wav)
+    offline = StreamingEngine(own_names_model).convert(to_mono(audio), sr, 60)[1]
+    for k, raw in enumerate(vmc):
+        msgs = list(OscBundle(raw))
+        assert [m.params[0] for m in msgs[:-1]] == want and msgs[-1].address == "/VMC/Ext/Blend/Apply"
+        np.testing.assert_allclose([m.params[1] for m in msgs[:-1]], offline[k], atol=2e-5)
+    m = OscMessage(single[5])
+    assert m.address == "/anytalk/weights" and len(m.params) == len(OWN_NAMES)
+    np.testing.assert_allclose(m.params, offline[5], atol=2e-5)
+    lines = rec.read_text().splitlines()
+    assert lines[0] == ",".join(["time"] + OWN_NAMES) and len(lines) == 61
+    row = [float(v) for v in lines[11].split(",")]
+    assert row[0] == pytest.approx(10 / 60, abs=1e-6)
+    np.testing.assert_allclose(row[1:], offline[10], atol=2e-5)
+    # Live Link carries only the 52 ARKit shapes: a clear one-line refusal.
+    with pytest.raises(AnyTalkError, match="Live Link Face carries the 52 ARKit") as err:
+        LivePipeline(WavSource(wav, speed=0), engine, [LiveLinkSink("127.0.0.1", udp_receiver.port)])
+    assert "\n" not in str(err.value)
+    p = _cli("live", "--input-wav", str(wav), "--model", str(own_names_model.parent),
+             "--protocol", "livelink")
+    _, errtxt = p.communicate(timeout=60)
+    assert p.returncode == 2 and "error:" in errtxt and "Traceback" not in errtxt

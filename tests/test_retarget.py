@@ -88,11 +88,19 @@ def test_lip_gap_on_new_rig_tracks_reference_on_held_out_audio(retargeted_pair, 
     assert corr >= 0.9, corr
 
 
-def test_retarget_needs_a_run(second_rig, tiny_teacher_set, tmp_path):
-    from anytalk_rt.train_distill.retarget import retarget
+def test_retarget_source_defaults_to_the_shipped_checkpoint(tmp_path):
+    """Without --run the built-in default model's own checkpoint is the source; a missing
+    run is a one-line ModelError naming it."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.models import builtin_model_path
+    from anytalk_rt.train_distill.retarget import load_source_run
 
-    with pytest.raises(ModelError, match="--run RUN"):
-        retarget(second_rig, tiny_teacher_set, tmp_path / "m", None, progress=False)
+    model, _ = load_source_run(None)
+    card = StreamingEngine(builtin_model_path("default")).card
+    assert model.cfg.lookahead_ms == card.lookahead_ms
+    assert list(model.cfg.shape_names) == list(card.shape_names)
+    with pytest.raises(ModelError, match="missing_run"):
+        load_source_run(tmp_path / "missing_run")
 
 
 def test_retarget_a_vrm_solves_over_its_groups(second_rig, tiny_teacher_set, tmp_path):
