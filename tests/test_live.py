@@ -202,7 +202,7 @@ def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp
 
     wav = write_test_wav(tmp_path / "speech.wav", 2.0, sr=48000, seed=3)
     rec = tmp_path / "cap.csv"
-    p = _cli("live", "--device", "pulse", "--model", str(exported_model), "--duration", "6.5",
+    p = _cli("live", "--device", "pulse", "--model", str(exported_model), "--duration", "9",
              "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "livelink",
              "--record", str(rec), "--no-gate", "--smoothing", "0", "--no-blinks",
              "--measure-latency", "--json", env=pulse_null_sink.env)
