@@ -6,15 +6,18 @@
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
 #   RUNS_DIR     where the two run directories go (default: runs/)
-# Environment: EPOCHS (default 26), MINUTES (wall-clock budget per run, default 28),
+# Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 25),
 #   SEAL (lip-sealing cue weight, default 4: on a 20-minute set it raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
-#   GAP / GAP_ASYM (inner-lip-gap term on every frame, default weight 100, symmetric),
-#   VEL (velocity-matching term, default 0.5). Smoothing: the default model's fixed
-#   causal Gaussian has sigma 2 frames / 9 taps, the low-latency one sigma 1 / 5 taps.
-#   Rounds measured on the held-out voices (closure / opening / silence / jerk x teacher):
-#     sigma 1, seal 4, no gap term:            97.7% / 93.3% / 94.8% / 4.18x
-#     sigma 2, seal 4, gap 100 with asym 3:    71.8% / 99.9% / 88.3% / 1.29x (too open)
+#   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
+#   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
+#   and half-width in 10 ms frames). The defaults reproduce the shipped models (round 1).
+#   Rounds measured on the held-out voices, default model (closure / opening / silence /
+#   jerk x teacher):
+#     round 1 (shipped): sigma 1/hw 2, seal 4, no gap term:    97.7% / 93.3% / 94.8% / 4.18x
+#     round 2: sigma 2/hw 4, seal 4, GAP 100 GAP_ASYM 3:        71.8% / 99.9% / 88.3% / 1.29x
+#     round 3: sigma 2/hw 4, seal 8, GAP 100 GAP_ASYM 1, VEL 0.5, 26 epochs / 28 min:
+#                                                              91.4% / 95.4% / 91.7% / 1.30x
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -25,12 +28,14 @@ set -euo pipefail
 
 DATA=${1:?usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]}
 RUNS=${2:-runs}
-EPOCHS=${EPOCHS:-26}
-MINUTES=${MINUTES:-28}
-SEAL=${SEAL:-8}
-GAP=${GAP:-100}
-GAP_ASYM=${GAP_ASYM:-1}
-VEL=${VEL:-0.5}
+EPOCHS=${EPOCHS:-22}
+MINUTES=${MINUTES:-25}
+SEAL=${SEAL:-4}
+GAP=${GAP:-0}
+GAP_ASYM=${GAP_ASYM:-3}
+VEL=${VEL:-0}
+SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.0}
+SMOOTH_HW=${SMOOTH_HW:-2}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
 
@@ -47,8 +52,8 @@ train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
 }
 
 echo "training default (70 ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
-train_variant default 70 0 2.0 4 & pid_default=$!
-train_variant lowlatency 20 1 1.0 2 & pid_low=$!
+train_variant default 70 0 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_default=$!
+train_variant lowlatency 20 1 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_low=$!
 rc=0
 wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
 wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }
