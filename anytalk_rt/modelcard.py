@@ -24,11 +24,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .atomic import atomic_write_text
 from .errors import ModelError
 
 CARD_FORMAT = "anytalk-rt-student"
@@ -152,16 +152,7 @@ class ModelCard:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the card as JSON atomically."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(self.to_json() + "\n")
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(path, self.to_json() + "\n")
 
     def validate(self, where: str = "model card") -> None:
         """Check internal consistency; raise :class:`ModelError` naming the problem."""

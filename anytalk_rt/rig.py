@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_target
 from .arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name, match_arkit
 from .errors import RigError
 
@@ -197,13 +197,7 @@ class Rig:
 
 def atomic_savez(path: Path, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """Save arrays to ``path`` via a temp file in the same folder and an atomic rename."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **arrays)

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic import atomic_write_bytes
 from ..errors import ModelError
 from ..modelcard import METADATA_KEY, ModelCard
 
@@ -58,18 +59,6 @@ def speech_like_signal(seconds: float = 4.0, sr: int = 16000, seed: int = 0) -> 
     x[: sr // 4] = 0.0  # leading silence
     x[int(0.55 * n): int(0.65 * n)] = 0.0
     return x.astype(np.float32)
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _checkpoint_path(run_dir: Path) -> Path:
@@ -228,7 +217,7 @@ def export_run(run_dir: str | os.PathLike, out_path: str | os.PathLike, int8: bo
     result = ExportResult(out_path, card_path, card, len(model_bytes), err)
     if int8:
         result.int8_path, result.int8_report = _try_int8(model_bytes, card, out_path, Path(data_dir), progress)
-    _atomic_bytes(out_path, model_bytes)
+    atomic_write_bytes(out_path, model_bytes)
     card.save(card_path)
     return result
 
@@ -262,7 +251,7 @@ def _try_int8(model_bytes: bytes, card: ModelCard, out_path: Path, data_dir: Pat
     if worst > INT8_TOLERANCE:
         return None, report
     q_path = out_path.with_name(out_path.stem + ".int8.onnx")
-    _atomic_bytes(q_path, q_bytes)
+    atomic_write_bytes(q_path, q_bytes)
     card8.save(q_path.with_suffix(".json"))
     return q_path, report
 

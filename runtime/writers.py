@@ -16,12 +16,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from anytalk_rt.atomic import atomic_write_text as _atomic_write_text
 from anytalk_rt.arkit import ARKIT_52, LLF_CSV_COLUMNS, LLF_HEAD_EYE, LLF_SHAPE_ORDER, match_arkit
 from anytalk_rt.errors import AnyTalkError
 
@@ -149,19 +149,9 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     if p.is_dir():
         raise OutputError(f"{p}: is a folder; give a file name")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
+        _atomic_write_text(p, text)
     except OSError as exc:
-        raise OutputError(f"{p}: cannot write to '{parent}' ({exc.strerror or exc})") from exc
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise OutputError(f"{p}: cannot be written ({exc.strerror or exc})") from exc
-        raise
+        raise OutputError(f"{p}: cannot be written ({exc.strerror or exc})") from exc
 
 
 def write_curves(path: str | os.PathLike, fmt: str, times: np.ndarray, weights: np.ndarray,

@@ -35,6 +35,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from ..atomic import atomic_write_bytes
 from ..errors import AnyTalkError, RigError
 
 FORMAT = "anytalk-csf-bundle"
@@ -79,28 +80,13 @@ def sha256_path(path: Path) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: Path, data: bytes, mode: int | None = None) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        if mode is not None:
-            os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_if_changed(path: Path, data: bytes, mode: int | None = None) -> bool:
     """Write ``data`` unless ``path`` already holds exactly these bytes; True when written."""
     if path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
         if mode is not None and (path.stat().st_mode & 0o777) != mode:
             os.chmod(path, mode)
         return False
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, data, mode)
     return True
 

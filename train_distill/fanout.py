@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import AnyTalkError, MissingDependency
-from .bundle import Bundle, BundleClip, BundleError, atomic_write_bytes, video_is_valid
+from ..atomic import atomic_write_bytes
+from .bundle import Bundle, BundleClip, BundleError, video_is_valid
 
 DEFAULT_COMMAND = ("python scripts/inference.py --source_image {source} --driving_audio {audio} "
                    "--net_dir {net_dir} --output {output} --pose_weight 0 --face_weight 1 "

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ from torch import nn
 
 from ..arkit import ARKIT_52
 from ..errors import ModelError
+from ..atomic import atomic_target
 from ..config import check_config_keys, config_to_dict
 
 CHECKPOINT_FORMAT = "anytalk-student"
@@ -563,15 +563,8 @@ def save_checkpoint(path: str | os.PathLike, model: Student, extra: dict[str, An
         "shape_names": list(cfg.shape_names), "rig_id": cfg.rig_id,
     })
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_target(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_checkpoint(path: str | os.PathLike) -> tuple[Student, StudentConfig, dict[str, Any]]:

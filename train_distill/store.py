@@ -21,7 +21,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from ..atomic import atomic_write_text as _atomic_write_text
 from ..errors import AnyTalkError
 from ..rig import atomic_savez
 
@@ -67,17 +67,8 @@ def sha256_file(path: Path) -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write a set's small text files atomically and durably (fsync before the rename)."""
+    _atomic_write_text(path, text, fsync=True)
 
 
 def _read_set_json(path: Path) -> dict:

@@ -35,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import AnyTalkError
+from ..atomic import atomic_target, atomic_write_text
 from ..config import check_config_keys, config_to_dict
 from .augment import HOP, SR, AugmentConfig, Augmenter
 from .store import DatasetError
@@ -241,30 +242,14 @@ def _seed_all(seed: int) -> None:
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=1, sort_keys=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=False) + "\n")
 
 
 def _atomic_torch(path: Path, obj: Any) -> None:
     import torch
 
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_target(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_rig_for(rig_id: str):

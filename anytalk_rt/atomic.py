@@ -1,0 +1,49 @@
+"""Atomic file writes: a temp file in the destination folder, then ``os.replace``.
+
+A reader (or a resumed job) therefore sees either the old file or the complete new one,
+never a half-written file; on any error the temp file is removed.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def atomic_target(path: str | os.PathLike, fsync: bool = False) -> Iterator[Path]:
+    """Yield a temp path next to ``path``; on a clean exit it replaces ``path`` atomically.
+
+    The caller writes the temp path (``torch.save``, ``np.savez``, ...). The destination
+    folder must exist. With ``fsync`` the data reaches the disk before the rename.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or Path("."))
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        if fsync:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, mode: int | None = None,
+                       fsync: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically (``mode``: permission bits to set, if any)."""
+    with atomic_target(path, fsync=fsync) as tmp:
+        tmp.write_bytes(data)
+        if mode is not None:
+            os.chmod(tmp, mode)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, fsync: bool = False) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically, newlines as given."""
+    with atomic_target(path, fsync=fsync) as tmp:
+        tmp.write_text(text, encoding="utf-8", newline="")
