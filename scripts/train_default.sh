@@ -18,6 +18,7 @@
 #     round 2: sigma 2/hw 4, seal 4, GAP 100 GAP_ASYM 3:        71.8% / 99.9% / 88.3% / 1.29x
 #     round 3: sigma 2/hw 4, seal 8, GAP 100 GAP_ASYM 1, VEL 0.5, 26 epochs / 28 min:
 #                                                              91.4% / 95.4% / 91.7% / 1.30x
+#     round 4: SMOOTH_SIGMA 1.5 SMOOTH_HW 3 SEAL 6 GAP 30 GAP_ASYM 1: 93.4% / 97.5% / 92.4% / 1.80x
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
