@@ -148,9 +148,6 @@ class EspeakEngine(Engine):
             return False
         return True
 
-    def unavailable_reason(self) -> str:
-        return self._reason or "not installed"
-
     def voices(self) -> list[Voice]:
         if self._voices is not None:
             return self._voices

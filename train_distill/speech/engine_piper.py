@@ -131,9 +131,6 @@ class PiperEngine(Engine):
             return False
         return True
 
-    def unavailable_reason(self) -> str:
-        return self._reason or "not installed"
-
     def voices(self) -> list[Voice]:
         out = []
         for ls, ns, nw in _GRID:

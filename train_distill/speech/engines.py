@@ -102,8 +102,8 @@ class Engine(ABC):
         """True if the engine can run here (checked at run time, never raises)."""
 
     def unavailable_reason(self) -> str:
-        """Why :meth:`available` is False (one line)."""
-        return "not installed"
+        """Why :meth:`available` is False (one line); engines set ``_reason`` when they know."""
+        return getattr(self, "_reason", None) or "not installed"
 
     @abstractmethod
     def voices(self) -> list[Voice]:
