@@ -90,9 +90,12 @@ def test_lookahead_is_exact(lookahead_ms):
     assert not torch.equal(w0[0, i], w2[0, i])
 
 
-@pytest.mark.parametrize("overrides", [{}, {"n_fft": 400, "lookahead_ms": 20}])
+@pytest.mark.parametrize("overrides", [
+    {}, {"n_fft": 400, "lookahead_ms": 20},
+    {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4}])
 def test_streaming_matches_offline_in_torch(overrides):
-    """Both streaming framings: PCM blocks as frame halves (n_fft = 2 hop) and general frames."""
+    """Both streaming framings (PCM blocks as frame halves, n_fft = 2 hop, and general frames),
+    and the feature-smoothing + speech-gate layout."""
     m = make_random_student(2, **overrides)
     cfg = m.cfg
     x = torch.from_numpy(speechlike(1.3, seed=5))[None]
@@ -122,7 +125,8 @@ def test_streaming_matches_offline_in_torch(overrides):
     assert shapes["state_pcm"] == (1, cfg.history_samples)
     assert [shapes[f"state_{i}"][2] for i in range(len(cfg.dilations))] == \
         [(cfg.kernel_size - 1) * d for d in cfg.dilations]
-    assert shapes["state_smooth"] == (1, cfg.channels, 2 * cfg.smooth_half_width)
+    smooth_channels = 28 if cfg.smooth_on == "features" else cfg.channels
+    assert shapes["state_smooth"] == (1, smooth_channels, 2 * cfg.smooth_half_width)
     assert list(shapes)[-1] == "state_smooth"
 
 

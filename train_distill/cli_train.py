@@ -19,7 +19,7 @@ from ..errors import AnyTalkError
 _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "max_minutes",
             "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
             "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
-            "gap_weight": "gap_weight", "gap_asym": "gap_asym"}
+            "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,6 +45,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 1.0; 0 = off)")
     parser.add_argument("--smooth-half-width", type=int, metavar="FRAMES",
                         help="half-width of that smoothing kernel in frames (taps = 2*W+1; default 2)")
+    parser.add_argument("--smooth-on", choices=("hidden", "features"),
+                        help="run that smoothing on the body's hidden sequence (default) or on the "
+                             "talk-landmark features just before Feat2BS")
+    parser.add_argument("--speech-gate", action="store_true",
+                        help="add the speech-presence gate (features x gate; still in silence)")
+    parser.add_argument("--gate-weight", type=float,
+                        help="weight of the gate's cross-entropy target (default 0; with --speech-gate)")
     parser.add_argument("--vel-weight", type=float, help="weight of the velocity-matching term (default 0)")
     parser.add_argument("--max-clips", type=int, help="use only the first N clips (quick tests)")
     parser.add_argument("--config", metavar="JSON", help="TrainConfig as JSON (a run's config.json works too)")
@@ -69,10 +76,13 @@ def resolve_config(args: argparse.Namespace):
             base[key] = v
     if args.no_progress:
         base["progress"] = False
-    for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width")):
+    for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width"),
+                     ("smooth_on", "smooth_on")):
         v = getattr(args, opt, None)
         if v is not None:
             base["model"] = {**base.get("model", {}), key: v}
+    if getattr(args, "speech_gate", False):
+        base["model"] = {**base.get("model", {}), "speech_gate": True}
     cfg = TrainConfig.from_dict(base)
     if not cfg.data:
         raise TrainError("no teacher set given: pass --data DIR (a directory made by 'anytalk-rt teacher build')")

@@ -105,6 +105,17 @@ class StudentConfig:
     before both heads; 0 = off. 1 frame leaves 60-100 ms bilabial closures fully closed."""
     smooth_half_width: int = 2
     """Half width of that FIR in frames (``2*w + 1`` taps, all in the past); 0 = off."""
+    smooth_on: str = "hidden"
+    """Where the FIR runs: ``"hidden"`` (the body's hidden sequence, as models before
+    this field) or ``"features"`` (the gated talk-landmark features just before Feat2BS:
+    the per-frame MLP then only ever sees smooth input, which cut the lip-gap jerk of a
+    trained model from 4.0x to 0.8x the teacher's at sigma 2 in a post-hoc test, where
+    smoothing the hidden sequence left the heads free to add jitter back)."""
+    speech_gate: bool = False
+    """A speech-presence gate: a 1x1 head on the smoothed hidden state gives ``g`` in
+    (0,1) per frame (trained towards "the teacher's mouth is away from rest") and the
+    features are ``g * z``. In silence ``g`` saturates near 0, so the features sit at the
+    neutral pose and frame-to-frame jitter is multiplied away (silence stillness)."""
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -171,6 +182,8 @@ class StudentConfig:
             bad(f"smooth_sigma_frames must be a finite number >= 0 (0 = off), got {sigma!r}")
         if not isinstance(self.smooth_half_width, int) or not 0 <= self.smooth_half_width <= 50:
             bad(f"smooth_half_width must be an int in 0..50 (0 = off), got {self.smooth_half_width!r}")
+        if self.smooth_on not in ("hidden", "features"):
+            bad(f"smooth_on must be 'hidden' or 'features', got {self.smooth_on!r}")
         if len(self.shape_names) != self.n_shapes:
             bad(f"{len(self.shape_names)} shape_names for n_shapes={self.n_shapes}")
         for name, vals, n in (("mel_mean", self.mel_mean, self.n_mels), ("mel_std", self.mel_std, self.n_mels),
@@ -373,8 +386,11 @@ class Student(nn.Module):
         taps = smoothing_taps(cfg.smooth_sigma_frames, cfg.smooth_half_width)
         # Smoothing the hidden sequence (not the outputs) keeps weights == Feat2BS(feat)
         # frame by frame, so Feat2BS stays a retargetable per-frame map.
-        self.smooth = CausalSmoother(cfg.channels, taps) if len(taps) > 1 else None
+        smooth_channels = N_TALK * 2 if cfg.smooth_on == "features" else cfg.channels
+        self.smooth = CausalSmoother(smooth_channels, taps) if len(taps) > 1 else None
+        self.smooth_features = self.smooth is not None and cfg.smooth_on == "features"
         self.feat_head = nn.Conv1d(cfg.channels, N_TALK * 2, 1)
+        self.gate_head = nn.Conv1d(cfg.channels, 1, 1) if cfg.speech_gate else None
         f2b_in = N_TALK * 2 + (cfg.channels if cfg.feat2bs_skip else 0)
         self.feat2bs = nn.Sequential(
             nn.Linear(f2b_in, cfg.feat2bs_hidden), nn.ReLU(), nn.Linear(cfg.feat2bs_hidden, cfg.n_shapes))
@@ -441,11 +457,24 @@ class Student(nn.Module):
         """``in_proj`` output (B, C, T) -> hidden (B, C, T): residual blocks, then smoothing."""
         for blk in self.blocks:
             h = blk(h)
-        return self.smooth(h) if self.smooth is not None else h
+        return self.smooth(h) if self.smooth is not None and not self.smooth_features else h
 
-    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Hidden (B, C, F) -> (physical feat (B,F,14,2), weights (B,F,N))."""
-        z = self.feat_head(h)  # (B, 28, F) normalised features
+    def features(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Hidden (B, C, F) -> (normalised features z (B, 28, F), gate logits (B, 1, F) or None).
+
+        With the speech gate, ``z`` is already multiplied by the gate.
+        """
+        z = self.feat_head(h)
+        if self.gate_head is None:
+            return z, None
+        gate_logit = self.gate_head(h)
+        return z * torch.sigmoid(gate_logit), gate_logit
+
+    def decode(self, z: torch.Tensor, h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised features z (B, 28, F) -> (physical feat (B,F,14,2), weights (B,F,N)) via Feat2BS.
+
+        ``h`` (the hidden state) is needed only when ``feat2bs_skip`` is set.
+        """
         f2b_in = torch.cat([z, h], dim=1) if self.cfg.feat2bs_skip else z
         # Feat2BS is a per-frame MLP (nn.Linear weights); applied as 1x1 convolutions on the
         # channels-first sequence so onnxruntime fuses bias + activation into each conv.
@@ -456,17 +485,36 @@ class Student(nn.Module):
         feat = (zt * self.feat_std).reshape(zt.shape[0], zt.shape[1], N_TALK, 2)
         return feat, weights
 
-    def forward(self, pcm: torch.Tensor, n_frames: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, h: torch.Tensor, return_gate: bool = False, skip: int = 0):
+        """Hidden (B, C, T) -> (physical feat (B,F,14,2), weights (B,F,N)), offline.
+
+        Features -> (feature smoothing, when ``smooth_on == "features"``) -> Feat2BS; the
+        first ``skip`` frames are dropped after the smoothing (which needs them as its
+        history, exactly as the streaming step has them). With ``return_gate`` the speech
+        gate's logits (B, F) come third (``None`` without a gate).
+        """
+        z, gate_logit = self.features(h)
+        if self.smooth_features:
+            z = self.smooth(z)
+        if skip:
+            z, h = z[:, :, skip:], h[:, :, skip:]
+            gate_logit = gate_logit[:, :, skip:] if gate_logit is not None else None
+        feat, weights = self.decode(z, h)
+        if return_gate:
+            return feat, weights, (gate_logit[:, 0] if gate_logit is not None else None)
+        return feat, weights
+
+    def forward(self, pcm: torch.Tensor, n_frames: int | None = None, return_gate: bool = False):
         """PCM (B, T) at ``cfg.sample_rate`` -> (feat (B,F,14,2), weights (B,F,N)).
 
         ``F = T // hop`` unless ``n_frames`` is given (e.g. ``ceil(T / hop)`` to match a
         teacher track); audio past the clip end is taken as zeros. Output frame ``i`` is
-        the frame at time ``i * hop / sample_rate``.
+        the frame at time ``i * hop / sample_rate``. ``return_gate`` adds the speech
+        gate's logits (B, F) (``None`` without a gate), for training.
         """
         fr = self.frames(pcm, n_frames)
         h = self.trunk(self.project_in(self.frontend.log_mel(fr)))
-        d = self.cfg.output_delay
-        return self.heads(h[:, :, d:])
+        return self.heads(h, return_gate=return_gate, skip=self.cfg.output_delay)
 
 
 # --------------------------------------------------------------------------- streaming
@@ -500,7 +548,7 @@ class StreamingStudent(nn.Module):
         for i, blk in enumerate(self.student.blocks):
             shapes[f"state_{i}"] = (1, cfg.channels, blk.context)
         if self.student.smooth is not None:
-            shapes["state_smooth"] = (1, cfg.channels, self.student.smooth.context)
+            shapes["state_smooth"] = (1, self.student.smooth.channels, self.student.smooth.context)
         return shapes
 
     def initial_state(self) -> list[torch.Tensor]:
@@ -529,10 +577,14 @@ class StreamingStudent(nn.Module):
         for blk, cache in zip(s.blocks, states):
             h, c = blk.step(h, cache)
             new_states.append(c)
-        if s.smooth is not None:
+        if s.smooth is not None and not s.smooth_features:
             h, c = s.smooth.step(h, states[len(s.blocks)])
             new_states.append(c)
-        feat, weights = s.heads(h)
+        z, _ = s.features(h)
+        if s.smooth_features:
+            z, c = s.smooth.step(z, states[len(s.blocks)])
+            new_states.append(c)
+        feat, weights = s.decode(z, h)
         return (feat, weights, new_pcm, *new_states)
 
 

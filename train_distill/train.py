@@ -100,6 +100,14 @@ class TrainConfig:
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
+    gate_weight: float = 0.0
+    """Weight of the speech gate's binary cross-entropy (needs ``model.speech_gate``): the
+    gate's target is 1 where the teacher's mouth is away from rest (any talk-landmark
+    displacement above ``gate_rest_eps``, widened by ``gate_dilate`` frames), else 0."""
+    gate_rest_eps: float = 0.004
+    """Largest talk-landmark displacement (mouth widths) still counted as "at rest"."""
+    gate_dilate: int = 3
+    """Frames the gate's "active" target is widened by on each side (onsets start early)."""
     seed: int = 0
     """Seed for torch, numpy and python; batch b of the run uses the stream (seed, b)."""
     threads: int = 1
@@ -172,6 +180,10 @@ class TrainConfig:
         if not isinstance(self.model, dict) or not isinstance(self.augment, dict):
             bad("'model' and 'augment' must be JSON objects of overrides")
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+        if self.gate_weight < 0 or self.gate_rest_eps < 0 or self.gate_dilate < 0:
+            bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
+        if self.gate_weight > 0 and not self.model.get("speech_gate", False):
+            bad("gate_weight > 0 trains the speech gate: also set model.speech_gate (--speech-gate)")
 
 
 # ------------------------------------------------------------------------ schedule
@@ -233,6 +245,13 @@ class SealCue:
 
 
 # ------------------------------------------------------------------------ helpers
+def nn_functional():
+    """``torch.nn.functional`` (imported late: torch is an optional extra)."""
+    import torch.nn.functional as F
+
+    return F
+
+
 def _seed_all(seed: int) -> None:
     import torch
 
@@ -412,12 +431,29 @@ def plot_history(history: list[dict], path: Path) -> None:
 
 
 # ------------------------------------------------------------------------ training
+def gate_target(feat: np.ndarray, rest_eps: float, dilate: int) -> np.ndarray:
+    """(B,F,14,2) teacher features -> (B,F) float 0/1: 1 where the mouth is away from rest.
+
+    A frame is active when any talk landmark is displaced by more than ``rest_eps`` mouth
+    widths; activity is widened by ``dilate`` frames on both sides so the gate opens a
+    little before the first visible motion and closes a little after the last.
+    """
+    active = np.abs(feat).reshape(feat.shape[0], feat.shape[1], -1).max(axis=2) > rest_eps
+    if dilate > 0:
+        grown = active.copy()
+        for k in range(1, dilate + 1):
+            grown[:, k:] |= active[:, :-k]
+            grown[:, :-k] |= active[:, k:]
+        active = grown
+    return active.astype(np.float32)
+
+
 def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
     import torch
 
     x = torch.from_numpy(batch.audio)
     ctx, n = batch.context, batch.feat.shape[1]
-    pf, pw = model(x, ctx + n)
+    pf, pw, gl = model(x, ctx + n, return_gate=True)
     pf, pw = pf[:, ctx:], pw[:, ctx:]
     tf = torch.from_numpy(batch.feat)
     tw = torch.from_numpy(batch.weights)
@@ -431,6 +467,10 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
         d = seal.gap(pw) - seal.gap(tw)
         asym = 1.0 + (cfg.gap_asym - 1.0) * (d < 0).to(d.dtype)
         total = total + cfg.gap_weight * (asym * d.square()).mean()
+    if gl is not None and cfg.gate_weight > 0:
+        target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
+        lg = nn_functional().binary_cross_entropy_with_logits(gl[:, ctx:], target)
+        total = total + cfg.gate_weight * lg
     ls = None
     if seal is not None and cfg.seal_weight > 0:
         ls = seal(pw, torch.from_numpy(batch.bilabial))
