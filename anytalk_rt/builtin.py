@@ -45,7 +45,7 @@ def glb_path() -> Path:
 
 
 def cache_dir() -> Path:
-    """Folder for decoded rigs: ``$ANYTALK_CACHE`` or ``~/.cache/anytalk-rt``."""
+    """Folder for decoded rigs and default teacher sets: ``$ANYTALK_CACHE`` or ``~/.cache/anytalk-rt``."""
     env = os.environ.get("ANYTALK_CACHE")
     return Path(env) if env else Path.home() / ".cache" / "anytalk-rt"
 

@@ -241,3 +241,21 @@ def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set,
     train_frames = sum(ts.entry(c)["n_frames"] for c in ts.ids()[:6] if ts.entry(c)["split"] != "val")
     assert fit["train_frames"] == 2 * train_frames
     assert (tmp_path / "m" / "model.onnx").is_file()
+
+
+def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path, monkeypatch):
+    """`retarget --rig X --out M` (no --data) needs its teacher set: built once, resumable, reused."""
+    from anytalk_rt.errors import AnyTalkError
+    from anytalk_rt.train_distill.cli_retarget import default_teacher_set
+    from anytalk_rt.train_distill.store import TeacherSet
+
+    monkeypatch.setenv("ANYTALK_CACHE", str(tmp_path / "cache"))
+    first = default_teacher_set(16, 1, progress=False)
+    assert first.parent == tmp_path / "cache" / "sets"
+    assert len(TeacherSet(first)) == 16
+    stamp = {p.name: p.stat().st_mtime_ns for p in first.rglob("*.npz")}
+    again = default_teacher_set(16, 1, progress=False)
+    assert again == first
+    assert {p.name: p.stat().st_mtime_ns for p in first.rglob("*.npz")} == stamp  # nothing rebuilt
+    with pytest.raises(AnyTalkError, match="--clips"):
+        default_teacher_set(3, 1, progress=False)

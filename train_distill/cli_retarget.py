@@ -2,6 +2,7 @@
 
 Examples::
 
+    anytalk-rt retarget --rig avatar.vrm --out models/avatar     # builds/reuses a cached teacher set
     anytalk-rt retarget --rig avatar.vrm --data sets/phonetic1600 --run runs/default --out models/avatar
     anytalk-rt wav2csv speech.wav -o speech.csv --model models/avatar --format plain
     anytalk-rt retarget --rig head.glb --write-map head_map.json   # name map only, no training
@@ -23,7 +24,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``anytalk-rt retarget``."""
     parser.add_argument("--rig", required=True, metavar="CHAR",
                         help="the character: .vrm, .glb/.gltf, .npz, an OBJ folder or 'builtin'")
-    parser.add_argument("--data", metavar="TEACHER_SET", help="teacher set whose feature tracks are re-solved")
+    parser.add_argument("--data", metavar="TEACHER_SET",
+                        help="teacher set whose feature tracks are re-solved (default: a phonetic set of "
+                             "--clips clips built on first use, resumably, in the AnyTalk cache folder "
+                             "$ANYTALK_CACHE or ~/.cache/anytalk-rt, and reused after)")
+    parser.add_argument("--clips", type=int, default=400,
+                        help="clips of that default teacher set (default 400: ~40 min of speech, "
+                             "~2 minutes to build on 2 cores)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes for building that set (default: min(2, CPUs))")
     parser.add_argument("--out", metavar="MODEL_DIR", help="folder for model.onnx + model.json")
     parser.add_argument("--run", metavar="RUN",
                         help="trained student run (folder with checkpoint.pt) whose Audio2Feat is kept "
@@ -66,6 +75,27 @@ def _write_map(rig, path: str) -> int:
     return 0
 
 
+def default_teacher_set(clips: int, workers: int | None, progress: bool = True) -> Path:
+    """The cached phonetic teacher set of ``clips`` clips (seed 0), built or resumed as needed.
+
+    Building is deterministic and resumable (an interrupted build continues on the next
+    call), so the set is made once per machine and every later retarget reuses it.
+    """
+    import os
+
+    from ..builtin import cache_dir
+    from .build import build_phonetic_set
+
+    if clips < 16:
+        raise AnyTalkError(f"--clips must be >= 16 for a usable teacher set, got {clips}")
+    out = cache_dir() / "sets" / f"phonetic{clips}-seed0"
+    if progress:
+        print(f"teacher set: {out} ({clips} clips; built once, then reused)", file=sys.stderr, flush=True)
+    n_workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+    build_phonetic_set(out, clips=clips, seed=0, workers=max(1, n_workers), progress=progress)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Retarget (or with ``--write-map`` only write the name map); returns the exit code."""
     from ..rig_io import load_rig
@@ -73,11 +103,14 @@ def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig, args.landmark_vertices)
     if args.write_map:
         return _write_map(rig, args.write_map)
-    if not args.data or not args.out:
-        raise AnyTalkError("retarget needs --data TEACHER_SET and --out MODEL_DIR (or --write-map MAP.json)")
+    if not args.out:
+        raise AnyTalkError("retarget needs --out MODEL_DIR (or --write-map MAP.json)")
     if args.minutes < 0:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
     from .retarget import RetargetConfig, retarget
+
+    if not args.data:
+        args.data = str(default_teacher_set(args.clips, args.workers, progress=not args.no_progress))
 
     extra = {} if args.seal_weight is None else {"seal_weight": args.seal_weight}
     cfg = RetargetConfig(**extra, minutes=args.minutes, seed=args.seed, threads=args.threads, max_clips=args.max_clips,
