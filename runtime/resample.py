@@ -9,6 +9,13 @@ Kaiser-windowed sinc designed for :data:`STOPBAND_DB` attenuation with
 * stopband edge exactly the lower Nyquist ``min(sr_in, sr_out) / 2``, so anything the
   target rate cannot represent is removed before it can alias.
 
+A *low-delay* design (``passband=LOW_DELAY_PASSBAND``, 0.75) keeps the same stopband
+edge and attenuation with a 2.5x wider transition band, so the filter is 2.5x shorter
+(48 kHz -> 16 kHz: 1.3 ms of look-ahead instead of 3.2 ms, 123 taps instead of 303);
+the price is a passband that ends at 6 kHz instead of 7.2 kHz for a 16 kHz target.
+The live runtime picks it only when a latency budget cannot be met otherwise
+(:func:`anytalk_rt.runtime.live.plan_live`).
+
 Delay convention (the same for both paths): the filter is **zero-phase / centred**.
 Output sample ``n`` is the band-limited signal at time ``n / sr_out`` seconds, exactly
 aligned with input sample ``j`` at ``j / sr_in``; the signal is taken as zero before
@@ -34,6 +41,10 @@ from scipy.special import i0
 STOPBAND_DB = 80.0
 #: Passband edge as a fraction of the lower of the two Nyquist frequencies.
 PASSBAND_FRACTION = 0.90
+#: Passband edge of the low-delay design (same stopband edge and attenuation).
+LOW_DELAY_PASSBAND = 0.75
+#: Named designs: ``"standard"`` and ``"low-delay"`` -> passband fraction.
+PROFILES = {"standard": PASSBAND_FRACTION, "low-delay": LOW_DELAY_PASSBAND}
 #: Above this ``up`` factor the polyphase table is not stored; taps are computed per output.
 _MAX_TABLE_PHASES = 4096
 _BLOCK = 8192  # outputs per vectorised block (bounds temporary memory)
@@ -50,6 +61,11 @@ class _Design:
     beta: float
     ntaps: int  # Q: taps per output sample (per polyphase branch)
     table: np.ndarray | None  # (up, Q) float64, reversed taps: table[r, Q-1-m] = up * h(r - K + m*up)
+    # Streaming helpers derived from ``table`` (None without one):
+    # by_n[j] = table[phase of output n] for n % up == j (a block's rows are then slices);
+    # poly[p] = table[0][p::down] (up == 1: the taps meeting inputs p, p+down, ... of a window).
+    by_n: np.ndarray | None = None
+    poly: tuple[np.ndarray, ...] | None = None
 
     def kernel(self, k: np.ndarray) -> np.ndarray:
         """Filter value (times ``up``) at upsampled offsets ``k``; zero outside ``[-K, K]``."""
@@ -78,11 +94,23 @@ def ratio(sr_in: int, sr_out: int) -> tuple[int, int]:
     return int(sr_out) // g, int(sr_in) // g
 
 
+def _passband(passband: float | str) -> float:
+    """A passband fraction from a number or a :data:`PROFILES` name."""
+    if isinstance(passband, str):
+        if passband not in PROFILES:
+            raise ValueError(f"unknown resampler profile {passband!r} (use {', '.join(PROFILES)})")
+        return PROFILES[passband]
+    p = float(passband)
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"resampler passband must be a fraction in (0, 1), got {passband!r}")
+    return p
+
+
 @lru_cache(maxsize=32)
-def _design(sr_in: int, sr_out: int) -> _Design:
+def _design(sr_in: int, sr_out: int, passband: float = PASSBAND_FRACTION) -> _Design:
     up, down = ratio(sr_in, sr_out)
     nyq = min(sr_in, sr_out) / 2.0
-    f_pass, f_stop = PASSBAND_FRACTION * nyq, nyq
+    f_pass, f_stop = passband * nyq, nyq
     fs_up = float(sr_in) * up
     width = 2.0 * math.pi * (f_stop - f_pass) / fs_up  # transition, rad / upsampled sample
     a = STOPBAND_DB
@@ -93,8 +121,14 @@ def _design(sr_in: int, sr_out: int) -> _Design:
     if up <= _MAX_TABLE_PHASES:
         r = np.arange(up, dtype=np.int64)
         table = d.rows(r)
+        by_n = poly = None
+        if up == 1:
+            poly = tuple(np.ascontiguousarray(table[0][p::down]) for p in range(min(down, ntaps)))
+        else:
+            by_n = np.ascontiguousarray(table[(r * down + half) % up])
+            by_n.setflags(write=False)
         table.setflags(write=False)
-        d = _Design(up, down, half, d.cutoff, beta, ntaps, table)
+        d = _Design(up, down, half, d.cutoff, beta, ntaps, table, by_n, poly)
     return d
 
 
@@ -115,19 +149,27 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
 
     ``x`` must cover input indices ``hi(n) - Q + 1 .. hi(n)`` for every requested ``n``,
     where ``hi(n) = (n*down + K) // up``.
+
+    The mono streaming paths avoid materialising a (outputs x taps) window matrix (10 ms
+    at 48 kHz would copy ~390 KB per call, which is what made them slow between sleeps
+    in live capture): ``up == 1`` is a sum of ``down`` polyphase correlations, other
+    ratios take each output's taps as slices of :attr:`_Design.by_n`.
     """
-    if d.up == 1 and x.ndim == 1 and n1 > n0:
-        # One phase, outputs every `down` inputs: a strided window view built directly
-        # (no index arrays), copied for BLAS, times the taps. Hot in live capture (48 kHz).
+    if n1 <= n0:
+        return np.zeros((0,) + x.shape[1:], dtype=np.float64)
+    if d.poly is not None and x.ndim == 1:
         x = np.ascontiguousarray(x, dtype=np.float64)
+        n = n1 - n0
         lo0 = (n0 * d.down + d.half) - (d.ntaps - 1) - x_start
-        view = np.ndarray((n1 - n0, d.ntaps), np.float64, buffer=x, offset=8 * lo0,
-                          strides=(8 * d.down, 8))
-        return np.ascontiguousarray(view) @ d.table[0]
+        y = None
+        for p, taps in enumerate(d.poly):  # y[n] = sum_p sum_r taps_p[r] x[lo0 + p + down*(n + r)]
+            seg = x[lo0 + p::d.down][:n + len(taps) - 1]
+            c = np.correlate(seg, taps, "valid")
+            y = c if y is None else np.add(y, c, out=y)
+        return y
     n = np.arange(n0, n1, dtype=np.int64)
     t = n * d.down + d.half
     hi = t // d.up
-    phase = t - hi * d.up
     lo = hi - (d.ntaps - 1) - x_start  # first needed sample, relative to x
     if x.ndim == 1:  # as_strided directly: sliding_window_view's checks cost ~15 us a call
         x = np.ascontiguousarray(x)
@@ -135,24 +177,34 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
             x, (len(x) - d.ntaps + 1, d.ntaps), (x.strides[0], x.strides[0]), writeable=False)
     else:
         view = np.lib.stride_tricks.sliding_window_view(x, d.ntaps, axis=0)
-    if d.up == 1 and x.ndim == 1:
-        # One phase, outputs every `down` inputs: a matrix-vector product (BLAS on a copy
-        # is faster than numpy's loop over the strided view).
-        return np.ascontiguousarray(view[lo[0]:lo[-1] + 1:d.down]) @ d.table[0]
     windows = view[lo]  # (B, [C,] Q)
-    rows = d.rows(phase)
+    if d.by_n is not None and x.ndim == 1:
+        # Rows of consecutive outputs are consecutive rows of by_n (wrapping every `up`).
+        out = np.empty(n1 - n0, dtype=np.float64)
+        a = n0
+        while a < n1:
+            j = a % d.up
+            b = min(n1, a + d.up - j)
+            out[a - n0:b - n0] = np.einsum("bq,bq->b", windows[a - n0:b - n0], d.by_n[j:j + b - a])
+            a = b
+        return out
+    rows = d.rows(t - hi * d.up)
     if x.ndim == 1:
         return np.einsum("bq,bq->b", windows, rows)
     return np.einsum("bcq,bq->bc", windows, rows)
 
 
-def resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
+def resample(x: np.ndarray, sr_in: int, sr_out: int,
+             passband: float | str = PASSBAND_FRACTION) -> np.ndarray:
     """Resample ``x`` (shape ``(T,)`` or ``(T, C)``) from ``sr_in`` to ``sr_out`` Hz.
 
-    Zero-delay (centred) band-limited conversion, see the module docstring. Returns
+    Zero-delay (centred) band-limited conversion, see the module docstring. ``passband``
+    is the passband edge as a fraction of the lower Nyquist frequency, or a
+    :data:`PROFILES` name (``"standard"``, ``"low-delay"``). Returns
     ``ceil(T * sr_out / sr_in)`` samples, float32 for float32 input, else float64.
     """
     sr_in, sr_out = _check_rate(sr_in, "input"), _check_rate(sr_out, "output")
+    passband = _passband(passband)
     x = np.asarray(x)
     out_dtype = np.float32 if x.dtype == np.float32 else np.float64
     if x.ndim not in (1, 2):
@@ -163,7 +215,7 @@ def resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
     n_out = output_length(len(xf), sr_in, sr_out)
     if n_out == 0:
         return np.zeros((0,) + xf.shape[1:], dtype=out_dtype)
-    d = _design(sr_in, sr_out)
+    d = _design(sr_in, sr_out, passband)
     if d.table is not None:
         # Fast path: scipy's C polyphase. Pre-pad the filter so its centre falls on a
         # multiple of `down`, then drop that many whole outputs -> zero delay.
@@ -190,15 +242,16 @@ class StreamResampler:
     output sample whose inputs are complete; ``flush()`` returns the rest (the signal
     is zero after the last input) and resets the stream for reuse. The concatenation
     of all returned arrays equals ``resample(whole_signal, sr_in, sr_out)`` to float
-    rounding, whatever the chunk sizes.
+    rounding, whatever the chunk sizes (with the same ``passband``).
     """
 
-    def __init__(self, sr_in: int, sr_out: int) -> None:
+    def __init__(self, sr_in: int, sr_out: int, passband: float | str = PASSBAND_FRACTION) -> None:
         self.sr_in = _check_rate(sr_in, "input")
         self.sr_out = _check_rate(sr_out, "output")
+        self.passband = _passband(passband)
         self._identity = self.sr_in == self.sr_out
         if not self._identity:
-            self._d = _design(self.sr_in, self.sr_out)
+            self._d = _design(self.sr_in, self.sr_out, self.passband)
         self.reset()
 
     @property
@@ -207,6 +260,19 @@ class StreamResampler:
         if self._identity:
             return 0.0
         return (self._d.half / self._d.up + 1) / self.sr_in
+
+    def inputs_needed(self, n_outputs: int) -> int:
+        """Input samples still to feed before :meth:`process` can return ``n_outputs``
+        more samples than it has so far (at least 1 when ``n_outputs >= 1``)."""
+        if n_outputs <= 0:
+            return 0
+        if self._identity:
+            return int(n_outputs)
+        d = self._d
+        target = self._n_out + int(n_outputs)
+        # Output n is released once n*down + K < n_in*up (see process()).
+        n_in = ((target - 1) * d.down + d.half) // d.up + 1
+        return max(1, n_in - self._n_in)
 
     def reset(self) -> None:
         """Forget all input; the next sample is time zero again."""

@@ -201,3 +201,41 @@ def test_gap_term_penalises_an_under_open_mouth_more(train_teacher_set):
     cfg = T.TrainConfig(data="x", out="y", gap_weight=1.0, gap_asym=3.0)
     cost = [float((1.0 + (cfg.gap_asym - 1.0) * (d < 0).float()) * d.square()) for d in (d_lo, d_hi)]
     assert cost[0] == pytest.approx(3.0 * cost[1], rel=1e-3)
+
+
+def test_gate_target_marks_motion_away_from_rest_widened():
+    """Gate target: 1 where any landmark is displaced beyond the rest tolerance, widened by `dilate`."""
+    feat = np.zeros((1, 20, 14, 2), np.float32)
+    feat[0, 8:11, 3, 1] = 0.05  # the mouth moves on frames 8..10
+    feat[0, 15, 0, 0] = 0.001  # below the rest tolerance: still "at rest"
+    t = T.gate_target(feat, rest_eps=0.004, dilate=2)
+    assert t.shape == (1, 20) and t.dtype == np.float32
+    assert np.flatnonzero(t[0]).tolist() == list(range(6, 13))
+    assert T.gate_target(feat, 0.004, 0)[0].sum() == 3
+
+
+def test_gate_and_opening_cue_enter_the_loss(train_teacher_set):
+    """The speech gate's BCE and the opening cue add to the loss; config checks catch misuse."""
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    rig = T.load_rig_for(data.rig_id)
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    with pytest.raises(T.TrainError, match="speech_gate"):
+        T.TrainConfig(data="x", out="y", gate_weight=0.1).validate()
+    with pytest.raises(T.TrainError, match="open_min"):
+        T.TrainConfig(data="x", out="y", open_min=1.5).validate()
+    torch.manual_seed(0)
+    cfgs = {k: T.TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
+            {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0}}.items()}
+    scfg = T.student_config(data, cfgs["plain"])
+    model = Student(scfg).eval()
+    assert model.gate_head is not None
+    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    seal = T.SealCue(rig, data.shape_names)
+    with torch.no_grad():
+        loss = {k: float(T._losses(model, batch, c, seal)[0]) for k, c in cfgs.items()}
+    # an untrained gate sits near 0.5: its cross-entropy is about log 2
+    assert loss["gate"] - loss["plain"] == pytest.approx(np.log(2), abs=0.2)
+    assert loss["open"] > loss["plain"]  # an untrained mouth under-opens where the teacher is open

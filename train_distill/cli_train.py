@@ -19,7 +19,7 @@ from ..errors import AnyTalkError
 _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "max_minutes",
             "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
             "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
-            "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight"}
+            "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the asymmetric inner-lip-gap term (default 0)")
     parser.add_argument("--gap-asym", type=float,
                         help="factor on that term where the student's mouth is less open (default 3)")
+    parser.add_argument("--open-weight", type=float,
+                        help="weight of the opening cue: under-opening where the teacher's mouth is "
+                             "clearly open (default 0)")
     parser.add_argument("--smooth-sigma", type=float, metavar="FRAMES",
                         help="student's fixed causal smoothing, Gaussian sigma in 10 ms frames "
                              "(default 1.0; 0 = off)")

@@ -97,6 +97,13 @@ class TrainConfig:
     MSE's habit of under-shooting vowel peaks."""
     gap_asym: float = 3.0
     """Factor on the lip-gap term where the student's mouth is less open (paper's w_asym)."""
+    open_weight: float = 0.0
+    """Weight of an opening cue (0 = off; needs the set's rig): where the teacher's mouth
+    is clearly open (inner-lip gap >= ``open_min`` jaw gaps) the student is penalised by
+    relu(gap_teacher - gap_student)^2 — under-opening only, and only there, so unlike an
+    asymmetric gap term on every frame it cannot pull the lips apart near closures."""
+    open_min: float = 0.3
+    """Teacher lip gap (jaw-gap units) above which the opening cue applies."""
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
@@ -180,6 +187,8 @@ class TrainConfig:
         if not isinstance(self.model, dict) or not isinstance(self.augment, dict):
             bad("'model' and 'augment' must be JSON objects of overrides")
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+        if self.open_weight < 0 or not 0 < self.open_min < 1:
+            bad("open_weight must be >= 0 and open_min in (0, 1)")
         if self.gate_weight < 0 or self.gate_rest_eps < 0 or self.gate_dilate < 0:
             bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
         if self.gate_weight > 0 and not self.model.get("speech_gate", False):
@@ -467,6 +476,11 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
         d = seal.gap(pw) - seal.gap(tw)
         asym = 1.0 + (cfg.gap_asym - 1.0) * (d < 0).to(d.dtype)
         total = total + cfg.gap_weight * (asym * d.square()).mean()
+    if seal is not None and cfg.open_weight > 0:
+        gt, gs = seal.gap(tw), seal.gap(pw)
+        m = (gt >= cfg.open_min).to(gt.dtype)
+        lo = (torch.relu(gt - gs).square() * m).sum() / m.sum().clamp_min(1.0)
+        total = total + cfg.open_weight * lo
     if gl is not None and cfg.gate_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
         lg = nn_functional().binary_cross_entropy_with_logits(gl[:, ctx:], target)
@@ -523,10 +537,10 @@ def train(config: TrainConfig, resume: bool = False,
     scfg = student_config(data, config)
     model = Student(scfg)
     rig = load_rig_for(data.rig_id)
-    needs_rig = config.seal_weight > 0 or config.gap_weight > 0
+    needs_rig = config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0
     seal = SealCue(rig, data.shape_names) if (needs_rig and rig is not None) else None
     if needs_rig and rig is None:
-        raise TrainError(f"seal_weight/gap_weight > 0 need the rig of the set (rig_id {data.rig_id!r}); "
+        raise TrainError(f"seal_weight/gap_weight/open_weight > 0 need the rig of the set (rig_id {data.rig_id!r}); "
                          "only the built-in 'facecap' rig is known to training")
 
     crop = int(round(config.crop_s * 100))
