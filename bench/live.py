@@ -14,6 +14,11 @@ Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
 
 ``algorithmic_ms`` is the latency fixed by design (model lookahead + batching + one
 block + one engine frame + resampler delay), reported apart from the measured values.
+The settings are those ``anytalk-rt live`` would choose
+(:func:`anytalk_rt.runtime.live.plan_live`: frames per call, block length and resampler
+from the model card) unless given; they are reported as ``frames_per_call``,
+``block_ms``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
+(CPU <= 5% of a core, p99 <= algorithmic + 20 ms, algorithmic within the budget).
 """
 from __future__ import annotations
 
@@ -37,8 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--simulate-minutes", type=float, default=10.0,
                         help="minutes of simulated input for the drift check (0 = skip; default 10)")
     parser.add_argument("--fps", type=float, default=60.0, help="output fps (default 60)")
-    parser.add_argument("--frames-per-call", type=int, default=1,
-                        help="model frames per inference call (default 1, as live)")
+    parser.add_argument("--frames-per-call", type=int, default=None,
+                        help="model frames per inference call (default: as live plans it)")
+    parser.add_argument("--block-ms", type=float, default=None,
+                        help="source block in ms (default: as live plans it)")
+    parser.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
+                        help="input resampler design (default auto: as live plans it)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -61,19 +70,22 @@ def _synthetic_wav(folder: Path) -> Path:
 
 
 def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
-              simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int = 1) -> dict:
+              simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int | None = None,
+              block_ms: float | None = None, resampler: str | None = None) -> dict:
     """Run both measurements; returns the JSON-able result (see the module docstring)."""
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.runtime.live import LivePipeline, measure_latency
+    from anytalk_rt.runtime.live import LivePipeline, measure_latency, plan_live
     from anytalk_rt.runtime.sources import MicSource, WavSource
 
     if seconds <= 0 or simulate_minutes < 0:
         raise AnyTalkError("--seconds must be > 0 and --simulate-minutes >= 0")
     with tempfile.TemporaryDirectory() as tmp:
         wav = Path(input_wav) if input_wav else _synthetic_wav(Path(tmp))
-        engine = StreamingEngine(model, frames_per_call=frames_per_call)
+        engine = StreamingEngine(model)
         source = MicSource(device) if device else WavSource(wav, loop=True)
+        plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler)
+        plan.apply(engine, source)
         live = measure_latency(source, engine, fps=fps, duration=seconds)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
                                        "send_p50_ms", "send_p95_ms", "send_p99_ms", "late", "dropped")}
@@ -83,11 +95,17 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         result["clock_drift_ms"] = live["clock_drift_ms"]
         result["input_latency_ms"] = live["input_latency_ms"]
         result["lookahead_ms"] = float(engine.card.lookahead_ms)
+        result.update(frames_per_call=plan.frames_per_call, block_ms=plan.block_ms,
+                      resampler=plan.resampler, budget_ms=plan.budget_ms,
+                      sample_rate=source.sample_rate)
+        result["targets"] = {"cpu_percent": 5.0, "p99_ms": round(plan.algorithmic_ms + 20.0, 2),
+                             "algorithmic_ms": plan.budget_ms}
         result["model"] = str(engine.model_path)
         result["source"] = source.name
         if simulate_minutes > 0:
             engine.reset()
             sim_src = WavSource(wav, loop=True, speed=0, max_seconds=simulate_minutes * 60)
+            sim_src.set_block_ms(plan.block_ms)
             stats = LivePipeline(sim_src, engine, [], fps=fps, warn=lambda m: None).run()
             result["drift_frames"] = stats.drift_frames()
             result["simulated_minutes"] = simulate_minutes
@@ -104,14 +122,18 @@ def run(args: argparse.Namespace) -> int:
     if args.model is not None and args.lookahead is not None:
         raise AnyTalkError("--lookahead picks a built-in model; leave it out when giving --model")
     model = args.model or ("lowlatency" if args.lookahead == "low" else None)
+    if args.frames_per_call is not None and args.frames_per_call < 1:
+        raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
     res = run_bench(model, args.input, args.device, args.seconds, args.simulate_minutes, args.fps,
-                    args.frames_per_call)
+                    args.frames_per_call, args.block_ms, None if args.resampler == "auto" else args.resampler)
     if args.json:
         print(json.dumps(res))
         return 0
     print(f"capture->packet latency  p50 {res['p50_ms']:.1f}  p95 {res['p95_ms']:.1f}  "
-          f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms, "
-          f"lookahead {res['lookahead_ms']:.0f} ms)")
+          f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms of a "
+          f"{res['budget_ms']:.0f} ms budget, lookahead {res['lookahead_ms']:.0f} ms)")
+    print(f"settings: {res['frames_per_call']} frame(s) per call, {res['block_ms']:g} ms blocks, "
+          f"{res['resampler']} resampler, input {res['sample_rate']} Hz")
     print(f"CPU {res['cpu_percent']:.1f}% of one core; late {res['late']}, dropped {res['dropped']}; "
           f"drift {res['drift_frames']} frames"
           + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))

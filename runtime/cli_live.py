@@ -41,11 +41,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="student ONNX model or model folder, e.g. a retargeted one with its "
                             "rig's own shape names (default: the built-in model)")
     model.add_argument("--lookahead", choices=("default", "low"), default=None,
-                       help="built-in variant: 'default' (70 ms lookahead) or 'low' (20 ms)")
+                       help="built-in variant: 'default' or 'low' (the low-latency model: shorter "
+                            "lookahead, a little less accurate)")
     model.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
-    model.add_argument("--frames-per-call", type=int, default=1, metavar="K",
-                       help="model frames per inference call: 1 = lowest latency (default); "
-                            "higher values save CPU and add (K-1) x 10 ms of latency")
+
+    lat = parser.add_argument_group(
+        "latency plan (default: chosen from the model card to fit min(100 ms, 2 x lookahead), "
+        "cheapest first; see the start-up line)")
+    lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
+                     help="model frames per inference call: more saves CPU and adds (K-1) x 10 ms")
+    lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
+                     help="audio block length in ms (10 or 5; shorter = lower latency, more wake-ups)")
+    lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
+                     help="input resampler when the input rate is not the model's: standard "
+                          "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")
 
     out = parser.add_argument_group("outputs")
     out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],
@@ -171,7 +180,7 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
 def run(args: argparse.Namespace) -> int:
     """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
     from .engine import StreamingEngine
-    from .live import LatencyProbe, LivePipeline
+    from .live import LatencyProbe, LivePipeline, plan_live
     from .sinks import CsvRecorder, LiveLinkSink, make_network_sink
 
     if not (0 < args.fps <= 1000):
@@ -180,9 +189,11 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
     post = _post_config(args)
     targets = _targets(args)
-    if args.frames_per_call < 1:
+    if args.frames_per_call is not None and args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
-    engine = StreamingEngine(_model_path(args), frames_per_call=args.frames_per_call)
+    if args.block_ms is not None and not (0 < args.block_ms <= 100):
+        raise AnyTalkError(f"--block-ms must be in (0, 100], got {args.block_ms:g}")
+    engine = StreamingEngine(_model_path(args))
     from .writers import is_arkit_model
 
     if args.measure_latency and not is_arkit_model(engine.card.shape_names):
@@ -200,6 +211,9 @@ def run(args: argparse.Namespace) -> int:
         sinks.append(CsvRecorder(args.record, args.fps))
     try:
         source = _source(args)
+        plan = plan_live(engine.card, source.sample_rate, args.frames_per_call, args.block_ms,
+                         None if args.resampler == "auto" else args.resampler)
+        plan.apply(engine, source)
     except BaseException:
         for s in sinks:
             s.close()
@@ -222,6 +236,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"live: {source.name} ({source.sample_rate} Hz, {source.channels} ch) -> "
           + ", ".join(s.label for s in sinks) + f" at {args.fps:g} fps; Ctrl-C to stop",
           file=sys.stderr, flush=True)
+    print(f"live: {plan.describe()}", file=sys.stderr, flush=True)
+    if not plan.fits:
+        print(f"warning: these settings exceed the {plan.budget_ms:.0f} ms latency budget",
+              file=sys.stderr, flush=True)
     try:
         stats = pipe.run(duration=args.duration, status=status)
     finally:

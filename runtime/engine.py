@@ -7,7 +7,14 @@ accepted: audio is mixed to mono, resampled to the model's rate with the chunk-i
 ``frames_per_call`` hops at a time (onnxruntime's fixed per-call cost is then shared).
 Because the graph is causal with a fixed output delay, the frames are the same whatever
 the chunking, and :meth:`StreamingEngine.convert` (offline) is the same computation in
-large calls.
+large calls (and the same resampler design, see ``resampler``).
+
+Cost per call is kept low for live use: pending samples live in one preallocated buffer
+(no per-push concatenation), the feed dict is reused and the state outputs of one call
+are fed straight back as the next call's inputs; a push of a few samples that completes
+no call costs a copy and a few comparisons. :meth:`StreamingEngine.samples_needed` tells
+a consumer how many input samples the next graph call still needs, so a live loop can
+sleep until then instead of waking for every audio block.
 
 Frame ``i`` of a stream is the model's output at time ``i * hop / sample_rate`` seconds of
 audio; it is emitted once ``lookahead_ms`` of audio after that time has been pushed.
@@ -92,8 +99,19 @@ def load_session(path: str | os.PathLike, threads: int = 1):
     return session, card
 
 
+def _finite(x: np.ndarray) -> bool:
+    """True when no sample is NaN/Inf (a sum first: one pass, no temporary mask)."""
+    return bool(np.isfinite(np.add.reduce(x, dtype=np.float64))) or bool(np.isfinite(x).all())
+
+
 def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
     """Any (T,) or (T, C) numeric array -> (T,) float32, ints scaled to [-1, 1)."""
+    if type(samples) is np.ndarray and samples.dtype == np.float32 and samples.ndim == 1:
+        # The live path (mono float32 blocks): no conversions, one finiteness pass.
+        x = samples if samples.flags.c_contiguous else np.ascontiguousarray(samples)
+        if x.size and not _finite(x):
+            raise AudioError(f"{where}: audio contains NaN or Inf samples")
+        return x
     x = np.asarray(samples)
     if x.ndim == 2:
         x = x.astype(np.float64).mean(axis=1) if not np.issubdtype(x.dtype, np.integer) else x
@@ -112,7 +130,7 @@ def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
     elif not np.issubdtype(x.dtype, np.floating):
         raise AudioError(f"{where}: samples must be numeric, got dtype {x.dtype}")
     x = np.ascontiguousarray(x, dtype=np.float32)
-    if x.size and not np.isfinite(x).all():
+    if x.size and not _finite(x):
         raise AudioError(f"{where}: audio contains NaN or Inf samples")
     return x
 
@@ -120,52 +138,82 @@ def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
 class _GraphStream:
     """One stream through the graph: states, pending samples, frame counters."""
 
-    def __init__(self, session, card: ModelCard):
+    def __init__(self, session, card: ModelCard, call_frames: int = 1):
         self.session = session
         self.card = card
+        self.hop = card.hop
         self.out_names = ["feat", "weights", *card.state_output_names]
-        self.states = {k: np.zeros(v, np.float32) for k, v in card.states.items()}
-        self.pending = np.zeros(0, np.float32)
+        self.state_names = list(card.states)
+        # One feed dict for every call: "pcm" is replaced per call, the states by the
+        # previous call's state outputs (fed back as they are, no copies).
+        self.feeds: dict[str, np.ndarray] = {k: np.zeros(v, np.float32) for k, v in card.states.items()}
+        self._buf = np.zeros(max(1, call_frames) * card.hop * 2, np.float32)  # pending samples
+        self.fill = 0  # pending samples in _buf (always < one call's worth between feeds)
         self.n_in = 0  # model-rate samples received
         self.n_body = 0  # body frames computed so far (output frame = body frame - delay)
+        self._step = card.hop / card.sample_rate
+
+    def _append(self, x: np.ndarray) -> None:
+        end = self.fill + len(x)
+        if end > len(self._buf):
+            grown = np.empty(max(end, 2 * len(self._buf)), np.float32)
+            grown[:self.fill] = self._buf[:self.fill]
+            self._buf = grown
+        self._buf[self.fill:end] = x
+        self.fill = end
 
     def feed(self, x: np.ndarray, min_frames: int, limit: int | None = None) -> Frames:
         """Append samples; run the graph on whole hops if >= ``min_frames`` are pending."""
-        card, hop = self.card, self.card.hop
-        self.n_in += len(x) if limit is None else 0
-        buf = np.concatenate([self.pending, x]) if len(self.pending) else x
-        n_full = len(buf) // hop
+        card, hop = self.card, self.hop
+        if limit is None:
+            self.n_in += len(x)
+        total = self.fill + len(x)
+        n_full = total // hop
         if n_full < max(1, min_frames):
-            self.pending = buf
+            self._append(x)
             return _empty(card)
+        used = n_full * hop
+        if self.fill == 0:  # nothing pending (offline clips, aligned pushes): use x in place
+            src, rest = x, x[used:]
+        else:
+            self._append(x)
+            src, rest = self._buf, None
+        run, feeds, names = self.session.run, self.feeds, self.out_names
         feats, weights, pos = [], [], 0
         while pos < n_full:
             k = min(MAX_CALL_FRAMES, n_full - pos)
-            feeds = {"pcm": buf[None, pos * hop:(pos + k) * hop], **self.states}
-            out = self.session.run(self.out_names, feeds)
+            feeds["pcm"] = src[None, pos * hop:(pos + k) * hop]
+            out = run(names, feeds)
             feats.append(out[0][0])
             weights.append(out[1][0])
-            self.states = dict(zip(card.states, out[2:]))
+            for name, value in zip(self.state_names, out[2:]):
+                feeds[name] = value
             pos += k
-        self.pending = buf[n_full * hop:].copy()
+        feeds.pop("pcm", None)  # do not keep the caller's audio alive
+        if rest is None:  # keep the tail (< one hop) at the front of the buffer
+            r = total - used
+            self._buf[:r] = self._buf[used:total]
+            self.fill = r
+        else:
+            self.fill = 0
+            self._append(rest)
         start = self.n_body - card.output_delay_frames  # output index of the first new frame
         self.n_body += n_full
         f = np.concatenate(feats) if len(feats) > 1 else feats[0]
         w = np.concatenate(weights) if len(weights) > 1 else weights[0]
-        idx = np.arange(start, start + n_full, dtype=np.int64)
-        keep = idx >= 0
-        if limit is not None:
-            keep &= idx < limit
-        idx = idx[keep]
-        return Frames(idx, idx * (hop / card.sample_rate), np.ascontiguousarray(w[keep]),
-                      np.ascontiguousarray(f[keep]))
+        a = max(0, -start)  # frames before time 0 are dropped
+        b = n_full if limit is None else max(a, min(n_full, limit - start))
+        if a >= b:
+            return _empty(card)
+        idx = np.arange(start + a, start + b, dtype=np.int64)
+        return Frames(idx, idx * self._step, w[a:b], f[a:b])
 
     def finish(self) -> Frames:
         """Feed the flush zeros and return the stream's last frames (up to ceil(n_in / hop))."""
-        hop = self.card.hop
+        hop = self.hop
         n_frames = -(-self.n_in // hop)
         need = (n_frames + self.card.output_delay_frames) * hop  # samples the last frame needs
-        have = self.n_body * hop + len(self.pending)
+        have = self.n_body * hop + self.fill
         return self.feed(np.zeros(max(0, need - have), np.float32), 1, limit=n_frames)
 
 
@@ -201,23 +249,47 @@ class StreamingEngine:
             ``None`` = the built-in default model.
         threads: onnxruntime intra-op threads (1: the runtime's budget is one core).
         frames_per_call: hops batched per graph call when streaming (default: the card's).
+        resampler: input resampler design for other sample rates, ``"standard"`` or
+            ``"low-delay"`` (:data:`anytalk_rt.runtime.resample.PROFILES`); streaming and
+            offline (:meth:`frames`, :meth:`convert`) use the same one.
     """
 
     def __init__(self, model_path: str | os.PathLike | None = None, threads: int = 1,
-                 frames_per_call: int | None = None):
+                 frames_per_call: int | None = None, resampler: str = "standard"):
         self.model_path = resolve_model(model_path)
         self.session, self.card = load_session(self.model_path, threads)
-        self.frames_per_call = int(frames_per_call or self.card.frames_per_call)
-        if self.frames_per_call < 1:
-            raise ModelError(f"frames_per_call must be >= 1, got {frames_per_call}")
+        self.frames_per_call = self.card.frames_per_call
+        self.resampler = "standard"
+        self.configure(frames_per_call, resampler)
+
+    def configure(self, frames_per_call: int | None = None, resampler: str | None = None) -> None:
+        """Change batching and/or the resampler design (``None`` = keep); starts a new stream."""
+        from .resample import PROFILES
+
+        if frames_per_call is not None:
+            if int(frames_per_call) != frames_per_call or int(frames_per_call) < 1:
+                raise ModelError(f"frames_per_call must be an integer >= 1, got {frames_per_call}")
+            self.frames_per_call = int(frames_per_call)
+        if resampler is not None:
+            if resampler not in PROFILES:
+                raise ModelError(f"unknown resampler {resampler!r}: use {' or '.join(PROFILES)}")
+            self.resampler = resampler
         self.reset()
 
     # ----------------------------------------------------------------- streaming
     def reset(self) -> None:
         """Start a new stream (zero state, time zero)."""
-        self._stream = _GraphStream(self.session, self.card)
+        self._stream = _GraphStream(self.session, self.card, self.frames_per_call)
         self._resampler = None
         self._sr: int | None = None
+
+    def resampler_latency_ms(self, sample_rate: int) -> float:
+        """Signal the input resampler holds back at ``sample_rate`` Hz, ms (0 at the model's rate)."""
+        if int(sample_rate) == self.card.sample_rate:
+            return 0.0
+        from .resample import StreamResampler
+
+        return 1000.0 * StreamResampler(int(sample_rate), self.card.sample_rate, self.resampler).latency_s
 
     @property
     def latency_ms(self) -> float:
@@ -226,13 +298,28 @@ class StreamingEngine:
         res = self._resampler.latency_s * 1000.0 if self._resampler is not None else 0.0
         return batch + res
 
+    def samples_needed(self, sample_rate: int | None = None) -> int:
+        """Input samples (at ``sample_rate``, default the stream's) still to push before
+        the next graph call runs; pushing fewer returns no frames. At least 1."""
+        card = self.card
+        need = max(1, self.frames_per_call * card.hop - self._stream.fill)  # model-rate samples
+        sr = self._sr or (int(sample_rate) if sample_rate else card.sample_rate)
+        if sr == card.sample_rate:
+            return need
+        res = self._resampler
+        if res is None:
+            from .resample import StreamResampler
+
+            res = StreamResampler(sr, card.sample_rate, self.resampler)
+        return res.inputs_needed(need)
+
     def _to_model_rate(self, x: np.ndarray, sample_rate: int) -> np.ndarray:
         if self._sr is None:
             self._sr = int(sample_rate)
             if self._sr != self.card.sample_rate:
                 from .resample import StreamResampler
 
-                self._resampler = StreamResampler(self._sr, self.card.sample_rate)
+                self._resampler = StreamResampler(self._sr, self.card.sample_rate, self.resampler)
         elif int(sample_rate) != self._sr:
             raise AudioError(f"sample rate changed mid-stream ({self._sr} -> {sample_rate} Hz); "
                              "call flush() or reset() before switching")
@@ -266,7 +353,7 @@ class StreamingEngine:
         if int(sr) != self.card.sample_rate:
             from .resample import resample
 
-            x = np.asarray(resample(x, int(sr), self.card.sample_rate), dtype=np.float32)
+            x = np.asarray(resample(x, int(sr), self.card.sample_rate, self.resampler), dtype=np.float32)
         stream = _GraphStream(self.session, self.card)
         return _cat([stream.feed(x, MAX_CALL_FRAMES), stream.finish()], self.card)
 

@@ -13,15 +13,29 @@ sample arrived; the capture time of a sample at audio time ``t`` is estimated fr
 (``arrival - (block_end - t)``). The measured latency of a frame is its send time minus
 the capture time of the sample at the frame's time, so it includes the model's
 lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
-the part fixed by design (lookahead + one block + one engine frame + resampler delay).
+the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + batching + one
+block + one engine frame + resampler delay).
+
+Latency plan (:func:`plan_live`, used by ``anytalk-rt live`` and ``bench live``): the
+batching (``frames_per_call``), the source block and the input resampler are chosen
+from the model card, never per model file. The budget is ``min(100 ms, 2 x lookahead)``
+(the runtime's own buffering may add at most the model's lookahead again, and nothing
+goes past the 100 ms lip-sync tolerance). The planner takes the largest
+``frames_per_call`` up to the card's that fits with 10 ms blocks and the standard
+resampler (fewest graph calls: the cheapest); if even one frame per call does not fit it
+shortens the block to 5 ms, then tries the low-delay resampler. With 48 kHz input: a 60
+ms model gets 2 frames per call (93 ms), a 70 ms one 1 (93 ms), a 20 ms one 1 frame
+per call with 5 ms blocks (38 ms).
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's
 expressions) carry its own shapes in its own order. Each sink is told which by
 :meth:`~anytalk_rt.runtime.sinks.Sink.bind` and may refuse (Live Link: ARKit only).
 
-Cost per 10 ms block is kept small (the live budget is a few % of one core): the
-consumer blocks on the ring (no polling), the level meter is one dot product, the
+Cost is kept small (the live budget is a few % of one core): the consumer sleeps on the
+ring until the samples the engine's next graph call needs have arrived
+(:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes once
+per graph call, not once per audio block; the level meter is one dot product, the
 post-processing works in place and the sinks patch floats into precomputed datagrams.
 
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
@@ -251,21 +265,109 @@ def frame_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray | No
     return list(ARKIT_52), np.array([-1 if i is None else i for i in idx], dtype=np.int64)
 
 
-def algorithmic_latency_ms(engine, source: Source) -> float:
-    """Latency fixed by design, ms: model lookahead + the engine's batching of
-    ``frames_per_call`` hops + one source block + one engine frame (an output frame
-    waits for the engine frame at or after its time) + the input resampler's delay."""
-    card = engine.card
-    hop_ms = 1000.0 * card.hop / card.sample_rate
-    look = float(card.lookahead_ms)
-    batch = (int(getattr(engine, "frames_per_call", 1)) - 1) * hop_ms
-    block_ms = 1000.0 * getattr(source, "block", 0) / source.sample_rate
-    res_ms = 0.0
-    if source.sample_rate != card.sample_rate:
-        from .resample import StreamResampler
+#: Algorithmic latency the live planner never exceeds by choice, ms (lip-sync tolerance).
+LATENCY_BUDGET_MS = 100.0
+#: Source blocks the planner tries, ms, cheapest (fewest wake-ups) first.
+PLAN_BLOCKS_MS = (10.0, 5.0)
+#: Input resampler designs the planner tries, best audio first.
+PLAN_RESAMPLERS = ("standard", "low-delay")
 
-        res_ms = 1000.0 * StreamResampler(source.sample_rate, card.sample_rate).latency_s
-    return look + batch + block_ms + hop_ms + res_ms
+
+def latency_budget_ms(card) -> float:
+    """The live planner's budget for a model: ``min(100 ms, 2 x lookahead)``."""
+    return min(LATENCY_BUDGET_MS, 2.0 * float(card.lookahead_ms))
+
+
+def _resampler_ms(card, sample_rate: int, resampler: str) -> float:
+    if int(sample_rate) == card.sample_rate:
+        return 0.0
+    from .resample import StreamResampler
+
+    return 1000.0 * StreamResampler(int(sample_rate), card.sample_rate, resampler).latency_s
+
+
+def latency_ms_for(card, sample_rate: int, frames_per_call: int, block_ms: float,
+                   resampler: str = "standard") -> float:
+    """Algorithmic latency, ms, of a model card with these live settings: lookahead +
+    ``(frames_per_call - 1)`` hops of batching + one source block + one engine hop (an
+    output frame waits for the engine frame at or after its time) + the input
+    resampler's look-ahead at ``sample_rate``."""
+    hop_ms = 1000.0 * card.hop / card.sample_rate
+    return (float(card.lookahead_ms) + (int(frames_per_call) - 1) * hop_ms + float(block_ms) + hop_ms
+            + _resampler_ms(card, sample_rate, resampler))
+
+
+def algorithmic_latency_ms(engine, source: Source) -> float:
+    """Latency fixed by design, ms, of ``engine`` fed by ``source`` (see :func:`latency_ms_for`)."""
+    block_ms = 1000.0 * getattr(source, "block", 0) / source.sample_rate
+    return latency_ms_for(engine.card, source.sample_rate, int(getattr(engine, "frames_per_call", 1)),
+                          block_ms, getattr(engine, "resampler", "standard"))
+
+
+@dataclass(frozen=True)
+class LivePlan:
+    """Live settings chosen by :func:`plan_live` for a model card and input rate."""
+
+    frames_per_call: int
+    """Hops per graph call."""
+    block_ms: float
+    """Source block length, ms."""
+    resampler: str
+    """Input resampler design (``standard`` / ``low-delay``)."""
+    algorithmic_ms: float
+    """Resulting algorithmic latency, ms."""
+    budget_ms: float
+    """The budget it was planned for, ms."""
+
+    @property
+    def fits(self) -> bool:
+        """Whether the plan meets its budget."""
+        return self.algorithmic_ms <= self.budget_ms + 1e-9
+
+    def apply(self, engine, source: Source) -> None:
+        """Configure ``engine`` (batching, resampler) and ``source`` (block) before starting."""
+        engine.configure(frames_per_call=self.frames_per_call, resampler=self.resampler)
+        source.set_block_ms(self.block_ms)
+
+    def describe(self) -> str:
+        """One line for the start-up message."""
+        return (f"{self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks, "
+                f"{self.resampler} resampler: algorithmic latency {self.algorithmic_ms:.1f} ms "
+                f"(budget {self.budget_ms:.0f} ms)")
+
+
+def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_ms: float | None = None,
+              resampler: str | None = None, budget_ms: float | None = None) -> LivePlan:
+    """Choose live settings for a model card and input rate (see the module docstring).
+
+    Given values are kept as they are; the others are chosen to fit ``budget_ms``
+    (default :func:`latency_budget_ms`). When nothing fits, the lowest-latency choice is
+    returned (its :attr:`LivePlan.fits` is False).
+    """
+    budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
+    if frames_per_call is not None and int(frames_per_call) < 1:
+        raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
+    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(card.frames_per_call, 0, -1))
+    blocks = [float(block_ms)] if block_ms is not None else list(PLAN_BLOCKS_MS)
+    if int(sample_rate) == card.sample_rate:
+        res_options = ["standard" if resampler is None else resampler]
+    else:
+        res_options = [resampler] if resampler is not None else list(PLAN_RESAMPLERS)
+
+    def plan(k: int, b: float, r: str) -> LivePlan:
+        return LivePlan(k, b, r, latency_ms_for(card, sample_rate, k, b, r), budget)
+
+    for k in ks:  # 1. fewest graph calls with the default block and resampler
+        p = plan(k, blocks[0], res_options[0])
+        if p.fits:
+            return p
+    k = ks[-1]
+    for r in res_options:  # 2. one frame per call: shorter blocks first, then the resampler
+        for b in blocks:
+            p = plan(k, b, r)
+            if p.fits:
+                return p
+    return min((plan(k, b, r) for r in res_options for b in blocks), key=lambda p: p.algorithmic_ms)
 
 
 # ---------------------------------------------------------------- pipeline
@@ -306,11 +408,8 @@ class LivePipeline:
         """Audio at the end of the input that frames wait for (lookahead + resampler)."""
         card = self.engine.card
         pend = float(getattr(card, "lookahead_ms", 0.0)) / 1000.0
-        if self.source.sample_rate != card.sample_rate:
-            from .resample import StreamResampler
-
-            pend += StreamResampler(self.source.sample_rate, card.sample_rate).latency_s
-        return pend
+        return pend + _resampler_ms(card, self.source.sample_rate,
+                                    getattr(self.engine, "resampler", "standard")) / 1000.0
 
     # -- frames
     def _emit(self, result) -> None:
@@ -367,8 +466,22 @@ class LivePipeline:
     def _loop(self) -> None:
         src = self.source
         sr = src.sample_rate
+        needed = getattr(self.engine, "samples_needed", None)
         while not self._stop.is_set():
             ring = src.ring
+            # Sleep until the engine's next graph call can run (one wake-up per call).
+            if not src.finished:
+                want = needed(sr) if needed is not None else 1
+                if ring.available < want and not ring.wait(0.1, want):
+                    if self._stop.is_set():
+                        break
+                    if not src.finished:
+                        try:  # no (or not enough) audio for 100 ms: is the input alive?
+                            src.check()
+                        except DeviceLost as exc:
+                            if not self._handle_loss(exc):
+                                break
+                        continue
             blk = ring.read()
             if blk is None:
                 if src.finished and ring.available == 0:
@@ -376,13 +489,6 @@ class LivePipeline:
                     self.stats.flushed = True
                     self.stats.finished_reason = "end of input"
                     break
-                try:
-                    src.check()
-                except DeviceLost as exc:
-                    if not self._handle_loss(exc):
-                        break
-                    continue
-                ring.wait(0.02)
                 continue
             self.clock.add(blk.start, blk.end, blk.wall_end)
             if self.stats.first_block is None:
@@ -429,6 +535,7 @@ class LivePipeline:
     def stop(self) -> None:
         """Stop the thread, the source and the sinks; fill in the final counters."""
         self._stop.set()
+        self.source.ring.wake()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         if self.stats.finished_reason == "running":

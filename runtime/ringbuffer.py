@@ -14,7 +14,11 @@ overwritten; the reader notices, skips ahead and counts the lost samples in
 Waking: each side blocks on a bare lock used as a binary semaphore ("locked" = nothing
 new), released by the other side after it wrote / read. That is a single C-level
 futex wait, much cheaper per 10 ms block than :class:`threading.Event` (a Python
-``Condition`` that allocates a lock per wait), and nobody polls.
+``Condition`` that allocates a lock per wait), and nobody polls. The reader may ask to
+be woken only once ``n`` samples are waiting (:meth:`RingBuffer.wait` with
+``min_samples``): the writer then skips the wake-up for blocks that do not reach that
+mark, so a consumer that needs two blocks per unit of work wakes once per unit, not
+once per block (the wake-up of a sleeping thread is a large part of the live cost).
 """
 from __future__ import annotations
 
@@ -56,6 +60,7 @@ class RingBuffer:
         self._stamp_end = np.zeros(stamp_slots, dtype=np.int64)
         self._stamp_wall = np.zeros(stamp_slots, dtype=np.float64)
         self._stamps = 0
+        self._wake_at = 0  # reader-owned: wake the reader once _written reaches this
         self.overrun_samples = 0  # reader-owned
         self._data_ready = threading.Lock()  # released by the writer: new samples
         self._data_ready.acquire()
@@ -97,6 +102,11 @@ class RingBuffer:
         self._stamp_wall[k] = wall
         self._stamps += 1
         self._written += n  # publish last: the reader only looks below this index
+        if self._written >= self._wake_at:
+            self._signal(self._data_ready)
+
+    def wake(self) -> None:
+        """Wake a waiting reader now (end of input, stop request), whatever it waits for."""
         self._signal(self._data_ready)
 
     @property
@@ -126,16 +136,27 @@ class RingBuffer:
         """Samples ever written (the producer's clock in samples)."""
         return self._written
 
-    def wait(self, timeout: float) -> bool:
-        """Block until new data may be available or ``timeout`` seconds passed."""
-        if self._written > self._read:
+    def wait(self, timeout: float, min_samples: int = 1) -> bool:
+        """Block until ``min_samples`` are waiting (True), or until ``timeout`` seconds
+        passed or :meth:`wake` was called (False; rarely also early after a write that
+        was signalled before this call: callers loop and re-check their conditions).
+
+        Writes that leave fewer than ``min_samples`` waiting do not wake the reader."""
+        want = self._read + min(self.capacity, max(1, int(min_samples)))
+        # Publish the mark before looking: a write after this line sees it and signals,
+        # a write before it is seen by the check below.
+        self._wake_at = want
+        if self._written >= want:
             return True
-        return self._data_ready.acquire(timeout=max(0.0, timeout))
+        self._data_ready.acquire(timeout=max(0.0, timeout))
+        return self._written >= want
 
     def read(self, max_samples: int | None = None) -> Block | None:
         """Take up to ``max_samples`` (default: all) available samples, or ``None``."""
-        # Consume the wake-up first: a write after this line signals again, so a
-        # following wait() neither misses it nor wakes for data already taken.
+        # Consume the wake-up first, and stop writes from signalling until the next
+        # wait() says how much it needs: a following wait() neither misses a write nor
+        # wakes for data already taken.
+        self._wake_at = 1 << 62
         self._data_ready.acquire(blocking=False)
         written = self._written
         if written - self._read > self.capacity:  # overwritten before we got to it

@@ -8,9 +8,14 @@ count of samples delivered, so frames are stamped with the audio clock, not the 
 clock.
 
 Common interface (duck-typed, see :class:`Source`): ``sample_rate``, ``channels``,
-``ring``, ``start()``, ``stop()``, ``finished`` (no more audio will come: end of file or
-stdin closed), ``check()`` (raises :class:`DeviceLost` if the input went away) and
-``reconnect()``.
+``ring``, ``block`` (samples per delivered block), ``set_block_ms()`` (before
+``start()``), ``start()``, ``stop()``, ``finished`` (no more audio will come: end of file
+or stdin closed; the source then wakes the ring's reader), ``check()`` (raises
+:class:`DeviceLost` if the input went away) and ``reconnect()``.
+
+Block length: 10 ms by default; the live planner (:func:`anytalk_rt.runtime.live.plan_live`)
+shortens it to 5 ms when a low-latency model's budget needs it (a sample waits at most
+one block before the consumer can see it).
 """
 from __future__ import annotations
 
@@ -30,6 +35,15 @@ from .ringbuffer import RingBuffer
 RING_SECONDS = 4.0
 #: A running microphone that delivers nothing for this long is considered lost.
 STALL_SECONDS = 2.0
+#: Default audio block, ms.
+BLOCK_MS = 10.0
+
+
+def _block_samples(sample_rate: int, block_ms: float) -> int:
+    """Samples per block of ``block_ms`` ms (at least 1); bad values -> :class:`AudioError`."""
+    if not (block_ms > 0 and block_ms <= 1000):
+        raise AudioError(f"block length must be in (0, 1000] ms, got {block_ms}")
+    return max(1, int(round(sample_rate * block_ms / 1000.0)))
 
 
 class DeviceLost(AudioError):
@@ -61,6 +75,13 @@ class Source:
     input_latency_s: float = 0.0
     #: Whether :meth:`reconnect` can bring the source back after :class:`DeviceLost`.
     can_reconnect = False
+
+    #: Samples per block delivered into the ring.
+    block: int = 0
+
+    def set_block_ms(self, block_ms: float) -> None:
+        """Deliver blocks of ``block_ms`` ms (call before :meth:`start`)."""
+        self.block = _block_samples(self.sample_rate, block_ms)
 
     def start(self) -> None:
         """Begin delivering audio."""
@@ -176,7 +197,7 @@ class MicSource(Source):
     can_reconnect = True
 
     def __init__(self, device: str | int | None = None, sample_rate: int | None = None,
-                 channels: int | None = None, block_ms: float = 10.0,
+                 channels: int | None = None, block_ms: float = BLOCK_MS,
                  ring_seconds: float = RING_SECONDS):
         self.spec = device
         self.device = resolve_input_device(device)
@@ -184,7 +205,7 @@ class MicSource(Source):
         self.sample_rate = int(sample_rate or round(self.device.default_samplerate) or 48000)
         # Mono mixdown is done by the consumer; cap channels to keep the callback cheap.
         self.channels = int(channels or min(self.device.channels, 2))
-        self.block = max(1, int(round(self.sample_rate * block_ms / 1000.0)))
+        self.block = _block_samples(self.sample_rate, block_ms)
         self.ring = RingBuffer(int(self.sample_rate * ring_seconds), self.channels)
         self._stream = None
         self._closing = False
@@ -276,7 +297,7 @@ class WavSource(Source):
     """
 
     def __init__(self, path: str | Path, loop: bool = False, speed: float = 1.0,
-                 block_ms: float = 10.0, ring_seconds: float = RING_SECONDS,
+                 block_ms: float = BLOCK_MS, ring_seconds: float = RING_SECONDS,
                  max_seconds: float | None = None):
         self.path = Path(path)
         self.data, self.sample_rate = read_audio_file(self.path)
@@ -286,7 +307,7 @@ class WavSource(Source):
         if speed < 0:
             raise AudioError(f"speed must be >= 0, got {speed}")
         self.speed = float(speed)
-        self.block = max(1, int(round(self.sample_rate * block_ms / 1000.0)))
+        self.block = _block_samples(self.sample_rate, block_ms)
         self.max_samples = None if max_seconds is None else int(max_seconds * self.sample_rate)
         self.ring = RingBuffer(int(self.sample_rate * ring_seconds), self.channels)
         self._thread: threading.Thread | None = None
@@ -311,10 +332,13 @@ class WavSource(Source):
                 if n <= 0:
                     break
             if self.speed > 0:
+                # time.sleep, not Event.wait: a bare nanosleep per block, no Condition
+                # and lock allocated each time; stop() is noticed within 50 ms.
                 due = t0 + (sent + n) / self.sample_rate / self.speed
-                delay = due - time.monotonic()
-                if delay > 0:
-                    self._stop.wait(delay)
+                while (delay := due - time.monotonic()) > 0 and not self._stop.is_set():
+                    time.sleep(min(delay, 0.05))
+                if self._stop.is_set():
+                    break
             else:  # as fast as possible, but never overrun the reader (blocking wait)
                 while not self.ring.wait_space(n, 0.1) and not self._stop.is_set():
                     pass
@@ -322,6 +346,7 @@ class WavSource(Source):
             pos += n
             sent += n
         self._done = not self._stop.is_set()  # end of input, not a stop request
+        self.ring.wake()
 
     def start(self) -> None:
         """Start the pacing thread."""
@@ -353,7 +378,7 @@ class StdinSource(Source):
     """
 
     def __init__(self, sample_rate: int, channels: int = 1, fmt: str = "s16le",
-                 stream: BinaryIO | None = None, block_ms: float = 10.0,
+                 stream: BinaryIO | None = None, block_ms: float = BLOCK_MS,
                  ring_seconds: float = RING_SECONDS):
         if sample_rate <= 0:
             raise AudioError(f"--stdin-rate must be a positive sample rate, got {sample_rate}")
@@ -367,7 +392,7 @@ class StdinSource(Source):
         self.frame_bytes = np.dtype(self.dtype).itemsize * self.channels
         self.stream = stream if stream is not None else sys.stdin.buffer
         self.name = "stdin"
-        self.block = max(1, int(round(self.sample_rate * block_ms / 1000.0)))
+        self.block = _block_samples(self.sample_rate, block_ms)
         self.ring = RingBuffer(int(self.sample_rate * ring_seconds), self.channels)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -396,6 +421,7 @@ class StdinSource(Source):
         except (OSError, ValueError) as exc:
             self.error = exc
         self._done = True
+        self.ring.wake()
 
     def start(self) -> None:
         """Start the reader thread."""

@@ -11,8 +11,8 @@ PY="${PYTHON:-python3}"
 apt_pkgs=(libportaudio2 libsndfile1)
 if [ "$mode" = "dev" ]; then
   # TTS engines with phone timings, PortAudio + a PulseAudio null sink for capture tests,
-  # ffmpeg for previews.
-  apt_pkgs+=(espeak-ng libespeak-ng1 flite festival festvox-kallpc16k pulseaudio pulseaudio-utils ffmpeg libdlib-data)
+  # ffmpeg for previews, alsa-utils for its real-voice WAVs (scripts/eval_real_voice.sh).
+  apt_pkgs+=(espeak-ng libespeak-ng1 flite festival festvox-kallpc16k pulseaudio pulseaudio-utils ffmpeg libdlib-data alsa-utils)
 fi
 missing=()
 for p in "${apt_pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done

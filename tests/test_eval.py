@@ -1,0 +1,207 @@
+"""``anytalk-rt eval``: an exported model measured on a teacher set through the runtime path."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from anytalk_rt.arkit import ARKIT_52
+from anytalk_rt.cli import main
+from anytalk_rt.train_distill.evaluate import (best_lag, evaluate_model, match_shapes, pearson,
+                                               report_lines, stillness)
+from anytalk_rt.train_distill.store import TeacherSet, TeacherSetWriter
+
+
+def _write_set(out: Path, shape_names: list[str], rig_id: str, n_clips: int, split: str = "train") -> Path:
+    """A small set written with the real store writer from the synthetic training clips."""
+    from fixtures_train import make_synthetic_clip
+
+    rng = np.random.default_rng(7)
+    with TeacherSetWriter(out, rig_id=rig_id, shape_names=shape_names, fps=100, seed=0,
+                          source="test") as wr:
+        for i in range(n_clips):
+            audio, feat, w, phones = make_synthetic_clip(rng, 140.0, duration=2.0)
+            w = w[:, :len(shape_names)]
+            wr.write_clip(f"c{i}", audio, feat, w, w, phones,
+                          {"voice": "v", "speaker": "v", "split": split, "text": "toy"})
+    return out
+
+
+@pytest.fixture(scope="module")
+def val_report(tiny_teacher_set, exported_model) -> dict:
+    return evaluate_model(exported_model, tiny_teacher_set, split="val")
+
+
+def test_report_counts_and_sections(val_report, tiny_teacher_set):
+    ts = TeacherSet(tiny_teacher_set)
+    val = [ts.entry(i) for i in ts.ids("val")]
+    r = val_report
+    assert r["n_clips"] == len(val) > 0
+    assert r["n_frames"] == sum(e["n_frames"] for e in val)
+    assert [c["clip_id"] for c in r["clips"]] == [e["clip_id"] for e in val]
+    assert [c["n_frames"] for c in r["clips"]] == [e["n_frames"] for e in val]
+    assert r["frame_alignment"]["clips_with_length_mismatch"] == 0
+    assert r["shapes"] == {"model": 52, "set": 52, "shared": 52, "status": "all", "unmatched_model": []}
+    assert r["student"]["n_frames"] == r["teacher"]["n_frames"] == r["n_frames"]
+    assert r["student"]["closure"]["n"] == r["teacher"]["closure"]["n"] > 0
+    # A random-init student is not the teacher: the two sections must differ.
+    assert r["student"]["jerk"]["gap_sum"] != r["teacher"]["jerk"]["gap_sum"]
+    assert r["student"]["jerk"]["relative_to_reference"] is not None
+    lg = r["lip_gap"]
+    assert lg["pearson"] is not None and -1.0 <= lg["pearson"] <= 1.0
+    assert lg["mae_rel"] > 0
+    assert r["features"]["feat_error"] > 0 and r["weights"]["mae"] > 0
+    assert set(r["weights"]["per_shape"]) == set(ARKIT_52)
+    assert r["not_measured"] == []
+    text = "\n".join(report_lines(r))
+    assert "lip-gap correlation" in text and "student" in text and "teacher" in text
+
+
+def test_splits_and_max_clips(tiny_teacher_set, exported_model):
+    ts = TeacherSet(tiny_teacher_set)
+    r = evaluate_model(exported_model, tiny_teacher_set, split="all", max_clips=3)
+    assert r["n_clips"] == 3 and [c["clip_id"] for c in r["clips"]] == ts.ids()[:3]
+    r = evaluate_model(exported_model, tiny_teacher_set, split="train", max_clips=2)
+    assert [c["clip_id"] for c in r["clips"]] == ts.ids("train")[:2]
+
+
+def test_runtime_frames_are_the_teacher_grid(tiny_teacher_set, exported_model):
+    """convert(fps=100) is the model-rate output itself: frame i at i/100 s, teacher's frame count."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    ts = TeacherSet(tiny_teacher_set)
+    c = ts.clip(ts.ids("val")[0])
+    eng = StreamingEngine(exported_model)
+    times, w, _ = eng.convert(c.audio, c.sample_rate, fps=c.fps)
+    fr = eng.frames(c.audio, c.sample_rate)
+    assert w.shape[0] == c.weights.shape[0] == len(fr)
+    np.testing.assert_allclose(times, np.arange(len(times)) / 100.0)
+    np.testing.assert_allclose(fr.times, times, atol=1e-9)
+    np.testing.assert_allclose(w, np.clip(fr.weights, 0, 1), atol=1e-6)
+
+
+def test_builtin_model_lip_gap_is_aligned(tiny_teacher_set):
+    """A trained model's lip gap follows the teacher at lag 0 (+-2 frames): no frame offset."""
+    r = evaluate_model("default", tiny_teacher_set, split="val")
+    lg = r["lip_gap"]
+    assert lg["pearson"] > 0.3
+    assert abs(lg["best_lag_frames"]) <= 2
+
+
+def test_pearson_and_best_lag():
+    rng = np.random.default_rng(0)
+    t = np.convolve(rng.normal(size=400), np.ones(5) / 5, "same")
+    s = np.concatenate([np.zeros(3), t[:-3]])  # student 3 frames late
+    assert pearson(t, t) == pytest.approx(1.0)
+    assert pearson(t, -t) == pytest.approx(-1.0)
+    assert pearson(t, np.zeros_like(t)) is None
+    lag, r = best_lag([s[:200], s[200:]], [t[:200], t[200:]])
+    assert lag == 3 and r > 0.99
+
+
+def test_match_shapes_by_spelling():
+    other = ["mouth_smile_left" if n == "mouthSmileLeft" else n for n in ARKIT_52]
+    m = match_shapes(ARKIT_52, other)
+    assert m.status == "all" and len(m.pairs) == 52
+    m = match_shapes(ARKIT_52, ["A", "I", "U", "E", "O"])
+    assert m.status == "none" and m.unmatched_model == list(ARKIT_52)
+    m = match_shapes(["jawOpen", "Fcl_MTH_A"], ARKIT_52)
+    assert m.status == "partial" and m.unmatched_model == ["Fcl_MTH_A"]
+    w = np.array([[0.5, 0.9]], np.float32)
+    ws = m.to_set_space(w)
+    assert ws.shape == (1, 52) and ws[0, ARKIT_52.index("jawOpen")] == 0.5 and ws.sum() == 0.5
+
+
+def test_other_rig_says_what_cannot_be_measured(tmp_path, exported_model):
+    data = _write_set(tmp_path / "vrm_set", ["A", "I", "U"], "vrm-test", 2)
+    r = evaluate_model(exported_model, data, split="all")
+    assert r["shapes"]["status"] == "none"
+    assert r["weights"] is None and r["student"] is None and r["lip_gap"] is None
+    assert r["features"] is not None  # rig-independent: still measured
+    notes = " ".join(r["not_measured"])
+    assert "none of the model's 52 shapes" in notes and "--rig" in notes
+    assert any(line.startswith("not measured:") for line in report_lines(r))
+
+
+def test_stillness_on_silence(exported_model):
+    r = stillness(exported_model, np.zeros(16000, np.float32), 16000)
+    assert r["n_frames"] == 100
+    assert 0.0 <= r["still_fraction"] <= 1.0 and np.isfinite(r["max_gap_rel"]) and r["max_speed"] >= 0
+    assert r["busiest_shape"] in ARKIT_52
+
+
+def test_cli_json_and_atomic_out(tiny_teacher_set, exported_model, tmp_path, capsys):
+    out = tmp_path / "reports" / "report.json"
+    out.parent.mkdir()
+    assert main(["eval", "--model", str(exported_model), "--data", str(tiny_teacher_set), "--json",
+                 "--quiet", "--max-clips", "2", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    printed = json.loads(cap.out)
+    assert printed == json.loads(out.read_text())
+    assert printed["n_clips"] == 2 and printed["split"] == "val"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["report.json"]  # no temp file left
+    assert cap.err == ""  # --quiet: no progress bar
+    assert main(["eval", "--model", str(exported_model), "--data", str(tiny_teacher_set),
+                 "--max-clips", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "lip-gap correlation" in cap.out and "evaluating" in cap.err  # the table; tqdm on stderr
+
+
+def _bad_cases(tmp: Path, tiny: Path, model: Path) -> dict[str, list[str]]:
+    not_a_set = tmp / "plain"
+    not_a_set.mkdir()
+    junk = tmp / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    ckpt = tmp / "checkpoint.pt"
+    ckpt.write_bytes(b"x")
+    train_only = _write_set(tmp / "train_only", list(ARKIT_52), "facecap", 1, split="train")
+    d, m = ["--data", str(tiny)], ["--model", str(model)]
+    return {
+        "missing set": ["--data", str(tmp / "nope")] + m,
+        "not a set": ["--data", str(not_a_set)] + m,
+        "unknown split": d + m + ["--split", "test"],
+        "model not found": d + ["--model", str(tmp / "none.onnx")],
+        "not onnx": d + ["--model", str(ckpt)],
+        "unreadable onnx": d + ["--model", str(junk)],
+        "no clip in split": ["--data", str(train_only)] + m,
+        "bad max-clips": d + m + ["--max-clips", "0"],
+        "out folder missing": d + m + ["--out", str(tmp / "no" / "r.json")],
+    }
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path, tiny_teacher_set, exported_model, capsys):
+    out = tmp_path / "report.json"
+    for name, argv in _bad_cases(tmp_path, tiny_teacher_set, exported_model).items():
+        extra = [] if "--out" in argv else ["--out", str(out)]
+        assert main(["eval", *argv, *extra, "--quiet"]) == 2, name
+        cap = capsys.readouterr()
+        lines = cap.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), (name, cap.err)
+        assert cap.out == "", name
+        assert not out.exists(), name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "junk.onnx", "plain",
+                                                           "train_only"]
+
+
+def test_failed_run_keeps_an_existing_report(tmp_path, tiny_teacher_set, exported_model, capsys):
+    out = tmp_path / "report.json"
+    out.write_text("old")
+    assert main(["eval", "--model", str(exported_model), "--data", str(tiny_teacher_set),
+                 "--split", "nope", "--out", str(out)]) == 2
+    assert out.read_text() == "old"
+    assert "error: unknown split" in capsys.readouterr().err
+
+
+def test_eval_runs_without_torch(tiny_teacher_set):
+    """The model is measured through onnxruntime only: torch is never imported."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from anytalk_rt.cli import main; "
+            f"rc = main(['eval', '--data', {str(tiny_teacher_set)!r}, '--max-clips', '1', '--quiet', '--json']); "
+            "assert rc == 0, rc; assert 'torch' not in sys.modules, 'torch imported'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads(res.stdout)["n_clips"] == 1
