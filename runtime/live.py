@@ -391,6 +391,7 @@ class LivePipeline:
         self._missing = None if self._cols is None else (self._cols < 0)
         self.post = PostProcessor(self.names, post or PostConfig())
         self.meter = LevelMeter(source.sample_rate)
+        self._metered = 0  # samples given to the meter
         self.clock = CaptureClock(source.sample_rate)
         self.reconnect = reconnect
         self.reconnect_timeout = reconnect_timeout
@@ -438,6 +439,21 @@ class LivePipeline:
                 self.on_frame(frame, sent)
         if self.post.gate is not None:
             self.stats.gate_open = self.post.gate.is_open
+
+    def _meter_push(self, mono: np.ndarray) -> None:
+        """Feed the level meter in pieces that end on its hop boundaries: whole hops take
+        its one-dot-product path, so a read of several blocks costs a dot product per
+        hop rather than the general path's temporaries."""
+        hop, pos, n = self.meter.hop, self._metered, len(mono)
+        self._metered += n
+        head = min(n, (-pos) % hop)
+        if head:
+            self.meter.push(mono[:head])
+        end = head + (n - head) // hop * hop
+        for a in range(head, end, hop):
+            self.meter.push(mono[a:a + hop])
+        if end < n:
+            self.meter.push(mono[end:])
 
     def _handle_loss(self, exc: DeviceLost) -> bool:
         """Reconnect per the flag; returns False when the run must end."""
@@ -499,7 +515,7 @@ class LivePipeline:
             self.stats.last_block = (blk.end, blk.wall_end)
             x = blk.samples
             mono = x[:, 0] if x.shape[1] == 1 else x.mean(axis=1, dtype=np.float32)
-            self.meter.push(mono)
+            self._meter_push(mono)
             self.stats.input_db = self.meter.latest
             self.stats.audio_seconds = blk.end / sr
             self.stats.overrun_samples = ring.overrun_samples
@@ -598,8 +614,10 @@ class LatencyProbe:
     def __init__(self):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
+        # Blocking receive: one syscall per packet (a timeout adds a poll() each);
+        # close() unblocks it with an empty datagram.
         self.port = self.sock.getsockname()[1]
+        self.cpu_s = 0.0  # CPU time of the receiving thread (a stand-in for the receiving app)
         self.arrivals: dict[int, float] = {}
         self.captured: dict[int, float] = {}
         self._clock: CaptureClock | None = None
@@ -608,17 +626,19 @@ class LatencyProbe:
         self._thread.start()
 
     def _recv(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096)
-            except socket.timeout:
-                continue
-            except OSError:
-                break
-            now = time.monotonic()
-            n = llf_frame_number(data)
-            if n is not None:
-                self.arrivals.setdefault(n, now)
+        t0 = time.thread_time()
+        try:
+            while not self._stop.is_set():
+                try:
+                    data = self.sock.recv(4096)
+                except OSError:
+                    break
+                now = time.monotonic()
+                n = llf_frame_number(data)
+                if n is not None:
+                    self.arrivals.setdefault(n, now)
+        finally:
+            self.cpu_s = time.thread_time() - t0
 
     def attach(self, pipeline: LivePipeline) -> None:
         """Record capture times of the pipeline's frames."""
@@ -639,6 +659,11 @@ class LatencyProbe:
     def close(self) -> None:
         """Stop the receiver."""
         self._stop.set()
+        try:  # wake the blocking recv
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(b"", ("127.0.0.1", self.port))
+        except OSError:
+            pass
         self._thread.join(timeout=1.0)
         self.sock.close()
 
@@ -671,5 +696,9 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
     for q in (50, 95, 99):
         out[f"p{q}_ms"] = round(float(np.percentile(arrived, q)), 2) if arrived else None
     out["measured_frames"] = len(arrived)
+    wall = out["wall_seconds"]
+    probe_pct = 100.0 * probe.cpu_s / wall if wall > 0 else 0.0
+    out["cpu_percent_probe"] = round(probe_pct, 2)
+    out["cpu_percent_runtime"] = round(max(0.0, out["cpu_percent"] - probe_pct), 2)
     out["input_latency_ms"] = round(1000.0 * float(getattr(source, "input_latency_s", 0.0)), 2)
     return out

@@ -34,8 +34,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.signal import upfirdn
-from scipy.special import i0
+
+# scipy is imported only by the offline fast path (resample()): the streaming resampler
+# of the live path needs numpy alone (scipy.signal costs ~75 MB of resident memory).
 
 #: Designed stopband attenuation of the anti-aliasing / anti-imaging filter.
 STOPBAND_DB = 80.0
@@ -72,7 +73,7 @@ class _Design:
         k = np.asarray(k, dtype=np.float64)
         inside = np.abs(k) <= self.half
         ratio = np.where(inside, k / self.half, 0.0)
-        win = i0(self.beta * np.sqrt(np.clip(1.0 - ratio * ratio, 0.0, None))) / i0(self.beta)
+        win = np.i0(self.beta * np.sqrt(np.clip(1.0 - ratio * ratio, 0.0, None))) / np.i0(self.beta)
         h = 2.0 * self.cutoff * np.sinc(2.0 * self.cutoff * k) * win * self.up
         return np.where(inside, h, 0.0)
 
@@ -217,6 +218,8 @@ def resample(x: np.ndarray, sr_in: int, sr_out: int,
         return np.zeros((0,) + xf.shape[1:], dtype=out_dtype)
     d = _design(sr_in, sr_out, passband)
     if d.table is not None:
+        from scipy.signal import upfirdn
+
         # Fast path: scipy's C polyphase. Pre-pad the filter so its centre falls on a
         # multiple of `down`, then drop that many whole outputs -> zero delay.
         lead = -(-d.half // d.down) * d.down

@@ -56,9 +56,10 @@ class RingBuffer:
         self._data = np.zeros((self.capacity, self.channels), dtype=np.float32)
         self._written = 0  # writer-owned: total samples ever written
         self._read = 0  # reader-owned: total samples consumed or skipped
-        # Writer-owned ring of (end index, monotonic time) stamps, one per write.
-        self._stamp_end = np.zeros(stamp_slots, dtype=np.int64)
-        self._stamp_wall = np.zeros(stamp_slots, dtype=np.float64)
+        # Writer-owned ring of (end index, monotonic time) stamps, one per write (Python
+        # lists: item access is several times cheaper than numpy scalars).
+        self._stamp_end = [0] * int(stamp_slots)
+        self._stamp_wall = [0.0] * int(stamp_slots)
         self._stamps = 0
         self._wake_at = 0  # reader-owned: wake the reader once _written reaches this
         self.overrun_samples = 0  # reader-owned
@@ -80,7 +81,8 @@ class RingBuffer:
         monotonic time the block's last sample arrived (default: now)."""
         if wall is None:
             wall = time.monotonic()
-        a = np.asarray(block, dtype=np.float32)
+        a = block if type(block) is np.ndarray and block.dtype == np.float32 else \
+            np.asarray(block, dtype=np.float32)
         if a.ndim == 1:
             a = a[:, None]
         n = a.shape[0]
@@ -99,7 +101,7 @@ class RingBuffer:
             self._data[: m - first] = a[first:]
         k = self._stamps % len(self._stamp_end)
         self._stamp_end[k] = self._written + n
-        self._stamp_wall[k] = wall
+        self._stamp_wall[k] = float(wall)
         self._stamps += 1
         self._written += n  # publish last: the reader only looks below this index
         if self._written >= self._wake_at:

@@ -162,3 +162,60 @@ def test_runtime_imports_no_torch_or_librosa():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("sr,k", [(16000, 1), (16000, 2), (48000, 1), (48000, 2), (44100, 3)])
+def test_samples_needed_is_exact(exported_model, sr, k):
+    """Pushing samples_needed() - 1 samples yields no frames, samples_needed() does."""
+    from anytalk_rt.runtime.resample import resample
+
+    eng = StreamingEngine(exported_model, frames_per_call=k)
+    x = resample(_clip(1.0), 16000, sr).astype(np.float32) if sr != 16000 else _clip(1.0)
+    pos, calls = 0, 0
+    while pos < len(x) // 2:
+        need = eng.samples_needed(sr)
+        assert need >= 1
+        if need > 1:
+            assert len(eng.push(x[pos:pos + need - 1], sr)) == 0
+            pos += need - 1
+            assert eng.samples_needed(sr) == 1
+        got = eng.push(x[pos:pos + 1], sr)
+        pos += 1
+        calls += 1
+        assert eng._stream.fill < eng.card.hop  # a call ran: only a partial hop is left
+        # k hops per call (the first calls' frames before time 0 are dropped)
+        assert len(got) == k or eng._stream.n_body <= eng.card.output_delay_frames + k
+    assert calls > 3
+
+
+@pytest.mark.parametrize("resampler", ["standard", "low-delay"])
+def test_batched_and_low_delay_streams_equal_offline(exported_model, resampler):
+    """Bound k-hop calls (IO binding) and the low-delay resampler keep stream == offline."""
+    from anytalk_rt.runtime.resample import resample
+
+    x48 = resample(_clip(1.0), 16000, 48000).astype(np.float32)
+    for k in (1, 2, 3):
+        eng = StreamingEngine(exported_model, frames_per_call=k, resampler=resampler)
+        assert eng._stream._bindings is not None  # streaming calls go through IO bindings
+        ref = eng.frames(x48, 48000)
+        for chunk in (480, 240, 1111):
+            _, w, f, _ = _stream(eng, x48, chunk, sr=48000)
+            assert w.shape == ref.weights.shape
+            assert np.abs(w - ref.weights).max() <= 1e-5 and np.abs(f - ref.feat).max() <= 1e-5
+    std = StreamingEngine(exported_model).frames(x48, 48000).weights
+    if resampler == "low-delay":  # a different (shorter) filter: close, not identical
+        assert 0 < np.abs(ref.weights - std).max() < 0.2
+
+
+def test_configure_rejects_bad_values(exported_model):
+    eng = StreamingEngine(exported_model)
+    assert eng.frames_per_call == eng.card.frames_per_call and eng.resampler == "standard"
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ModelError, match="frames_per_call"):
+            eng.configure(frames_per_call=bad)
+    with pytest.raises(ModelError, match="resampler"):
+        eng.configure(resampler="fast")
+    eng.configure(frames_per_call=2, resampler="low-delay")
+    assert eng.frames_per_call == 2 and eng.resampler == "low-delay"
+    assert eng.resampler_latency_ms(48000) < 1.5  # low-delay design
+    assert eng.resampler_latency_ms(16000) == 0.0

@@ -180,3 +180,72 @@ def test_streaming_cost_per_10ms_chunk_at_48k():
         us = (time.perf_counter() - t0) / (len(x) / hop) * 1e6
         print(f"StreamResampler {sr_in}->16000: {us:.1f} us per 10 ms chunk")
         assert us < 2000  # generous: shared CI machines; typical is ~30-80 us
+
+
+# ---------------------------------------------------------------- low-delay design
+LOW_PAIRS = [(48000, 16000), (44100, 16000), (32000, 16000), (22050, 16000), (8000, 16000), (16000, 48000)]
+
+
+@pytest.mark.parametrize("sr_in,sr_out", LOW_PAIRS)
+def test_low_delay_design_is_a_proper_lowpass(sr_in, sr_out):
+    """Flat passband up to 75% of the lower Nyquist, zero delay, aliases/images removed."""
+    nyq = min(sr_in, sr_out) / 2
+    t = np.arange(sr_in // 2) / sr_in
+    for frac in (0.05, 0.4, 0.7, 0.75):
+        f = frac * nyq
+        y = resample(np.sin(2 * np.pi * f * t), sr_in, sr_out, passband="low-delay")
+        assert abs(_tone_level_db(y, sr_out, f)) < 0.01, (f, _tone_level_db(y, sr_out, f))
+        expect = np.sin(2 * np.pi * f * np.arange(len(y)) / sr_out)
+        mid = slice(len(y) // 8, -len(y) // 8)
+        assert np.max(np.abs(y[mid] - expect[mid])) < 2e-3
+    if sr_in > sr_out:  # tones above the target's Nyquist must not fold back
+        for f in (nyq * 1.01, nyq * 1.2, 0.95 * sr_in / 2):
+            y = resample(np.sin(2 * np.pi * f * t), sr_in, sr_out, passband="low-delay")
+            assert _rms_db(y) <= -60.0, (f, _rms_db(y))
+    else:  # images of an in-band tone above the input's Nyquist are removed
+        y = resample(np.sin(2 * np.pi * 0.5 * nyq * t), sr_in, sr_out, passband="low-delay")
+        seg = y[len(y) // 8: -len(y) // 8]
+        spec = np.abs(np.fft.rfft(seg * np.blackman(len(seg))))
+        freqs = np.fft.rfftfreq(len(seg), 1 / sr_out)
+        assert 20 * np.log10(spec[freqs > nyq].max() / spec.max()) <= -60.0
+
+
+@pytest.mark.parametrize("sr_in,sr_out", LOW_PAIRS)
+def test_low_delay_stream_equals_offline_and_is_shorter(sr_in, sr_out):
+    rng = np.random.default_rng(sr_in + 1)
+    x = rng.standard_normal(int(sr_in * 0.4))
+    s = StreamResampler(sr_in, sr_out, passband="low-delay")
+    parts, i = [], 0
+    for n in [int(v) for v in rng.integers(1, 2000, 400)]:
+        parts.append(s.process(x[i:i + n]))
+        i += n
+        if i >= len(x):
+            break
+    got = np.concatenate(parts + [s.flush()])
+    np.testing.assert_allclose(got, resample(x, sr_in, sr_out, passband="low-delay"), atol=1e-9)
+    std = StreamResampler(sr_in, sr_out)
+    assert s.latency_s < 0.5 * std.latency_s
+
+
+def test_low_delay_48k_latency_and_bad_passbands():
+    assert StreamResampler(48000, 16000, passband="low-delay").latency_s * 1000 < 1.5
+    assert StreamResampler(48000, 16000).latency_s * 1000 < 3.5
+    for bad in (0.0, 1.0, 1.5, "fast"):
+        with pytest.raises(ValueError):
+            StreamResampler(48000, 16000, passband=bad)
+
+
+@pytest.mark.parametrize("sr_in,sr_out", [(48000, 16000), (44100, 16000), (8000, 16000), (16000, 16000)])
+def test_inputs_needed_is_exact(sr_in, sr_out):
+    """Feeding inputs_needed(n) samples releases >= n outputs; one sample less releases < n."""
+    rng = np.random.default_rng(9)
+    for warm in (0, 1, 480, 1013):
+        for want in (1, 160, 320):
+            a, b = StreamResampler(sr_in, sr_out), StreamResampler(sr_in, sr_out)
+            x = rng.standard_normal(warm + 10 * sr_in // 100)
+            a.process(x[:warm])
+            b.process(x[:warm])
+            need = a.inputs_needed(want)
+            assert need >= 1
+            assert len(a.process(x[warm:warm + need])) >= want
+            assert len(b.process(x[warm:warm + need - 1])) < want

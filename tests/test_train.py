@@ -214,8 +214,9 @@ def test_gate_target_marks_motion_away_from_rest_widened():
     assert T.gate_target(feat, 0.004, 0)[0].sum() == 3
 
 
-def test_gate_and_opening_cue_enter_the_loss(train_teacher_set):
-    """The speech gate's BCE and the opening cue add to the loss; config checks catch misuse."""
+def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
+    """The speech gate's BCE, the opening cue and the jerk penalty add to the loss; config
+    checks catch misuse."""
     from anytalk_rt.train_distill.model import Student
 
     data = load_teacher_data(train_teacher_set)
@@ -228,7 +229,8 @@ def test_gate_and_opening_cue_enter_the_loss(train_teacher_set):
         T.TrainConfig(data="x", out="y", open_min=1.5).validate()
     torch.manual_seed(0)
     cfgs = {k: T.TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
-            {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0}}.items()}
+            {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0},
+             "jerk": {"jerk_weight": 10.0}}.items()}
     scfg = T.student_config(data, cfgs["plain"])
     model = Student(scfg).eval()
     assert model.gate_head is not None
@@ -239,3 +241,6 @@ def test_gate_and_opening_cue_enter_the_loss(train_teacher_set):
     # an untrained gate sits near 0.5: its cross-entropy is about log 2
     assert loss["gate"] - loss["plain"] == pytest.approx(np.log(2), abs=0.2)
     assert loss["open"] > loss["plain"]  # an untrained mouth under-opens where the teacher is open
+    assert loss["jerk"] > loss["plain"]  # an untrained student's output is not piecewise quadratic
+    with pytest.raises(T.TrainError, match="jerk_weight"):
+        T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()

@@ -104,6 +104,12 @@ class TrainConfig:
     asymmetric gap term on every frame it cannot pull the lips apart near closures."""
     open_min: float = 0.3
     """Teacher lip gap (jaw-gap units) above which the opening cue applies."""
+    jerk_weight: float = 0.0
+    """Weight of a jerk penalty on the student alone (0 = off; needs the set's rig): the mean
+    absolute third difference per frame of its inner-lip gap (jaw-gap units) plus that of
+    its weights. L1, so small frame-to-frame jitter costs as much per unit as a real
+    movement and is pushed to zero, while the teacher's few sharp onsets stay affordable
+    (the teacher's own jerk is sparse: its L1 is ~2x lower than its L2 would suggest)."""
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
@@ -187,6 +193,8 @@ class TrainConfig:
         if not isinstance(self.model, dict) or not isinstance(self.augment, dict):
             bad("'model' and 'augment' must be JSON objects of overrides")
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+        if self.jerk_weight < 0:
+            bad(f"jerk_weight must be >= 0, got {self.jerk_weight}")
         if self.open_weight < 0 or not 0 < self.open_min < 1:
             bad("open_weight must be >= 0 and open_min in (0, 1)")
         if self.gate_weight < 0 or self.gate_rest_eps < 0 or self.gate_dilate < 0:
@@ -481,6 +489,10 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
         m = (gt >= cfg.open_min).to(gt.dtype)
         lo = (torch.relu(gt - gs).square() * m).sum() / m.sum().clamp_min(1.0)
         total = total + cfg.open_weight * lo
+    if seal is not None and cfg.jerk_weight > 0:
+        j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
+        j_w = pw.diff(n=3, dim=1).abs().mean()
+        total = total + cfg.jerk_weight * (j_gap + j_w)
     if gl is not None and cfg.gate_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
         lg = nn_functional().binary_cross_entropy_with_logits(gl[:, ctx:], target)
@@ -537,10 +549,11 @@ def train(config: TrainConfig, resume: bool = False,
     scfg = student_config(data, config)
     model = Student(scfg)
     rig = load_rig_for(data.rig_id)
-    needs_rig = config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0
+    needs_rig = (config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0
+                 or config.jerk_weight > 0)
     seal = SealCue(rig, data.shape_names) if (needs_rig and rig is not None) else None
     if needs_rig and rig is None:
-        raise TrainError(f"seal_weight/gap_weight/open_weight > 0 need the rig of the set (rig_id {data.rig_id!r}); "
+        raise TrainError(f"seal_weight/gap_weight/open_weight/jerk_weight > 0 need the rig of the set (rig_id {data.rig_id!r}); "
                          "only the built-in 'facecap' rig is known to training")
 
     crop = int(round(config.crop_s * 100))

@@ -1,0 +1,151 @@
+"""Live latency plan (from the model card), threshold wake-ups of the ring, batched live runs."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from anytalk_rt.modelcard import ModelCard
+from anytalk_rt.runtime.live import (LivePipeline, algorithmic_latency_ms, latency_budget_ms,
+                                     latency_ms_for, measure_latency, plan_live)
+from anytalk_rt.runtime.postprocess import PostConfig
+from anytalk_rt.runtime.ringbuffer import RingBuffer
+from anytalk_rt.runtime.sinks import CsvRecorder
+from anytalk_rt.runtime.sources import WavSource
+from fixtures_live import write_test_wav
+
+OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)
+CARD_JSON = Path(__file__).resolve().parents[1] / "anytalk_rt" / "models" / "default.json"
+
+
+def _card(lookahead_ms: int, frames_per_call: int = 4) -> ModelCard:
+    """The shipped card with another lookahead (the planner reads nothing else from it)."""
+    base = ModelCard.load(CARD_JSON)
+    la = lookahead_ms // 10
+    return dataclasses.replace(base, lookahead_ms=float(lookahead_ms), lookahead_frames=la,
+                               output_delay_frames=la - 1, frames_per_call=frames_per_call)
+
+
+@pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
+    (60, 48000, 2, 10.0, "standard", 93.17),  # the retrained default model
+    (70, 48000, 1, 10.0, "standard", 93.17),  # k=2 would be 103 ms
+    (20, 48000, 1, 5.0, "standard", 38.17),  # low latency: 10 ms blocks would be 43 ms
+    (20, 44100, 1, 5.0, "standard", 38.16),
+    (20, 16000, 1, 10.0, "standard", 40.0),  # no resampler: 10 ms blocks fit exactly
+    (20, 8000, 1, 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only the low-delay filter fits
+])
+def test_plan_from_card(lookahead, sr, k, block, res, alg):
+    card = _card(lookahead)
+    plan = plan_live(card, sr)
+    assert (plan.frames_per_call, plan.block_ms, plan.resampler) == (k, block, res)
+    assert plan.algorithmic_ms == pytest.approx(alg, abs=0.01) and plan.fits
+    assert plan.budget_ms == latency_budget_ms(card) == min(100.0, 2 * lookahead)
+    assert plan.algorithmic_ms == pytest.approx(latency_ms_for(card, sr, k, block, res))
+
+
+def test_plan_keeps_given_values_and_reports_misses():
+    card = _card(60)
+    p = plan_live(card, 48000, frames_per_call=4)  # 4 x 10 ms does not fit: shorter blocks, then...
+    assert p.frames_per_call == 4 and not p.fits and p.block_ms == 5.0 and p.resampler == "low-delay"
+    p = plan_live(card, 48000, block_ms=5.0, resampler="standard")
+    assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 3  # 98 ms
+    assert plan_live(_card(60, frames_per_call=1), 48000).frames_per_call == 1  # never above the card
+    assert "93.2 ms" in plan_live(card, 48000).describe()
+
+
+def test_plan_applies_to_engine_and_source(exported_model, tmp_path):
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "a.wav", 0.5, sr=48000)
+    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    plan = plan_live(engine.card, src.sample_rate, frames_per_call=1, block_ms=5.0, resampler="low-delay")
+    plan.apply(engine, src)
+    assert engine.frames_per_call == 1 and engine.resampler == "low-delay" and src.block == 240
+    assert algorithmic_latency_ms(engine, src) == pytest.approx(plan.algorithmic_ms)
+
+
+def test_ring_wakes_reader_only_at_the_mark():
+    rb = RingBuffer(10000)
+    woke: list[tuple[bool, int]] = []
+
+    def reader():
+        woke.append((rb.wait(5.0, 300), rb.available))
+
+    t = threading.Thread(target=reader)
+    t.start()
+    time.sleep(0.05)
+    rb.write(np.zeros(100, np.float32))
+    rb.write(np.zeros(100, np.float32))
+    time.sleep(0.1)
+    assert not woke  # two writes below the mark: no wake-up
+    rb.write(np.zeros(100, np.float32))
+    t.join(2.0)
+    assert woke == [(True, 300)]
+    assert rb.read().end == 300
+    # wake() ends a wait early (end of input, stop) with False
+    t = threading.Thread(target=reader)
+    t.start()
+    time.sleep(0.05)
+    rb.wake()
+    t.join(2.0)
+    assert woke[-1] == (False, 0)
+    assert rb.wait(0.0, 1) is False and rb.wait(0.0, 10 ** 9) is False
+
+
+@pytest.mark.parametrize("k,block_ms", [(2, 10.0), (1, 5.0), (3, 5.0)])
+def test_batched_live_run_matches_offline(exported_model, tmp_path, k, block_ms):
+    """Any plan (frames per call, block length) sends every frame, equal to offline."""
+    from anytalk_rt.arkit import LLF_SHAPE_ORDER
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "s.wav", 1.2, sr=48000)
+    engine = StreamingEngine(exported_model, frames_per_call=k)
+    src = WavSource(wav, speed=0, block_ms=block_ms)
+    rec = tmp_path / "rec.csv"
+    stats = LivePipeline(src, engine, [CsvRecorder(str(rec), 60)], fps=60, post=OFF).run()
+    n = int(np.ceil(1.2 * 60))
+    assert stats.error is None and stats.frames == n and stats.drift_frames() == 0
+    audio, sr = read_audio(wav)
+    _, weights, _ = StreamingEngine(exported_model).convert(to_mono(audio), sr, 60)
+    rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
+    live = np.array([[float(v) for v in r[2:54]] for r in rows])
+    order = [list(engine.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
+    np.testing.assert_allclose(live, weights[:, order], atol=2e-5)
+
+
+def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
+    """Real-time run with 5 ms blocks: measured latency tracks the algorithmic bound
+    (the median below it; generous p99 margin for a loaded machine)."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "m.wav", 1.5, sr=48000)
+    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    plan_live(engine.card, src.sample_rate, frames_per_call=1, block_ms=5.0).apply(engine, src)
+    out = measure_latency(src, engine, fps=60)
+    assert out["measured_frames"] == out["frames"] == 90
+    assert out["p50_ms"] <= out["algorithmic_ms"] + 5
+    assert out["p99_ms"] < out["algorithmic_ms"] + 100
+    assert 0 <= out["cpu_percent_probe"] <= out["cpu_percent"]
+
+
+def test_cli_live_prints_the_plan(exported_model, tmp_path):
+    wav = write_test_wav(tmp_path / "c.wav", 0.5, sr=48000)
+    p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(wav), "--speed", "0",
+                        "--model", str(exported_model), "--frames-per-call", "2", "--block-ms", "5",
+                        "--osc", "127.0.0.1:9", "--json"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "2 frame(s) per call, 5 ms blocks" in p.stderr
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 30
+    bad = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(wav),
+                          "--model", str(exported_model), "--block-ms", "0"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error:")
