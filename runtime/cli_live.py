@@ -46,8 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
 
     lat = parser.add_argument_group(
-        "latency plan (default: chosen from the model card to fit min(100 ms, 2 x lookahead), "
-        "cheapest first; see the start-up line)")
+        "latency plan", "By default chosen from the model card: the cheapest settings whose "
+        "algorithmic latency fits min(100 ms, 2 x lookahead); printed at start-up.")
     lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
                      help="model frames per inference call: more saves CPU and adds (K-1) x 10 ms")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",

@@ -10,11 +10,14 @@ the chunking, and :meth:`StreamingEngine.convert` (offline) is the same computat
 large calls (and the same resampler design, see ``resampler``).
 
 Cost per call is kept low for live use: pending samples live in one preallocated buffer
-(no per-push concatenation), the feed dict is reused and the state outputs of one call
-are fed straight back as the next call's inputs; a push of a few samples that completes
-no call costs a copy and a few comparisons. :meth:`StreamingEngine.samples_needed` tells
-a consumer how many input samples the next graph call still needs, so a live loop can
-sleep until then instead of waking for every audio block.
+(no per-push concatenation), streaming calls of ``frames_per_call`` hops run through
+onnxruntime IO bindings on preallocated state/output buffers (no conversions or
+allocations per call, see :class:`_GraphStream`), and a push that completes no call
+costs a copy and a few comparisons. :meth:`StreamingEngine.samples_needed` tells a
+consumer how many input samples the next graph call still needs, so a live loop can
+sleep until then instead of waking for every audio block. Offline (:meth:`frames`) a
+clip and its flush zeros go through the graph in as few calls as possible (one for
+clips up to :data:`MAX_CALL_FRAMES` hops).
 
 Frame ``i`` of a stream is the model's output at time ``i * hop / sample_rate`` seconds of
 audio; it is emitted once ``lookahead_ms`` of audio after that time has been pushed.
@@ -240,8 +243,8 @@ class _GraphStream:
         feats, weights, pos = [], [], 0
         while pos < n_full:
             left = n_full - pos
-            if self._bindings is not None and left < 4 * self.k:  # streaming: bound calls of k hops, then the rest
-                n = self.k if left >= self.k else left
+            if self._bindings is not None and left < 4 * self.k:
+                n = self.k if left >= self.k else left  # streaming: bound k-hop calls, then the rest
             else:  # offline: as large as allowed
                 n = min(MAX_CALL_FRAMES, left)
             f, w = self._run(src[pos * hop:(pos + n) * hop])
@@ -346,6 +349,11 @@ class StreamingEngine:
         from .resample import StreamResampler
 
         return 1000.0 * StreamResampler(int(sample_rate), self.card.sample_rate, self.resampler).latency_s
+
+    @property
+    def buffered_s(self) -> float:
+        """Model-rate audio pushed but not yet run through the graph (waiting for a call), s."""
+        return self._stream.fill / self.card.sample_rate
 
     @property
     def latency_ms(self) -> float:

@@ -172,7 +172,8 @@ class LiveStats:
         """Frames sent minus frames the processed audio spans on the audio clock.
 
         A flushed run (input ended) spans all audio; a stopped one lacks the last
-        ``pending_s`` (lookahead + resampler delay) that frames were still waiting for.
+        ``pending_s`` (lookahead + resampler delay + audio the engine still buffered for its
+        next graph call) that frames were still waiting for.
         """
         if not self.frames:
             return 0
@@ -533,6 +534,7 @@ class LivePipeline:
         finally:
             self.stats.ended_wall = time.monotonic()
             self.stats.ended_cpu = time.process_time()
+            self.stats.pending_s = self._pending_s() + float(getattr(self.engine, "buffered_s", 0.0))
 
     # -- control
     def start(self) -> None:

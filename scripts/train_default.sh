@@ -6,7 +6,7 @@
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
 #   RUNS_DIR     where the two run directories go (default: runs/)
-# Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 25),
+# Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 28),
 #   SEAL (lip-sealing cue weight, default 4: on a 20-minute set it raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
@@ -30,11 +30,16 @@ set -euo pipefail
 DATA=${1:?usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]}
 RUNS=${2:-runs}
 EPOCHS=${EPOCHS:-22}
-MINUTES=${MINUTES:-25}
+MINUTES=${MINUTES:-28}
 SEAL=${SEAL:-4}
 GAP=${GAP:-0}
 GAP_ASYM=${GAP_ASYM:-3}
 VEL=${VEL:-0}
+SMOOTH_ON=${SMOOTH_ON:-features}
+GATE=${GATE:-1.0}
+OPEN=${OPEN:-30}
+JERK=${JERK:-10}
+LOOKAHEAD=${LOOKAHEAD:-60}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.0}
 SMOOTH_HW=${SMOOTH_HW:-2}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
@@ -48,12 +53,14 @@ train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" --gap-asym "$GAP_ASYM" --vel-weight "$VEL" \
-        --smooth-sigma "$sigma" --smooth-half-width "$hw" --no-progress "${resume[@]}" \
+        --smooth-sigma "$sigma" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON" \
+        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$JERK" \
+        --no-progress "${resume[@]}" \
         > "$RUNS/$name.log" 2>&1
 }
 
-echo "training default (70 ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
-train_variant default 70 0 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_default=$!
+echo "training default ($LOOKAHEAD ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
+train_variant default "$LOOKAHEAD" 0 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_default=$!
 train_variant lowlatency 20 1 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_low=$!
 rc=0
 wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }

@@ -168,6 +168,8 @@ def _bad_cases(tmp: Path, tiny: Path, model: Path) -> dict[str, list[str]]:
         "no clip in split": ["--data", str(train_only)] + m,
         "bad max-clips": d + m + ["--max-clips", "0"],
         "out folder missing": d + m + ["--out", str(tmp / "no" / "r.json")],
+        "model rig not found": d + m + ["--model-rig", str(tmp / "nope.glb")],
+        "landmarks without model rig": d + m + ["--landmark-vertices", str(tmp / "ids.json")],
     }
 
 
@@ -205,3 +207,125 @@ def test_eval_runs_without_torch(tiny_teacher_set):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert json.loads(res.stdout)["n_clips"] == 1
+
+
+# ------------------------------------------------------------------ --model-rig (retargeted models)
+def _engine_gaps(model, data, rig):
+    """Per val clip: (model's inner-lip gap on ``rig`` in its jaw gaps, teacher's on the built-in)."""
+    from anytalk_rt.landmarks import RigLandmarks
+    from anytalk_rt.rig_io import load_rig
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.train_distill import metrics as M
+
+    ts = TeacherSet(data)
+    eng = StreamingEngine(model)
+    rl_s, rl_t = RigLandmarks(rig), RigLandmarks(load_rig("builtin"))
+    jg_s, jg_t = M.jaw_gap(rl_s), M.jaw_gap(rl_t)
+    out = []
+    for cid in ts.ids("val"):
+        c = ts.clip(cid)
+        _, w, _ = eng.convert(c.audio, c.sample_rate, fps=c.fps)
+        n = min(len(w), len(c.weights))
+        out.append((rl_s.inner_lip_gap(w[:n]) / jg_s, rl_t.inner_lip_gap(c.weights[:n]) / jg_t))
+    return out
+
+
+@pytest.fixture(scope="module")
+def second_reports(retargeted_pair, tiny_teacher_set, second_rig) -> tuple[dict, dict]:
+    """The model retargeted to second_rig, evaluated with and without --model-rig."""
+    _ref, tgt, _rr, _tr = retargeted_pair
+    with_rig = evaluate_model(tgt, tiny_teacher_set, split="val", model_rig=second_rig.source)
+    plain = evaluate_model(tgt, tiny_teacher_set, split="val")
+    return with_rig, plain
+
+
+def test_model_rig_measures_the_student_on_its_own_rig(second_reports, retargeted_pair, tiny_teacher_set,
+                                                       second_rig):
+    r, plain = second_reports
+    assert plain["student"] is None and plain["lip_gap"] is None
+    assert "--model-rig" in " ".join(plain["not_measured"])
+    assert r["model_rig"]["rig_id"] == second_rig.rig_id and r["model_rig"]["names"] == "exact"
+    assert r["model_rig"]["landmarks"] == "given" and r["model_rig"]["rig_id_matches"]
+    assert r["measured_on"]["student"] == second_rig.rig_id and r["measured_on"]["teacher"] == "facecap"
+    # The teacher's report stays on the set's rig, exactly as without --model-rig.
+    assert r["teacher"] == plain["teacher"]
+    s = r["student"]
+    assert s["n_frames"] == r["n_frames"]
+    for k in ("closure", "opening", "silence"):
+        assert s[k]["n"] == r["teacher"][k]["n"] and s[k]["fraction"] is not None
+    assert r["weights"] is None and r["features"] == plain["features"]
+    assert [n.split(":")[0] for n in r["not_measured"]] == ["weights"]
+    # Lip gaps compared in jaw gaps of each rig: the same numbers computed by hand.
+    gaps = _engine_gaps(retargeted_pair[1] / "model.onnx", tiny_teacher_set, second_rig)
+    gs, gt = np.concatenate([a for a, _ in gaps]), np.concatenate([b for _, b in gaps])
+    assert r["lip_gap"]["pearson"] == pytest.approx(pearson(gs, gt), abs=1e-6)
+    assert r["lip_gap"]["mae_rel"] == pytest.approx(float(np.abs(gs - gt).mean()), rel=1e-5)
+
+    def jerk(xs):
+        d = np.concatenate([np.abs(np.diff(x, n=3)) for x in xs])
+        return d.mean()
+
+    want = jerk([a for a, _ in gaps]) / jerk([b for _, b in gaps])
+    assert s["jerk"]["relative_to_reference"] == pytest.approx(want, rel=1e-5)
+    text = "\n".join(report_lines(r))
+    assert f"student measured on the model's rig {second_rig.rig_id}" in text and "n/a" not in text
+
+
+def test_model_rig_jerk_ratio_is_in_each_rigs_jaw_gaps(second_reports, retargeted_pair, tiny_teacher_set,
+                                                       second_rig, tmp_path):
+    """A rig whose every shape moves twice as far (written as a rotated, scaled GLB) doubles the
+    student's lip-gap jerk in mouth widths but not its jerk relative to the teacher."""
+    import dataclasses
+
+    from anytalk_rt.gltf_write import write_gltf
+
+    r, _ = second_reports
+    big = dataclasses.replace(second_rig, deltas=second_rig.deltas * 2.0)
+    c, s = np.cos(0.05), np.sin(0.05)
+    glb = write_gltf(tmp_path / "second_x2.glb", big, node_scale=4.0, node_translation=(0, 1.5, 0),
+                     node_rotation=(s, 0.0, 0.0, c))
+    r2 = evaluate_model(retargeted_pair[1], tiny_teacher_set, split="val", model_rig=glb)
+    assert r2["model_rig"]["rig_id"] == "second_x2" and not r2["model_rig"]["rig_id_matches"]
+    assert r2["model_rig"]["jaw_gap"] == pytest.approx(2 * r["model_rig"]["jaw_gap"], rel=1e-4)
+    j, j2 = r["student"]["jerk"], r2["student"]["jerk"]
+    assert j2["lip_gap"] == pytest.approx(2 * j["lip_gap"], rel=1e-4)
+    assert j2["relative_to_reference"] == pytest.approx(j["relative_to_reference"], rel=1e-4)
+    assert r2["lip_gap"]["pearson"] == pytest.approx(r["lip_gap"]["pearson"], abs=1e-5)
+    assert r2["teacher"] == r["teacher"]
+
+
+def test_model_rig_on_the_sets_own_rig_changes_nothing(val_report, tiny_teacher_set, exported_model):
+    r = evaluate_model(exported_model, tiny_teacher_set, split="val", model_rig="builtin")
+    assert r["model_rig"]["names"] == "exact" and r["model_rig"]["rig_id"] == "facecap"
+    assert r["teacher"] == val_report["teacher"]
+    for k in ("closure", "opening", "silence"):
+        assert r["student"][k] == val_report["student"][k]
+    assert r["student"]["jerk"]["relative_to_reference"] == pytest.approx(
+        val_report["student"]["jerk"]["relative_to_reference"], rel=1e-9)
+    for k, v in val_report["lip_gap"].items():
+        assert r["lip_gap"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+
+
+def test_model_rig_whose_shapes_are_not_the_models_is_a_one_line_error(retargeted_pair, tiny_teacher_set,
+                                                                       exported_model, second_rig, capsys):
+    from anytalk_rt.train_distill.evaluate import EvalError
+
+    with pytest.raises(EvalError, match="the model's shapes are not this rig's"):
+        evaluate_model(retargeted_pair[1], tiny_teacher_set, model_rig="builtin")
+    for model, rig in ((retargeted_pair[1], "builtin"), (exported_model, second_rig.source)):
+        assert main(["eval", "--model", str(model), "--data", str(tiny_teacher_set), "--quiet",
+                     "--model-rig", str(rig)]) == 2
+        cap = capsys.readouterr()
+        lines = cap.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and "not this rig's" in lines[0], cap.err
+        assert cap.out == ""
+
+
+def test_cli_model_rig_json(retargeted_pair, tiny_teacher_set, second_rig, tmp_path, capsys):
+    lm = tmp_path / "ids.json"
+    lm.write_text(json.dumps([int(i) for i in second_rig.landmark_vertices]))
+    assert main(["eval", "--model", str(retargeted_pair[1]), "--data", str(tiny_teacher_set), "--json",
+                 "--quiet", "--max-clips", "1", "--model-rig", second_rig.source,
+                 "--landmark-vertices", str(lm)]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["model_rig"]["rig_id"] == second_rig.rig_id and r["student"]["closure"] is not None

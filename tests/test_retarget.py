@@ -190,7 +190,7 @@ def test_cli_write_map(tmp_path, second_rig):
     mapping = json.loads((tmp_path / "map.json").read_text())
     assert set(mapping) == {"A", "I", "U", "E", "O", "Blink"}
     r = _cli("retarget", "--rig", vrm)
-    assert r.returncode == 2 and "--data" in r.stderr
+    assert r.returncode == 2 and "--out MODEL_DIR" in r.stderr
 
 
 def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):

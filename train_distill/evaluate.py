@@ -21,6 +21,19 @@ Weights are compared by shape name (ARKit spelling ignored, :func:`arkit.reorder
 model made for another rig (retargeted, its own shape names) shares no names with an
 ARKit set: then its weights, phonetic checks and lip gap cannot be measured on the set's
 rig and the report says so in ``not_measured``; the features still can.
+
+**The model's own rig** (``model_rig``, ``anytalk-rt eval --model-rig CHAR``): the
+student's phonetic checks are measured on the rig its weights are for (loaded like
+``anytalk-rt retarget`` loads it: :func:`anytalk_rt.rig_io.load_rig`, its landmark ids or
+``--landmark-vertices``, else the automatic dlib assignment; unnamed shapes get the
+geometric mouth opening of :func:`retarget.measurement_rig`), while the teacher's report
+stays on the set's rig. Every shape of the model must be a shape of that rig (exact name
+or ARKit spelling), else :class:`EvalError`. Comparisons across the two rigs use each
+rig's own scale: both inner-lip gaps are divided by their rig's jaw gap
+(:func:`metrics.jaw_gap`, the gap at jawOpen = 1) before the lip-gap correlation, error
+and lag, and the student's lip-gap jerk relative to the teacher's is the ratio of the two
+jerks in those units, ``(jerk_student / jaw_gap_model) / (jerk_teacher / jaw_gap_set)``.
+On one rig this is the plain ratio, so reports with and without ``model_rig`` agree there.
 """
 from __future__ import annotations
 
@@ -109,6 +122,64 @@ def set_rig(rig_id: str, spec: str | os.PathLike | None = None):
         return None, f"the built-in rig could not be loaded ({str(exc).splitlines()[0][:120]})"
 
 
+@dataclass
+class ModelRig:
+    """The rig a model's weights are for, ready to measure on (see the module docstring)."""
+
+    rig: Any
+    """The loaded rig, as measured (:func:`retarget.measurement_rig`)."""
+    landmarks: str
+    """Where its 68 landmark vertices came from: ``given`` or ``auto (dlib)``."""
+    names: str
+    """How the model's shape names met the rig's: ``exact`` or ``ARKit spelling``."""
+    rig_id_matches: bool
+    """Whether the model card's ``rig_id`` is the rig's."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON summary (id, source, shapes, landmarks, name match, jaw gap)."""
+        return {"rig_id": self.rig.rig_id, "source": str(self.rig.source), "n_shapes": self.rig.n_shapes,
+                "landmarks": self.landmarks, "names": self.names, "rig_id_matches": self.rig_id_matches,
+                "jaw_gap": M.jaw_gap(self.rig)}
+
+
+def load_model_rig(spec: str | os.PathLike, card, landmark_vertices: str | os.PathLike | None = None
+                   ) -> ModelRig:
+    """Load the rig ``card``'s model was made for and check that the model's shapes are its shapes.
+
+    Landmarks as ``anytalk-rt retarget`` gets them: ``landmark_vertices`` (a JSON file of 68
+    ids), else the rig's own, else the automatic dlib assignment. Raises
+    :class:`~anytalk_rt.errors.RigError` for a bad rig and :class:`EvalError` when some of
+    the model's shapes are not the rig's (one-line messages).
+    """
+    from ..arkit import reorder_to
+    from ..rig_io import load_rig
+    from .retarget import ensure_landmarks, measurement_rig
+
+    rig = load_rig(spec, landmark_vertices)
+    names = list(card.shape_names)
+    if names == list(rig.names):
+        how_names = "exact"
+    else:
+        where = reorder_to(list(rig.names), names)  # rig index of each model shape
+        missing = [n for n, i in zip(names, where) if i is None]
+        if missing:
+            raise EvalError(
+                f"{rig.source or spec}: the model's shapes are not this rig's: {len(missing)} of its "
+                f"{len(names)} shapes ({', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}) are not "
+                f"among the rig's {rig.n_shapes} (model rig '{card.rig_id}', this rig '{rig.rig_id}'); "
+                "pass the rig the model was retargeted to")
+        how_names = "ARKit spelling"
+    rig, how_lm = ensure_landmarks(rig)
+    return ModelRig(measurement_rig(rig), how_lm, how_names, card.rig_id == rig.rig_id)
+
+
+def _jerk_in_jaw_gaps(rep: dict, ref: dict, jg: float, jg_ref: float) -> None:
+    """Give ``rep`` (a student report on its rig) the teacher's lip-gap jerk of ``ref`` (another
+    rig) as its reference, converted so that their ratio is in jaw gaps of each rig (in place)."""
+    rep["jerk"]["ref_gap_sum"] = ref["jerk"]["gap_sum"] * jg / jg_ref
+    rep["jerk"]["ref_gap_n"] = ref["jerk"]["gap_n"]
+
+
 def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
     """Pearson correlation of two equal-length series; None when either is constant or short."""
     a = np.asarray(a, np.float64)
@@ -180,7 +251,9 @@ def open_engine(model: str | os.PathLike | None, threads: int = 1):
 
 def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, split: str = "val",
                    max_clips: int | None = None, rig: str | os.PathLike | None = None,
-                   threads: int = 1, progress: bool = False) -> dict[str, Any]:
+                   threads: int = 1, progress: bool = False,
+                   model_rig: str | os.PathLike | None = None,
+                   landmark_vertices: str | os.PathLike | None = None) -> dict[str, Any]:
     """Evaluate an exported student on a teacher set; returns the JSON-able report.
 
     Args:
@@ -188,25 +261,41 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
         data: teacher set directory.
         split: ``val``, ``train`` or ``all``.
         max_clips: evaluate only the first N clips of the split (manifest order).
-        rig: rig to measure on (default: the built-in head for ``facecap`` sets).
+        rig: the set's rig, the teacher is measured on (default: the built-in head for
+            ``facecap`` sets); without ``model_rig`` the student is measured there too.
         threads: onnxruntime threads.
         progress: tqdm bar on stderr.
+        model_rig: the rig the model's weights are for (retargeted models): the student's
+            phonetic checks are measured on it, lip gaps compared in each rig's jaw gaps.
+        landmark_vertices: JSON file of ``model_rig``'s 68 landmark vertex ids.
 
-    Raises :class:`EvalError`, :class:`~anytalk_rt.errors.ModelError` or the store's
-    ``DatasetError`` (one-line messages) on bad input, before any clip is run.
+    Raises :class:`EvalError`, :class:`~anytalk_rt.errors.ModelError`,
+    :class:`~anytalk_rt.errors.RigError` or the store's ``DatasetError`` (one-line
+    messages) on bad input, before any clip is run.
     """
     from tqdm import tqdm
 
     from .store import TeacherSet
 
+    if landmark_vertices is not None and model_rig is None:
+        raise EvalError("--landmark-vertices gives the landmarks of --model-rig; pass --model-rig CHAR too")
     ts = TeacherSet(data)
     ids = _clip_ids(ts, split, max_clips)
     engine = open_engine(model, threads)
     card = engine.card
     match = match_shapes(card.shape_names, ts.shape_names)
+    mr = load_model_rig(model_rig, card, landmark_vertices) if model_rig is not None else None
     rig_obj, rig_note = set_rig(ts.rig_id, rig)
     rl = M.rig_landmarks(rig_obj) if rig_obj is not None else None
+    jg_t = M.jaw_gap(rl) if rl is not None else None
+    # The student is measured on its own rig (model_rig) or, by shape name, on the set's.
+    if mr is not None:
+        srl, s_names = M.rig_landmarks(mr.rig), list(card.shape_names)
+        jg_s = M.jaw_gap(srl)
+    else:
+        srl, s_names, jg_s = rl, list(ts.shape_names), jg_t
     weights_ok = match.status != "none"
+    student_ok = srl is not None and (mr is not None or weights_ok)
     speech = _speech_columns(ts.shape_names)
     shared = np.array([j for j, _ in match.pairs], np.int64)
 
@@ -239,12 +328,22 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
             err = np.abs(w_s[:, shared].astype(np.float64) - w_t[:, shared])
             w_abs[shared] += err.sum(0)
             row["weight_mae"] = float(err.mean()) if err.size else None
+        t_rep = None
         if rl is not None:
-            t_reps.append(M.phonetic_report(w_t, ts.shape_names, c.phones, c.fps, rl))
-            if weights_ok:
-                s_reps.append(M.phonetic_report(w_s, ts.shape_names, c.phones, c.fps, rl, reference=w_t))
-                gs = M.inner_lip_gap(rl, M.to_rig_weights(w_s, ts.shape_names, rl.rig))
-                gt = M.inner_lip_gap(rl, M.to_rig_weights(w_t, ts.shape_names, rl.rig))
+            t_rep = M.phonetic_report(w_t, ts.shape_names, c.phones, c.fps, rl)
+            t_reps.append(t_rep)
+        if student_ok:
+            w_st = w_model[:n] if mr is not None else w_s
+            if mr is None and t_rep is not None:  # one rig: the metrics' own relative jerk
+                s_rep = M.phonetic_report(w_st, s_names, c.phones, c.fps, srl, reference=w_t)
+            else:
+                s_rep = M.phonetic_report(w_st, s_names, c.phones, c.fps, srl)
+                if t_rep is not None:
+                    _jerk_in_jaw_gaps(s_rep, t_rep, jg_s, jg_t)
+            s_reps.append(s_rep)
+            if t_rep is not None:  # lip gaps in jaw gaps of each rig
+                gs = M.inner_lip_gap(srl, M.to_rig_weights(w_st, s_names, srl.rig)) / jg_s
+                gt = M.inner_lip_gap(rl, M.to_rig_weights(w_t, ts.shape_names, rl.rig)) / jg_t
                 gaps_s.append(gs)
                 gaps_t.append(gt)
                 row["lip_gap_pearson"] = pearson(gs, gt)
@@ -252,12 +351,20 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
 
     not_measured: list[str] = []
     if rig_note:
-        not_measured.append(f"phonetic checks and lip gap: {rig_note}")
-    if not weights_ok:
+        what = ("the teacher's phonetic checks, the jerk ratio and the lip gap" if mr is not None
+                else "phonetic checks and lip gap")
+        not_measured.append(f"{what}: {rig_note}")
+    if not weights_ok and mr is None:
         not_measured.append(
             f"weights, student phonetic checks and lip gap: none of the model's {len(match.model_names)} "
             f"shapes (rig '{card.rig_id}') is among the set's {len(match.set_names)} (rig '{ts.rig_id}'); "
-            "evaluate it on a set of its own rig")
+            "pass --model-rig CHAR (the rig the model was made for) to measure them on it, or evaluate "
+            "it on a set of its own rig")
+    elif not weights_ok:
+        not_measured.append(
+            f"weights: none of the model's {len(match.model_names)} shapes (rig '{card.rig_id}') is among "
+            f"the set's {len(match.set_names)} (rig '{ts.rig_id}'); its phonetic checks and lip gap are "
+            f"measured on its own rig '{mr.rig.rig_id}'")
     elif match.status == "partial":
         not_measured.append(f"{len(match.unmatched_model)} of the model's shapes are not in the set and "
                             f"are ignored: {', '.join(match.unmatched_model[:8])}"
@@ -271,19 +378,26 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
         "n_frames": n_frames, "seconds": round(seconds, 3), "fps": ts.fps,
         "frame_alignment": {"grid": f"frame i at i/{ts.fps:g} s (teacher's)",
                             "clips_with_length_mismatch": mismatched},
-        "shapes": match.to_dict(), "student": None, "teacher": None, "lip_gap": None,
+        "shapes": match.to_dict(),
+        "measured_on": {"student": (mr.rig.rig_id if mr is not None else
+                                    (rl.rig.rig_id if rl is not None and weights_ok else None)),
+                        "teacher": rl.rig.rig_id if rl is not None else None,
+                        "lip_gap_unit": "jaw gap of each rig (inner-lip gap at jawOpen = 1)"},
+        "model_rig": mr.to_dict() if mr is not None else None,
+        "student": None, "teacher": None, "lip_gap": None,
         "features": None, "weights": None, "not_measured": not_measured, "clips": clips_out,
     }
     if t_reps:
         report["teacher"] = M.merge_reports(t_reps)
     if s_reps:
         report["student"] = M.merge_reports(s_reps)
+    if gaps_s:
         gs, gt = np.concatenate(gaps_s), np.concatenate(gaps_t)
         lag, r_lag = best_lag(gaps_s, gaps_t)
-        jg = report["student"]["jaw_gap"]
-        report["lip_gap"] = {"pearson": pearson(gs, gt), "mae_rel": float(np.abs(gs - gt).mean() / jg),
+        report["lip_gap"] = {"pearson": pearson(gs, gt), "mae_rel": float(np.abs(gs - gt).mean()),
                              "best_lag_frames": lag, "pearson_at_best_lag": r_lag,
-                             "student_max_rel": float(gs.max() / jg), "teacher_max_rel": float(gt.max() / jg)}
+                             "student_max_rel": float(gs.max()), "teacher_max_rel": float(gt.max()),
+                             "student_jaw_gap": jg_s, "teacher_jaw_gap": jg_t}
     if has_feat:
         report["features"] = {"feat_error": fe / max(nf_feat * 14, 1),
                               "feat_rmse": math.sqrt(fs / max(nf_feat * 28, 1))}
@@ -340,6 +454,11 @@ def report_lines(r: dict[str, Any]) -> list[str]:
              f"{r['n_frames']} frames, {r['seconds']:.1f} s at {r['fps']:g} fps",
              f"shapes: {r['shapes']['shared']} of the model's {r['shapes']['model']} shared with the set "
              f"({r['shapes']['status']})"]
+    mr = r.get("model_rig")
+    if mr:
+        lines.append(f"student measured on the model's rig {mr['rig_id']} ({mr['source']}; names {mr['names']}, "
+                     f"landmarks {mr['landmarks']}), teacher on the set's rig "
+                     f"{(r.get('measured_on') or {}).get('teacher') or 'n/a'}; lip gaps in each rig's jaw gap")
     s, t = r.get("student") or {}, r.get("teacher") or {}
     lg = r.get("lip_gap") or {}
 
