@@ -107,7 +107,7 @@ class StudentConfig:
     """Half width of that FIR in frames (``2*w + 1`` taps, all in the past); 0 = off."""
     smooth_on: str = "hidden"
     """Where the FIR runs: ``"hidden"`` (the body's hidden sequence, as models before
-    this field) or ``"features"`` (the gated talk-landmark features just before Feat2BS:
+    this field) or ``"features"`` (the talk-landmark features just before the gate and Feat2BS:
     the per-frame MLP then only ever sees smooth input, which cut the lip-gap jerk of a
     trained model from 4.0x to 0.8x the teacher's at sigma 2 in a post-hoc test, where
     smoothing the hidden sequence left the heads free to add jitter back)."""
@@ -115,7 +115,8 @@ class StudentConfig:
     """A speech-presence gate: a 1x1 head on the smoothed hidden state gives ``g`` in
     (0,1) per frame (trained towards "the teacher's mouth is away from rest") and the
     features are ``g * z``. In silence ``g`` saturates near 0, so the features sit at the
-    neutral pose and frame-to-frame jitter is multiplied away (silence stillness)."""
+    neutral pose and frame-to-frame jitter is multiplied away (silence stillness). The
+    gate multiplies after the feature smoothing, so it can shut within a frame or two."""
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -462,13 +463,16 @@ class Student(nn.Module):
     def features(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Hidden (B, C, F) -> (normalised features z (B, 28, F), gate logits (B, 1, F) or None).
 
-        With the speech gate, ``z`` is already multiplied by the gate.
+        The gate is *not* applied here (see :meth:`gated`): it comes after the feature
+        smoothing, so a closing gate stills the mouth at once instead of being smeared.
         """
         z = self.feat_head(h)
-        if self.gate_head is None:
-            return z, None
-        gate_logit = self.gate_head(h)
-        return z * torch.sigmoid(gate_logit), gate_logit
+        return z, (self.gate_head(h) if self.gate_head is not None else None)
+
+    @staticmethod
+    def gated(z: torch.Tensor, gate_logit: torch.Tensor | None) -> torch.Tensor:
+        """Features times the speech gate (identity without a gate)."""
+        return z if gate_logit is None else z * torch.sigmoid(gate_logit)
 
     def decode(self, z: torch.Tensor, h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised features z (B, 28, F) -> (physical feat (B,F,14,2), weights (B,F,N)) via Feat2BS.
@@ -499,7 +503,7 @@ class Student(nn.Module):
         if skip:
             z, h = z[:, :, skip:], h[:, :, skip:]
             gate_logit = gate_logit[:, :, skip:] if gate_logit is not None else None
-        feat, weights = self.decode(z, h)
+        feat, weights = self.decode(self.gated(z, gate_logit), h)
         if return_gate:
             return feat, weights, (gate_logit[:, 0] if gate_logit is not None else None)
         return feat, weights
@@ -580,11 +584,11 @@ class StreamingStudent(nn.Module):
         if s.smooth is not None and not s.smooth_features:
             h, c = s.smooth.step(h, states[len(s.blocks)])
             new_states.append(c)
-        z, _ = s.features(h)
+        z, gate_logit = s.features(h)
         if s.smooth_features:
             z, c = s.smooth.step(z, states[len(s.blocks)])
             new_states.append(c)
-        feat, weights = s.decode(z, h)
+        feat, weights = s.decode(s.gated(z, gate_logit), h)
         return (feat, weights, new_pcm, *new_states)
 
 
