@@ -14,15 +14,19 @@ Design (streaming-exact by construction):
   the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
   audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
   ``lookahead_ms`` after the frame's time, and nothing later.
-* **Fixed causal smoothing.** Before both heads the body's hidden sequence goes through a
-  frozen depthwise FIR: a Gaussian (``smooth_sigma_frames``) truncated to
-  ``2*smooth_half_width + 1`` taps that only reach back in time. It damps frame-to-frame
-  jitter of the outputs (jerk) that a short training run leaves; its group delay
+* **Fixed causal smoothing.** A frozen depthwise FIR: a Gaussian (``smooth_sigma_frames``)
+  truncated to ``2*smooth_half_width + 1`` taps that only reach back in time. It runs on
+  the body's hidden sequence (``smooth_on="hidden"``, older models) or on the
+  talk-landmark features just before Feat2BS (``smooth_on="features"``, the shipped
+  models), and damps frame-to-frame jitter of the outputs (jerk). Its group delay
   (``smooth_half_width`` frames) is learned away end to end, and because it uses past
   frames only the total lookahead stays ``lookahead_ms``. In streaming it is one more
   cached conv (state ``state_smooth``).
 * **Heads.** Audio2Feat: 1x1 conv -> normalised features ``z`` (F,14,2); the physical
-  features are ``z * feat_std``. Feat2BS: a per-frame MLP on ``z`` (optionally plus the
+  features are ``z * feat_std``. With ``speech_gate`` a second 1x1 conv gives a
+  per-frame gate ``g = sigmoid(.)`` trained towards "the teacher's mouth is away from
+  rest", and the features are ``g * z`` (after the smoothing): in silence they sit at the
+  neutral pose, still. Feat2BS: a per-frame MLP on the features (optionally plus the
   body's hidden state) -> sigmoid -> N weights in [0,1]. Feat2BS only sees features, so
   retargeting to a new rig can refit it alone.
 
