@@ -1,24 +1,39 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 70 ms, seed 0)
+#   anytalk_rt/models/default.onnx     (lookahead 60 ms, seed 0)
 #   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed 1)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
 #   RUNS_DIR     where the two run directories go (default: runs/)
 # Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 28),
-#   SEAL (lip-sealing cue weight, default 4: on a 20-minute set it raised P/B/M closure
+#   SEAL (lip-sealing cue weight, default 6: on a 20-minute set 4 raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
+#   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
+#   GATE (speech gate cross-entropy), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames). The defaults reproduce the shipped models (round 1).
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
-#   jerk x teacher):
-#     round 1 (shipped): sigma 1/hw 2, seal 4, no gap term:    97.7% / 93.3% / 94.8% / 4.18x
+#   jerk x teacher); rounds 1-4 had a 70 ms lookahead and smoothing on the hidden sequence:
+#     round 1 (shipped until 2026-12-16): sigma 1/hw 2, seal 4:  97.7% / 93.3% / 94.8% / 4.18x
 #     round 2: sigma 2/hw 4, seal 4, GAP 100 GAP_ASYM 3:        71.8% / 99.9% / 88.3% / 1.29x
 #     round 3: sigma 2/hw 4, seal 8, GAP 100 GAP_ASYM 1, VEL 0.5, 26 epochs / 28 min:
 #                                                              91.4% / 95.4% / 91.7% / 1.30x
 #     round 4: SMOOTH_SIGMA 1.5 SMOOTH_HW 3 SEAL 6 GAP 30 GAP_ASYM 1: 93.4% / 97.5% / 92.4% / 1.80x
+#   From round 5: 60 ms lookahead, smoothing on the features (SMOOTH_ON=features), speech gate:
+#     round 5: sigma 1.5/hw 3, GATE 0.1 (gate before the smoothing), seal 4:
+#                                                              98.3% / 91.6% / 95.3% / 2.19x
+#     round 5b: as 5 plus seal 6, GAP 30 GAP_ASYM 1:           91.6% / 95.3% / 93.1% / 2.14x
+#     round 6: GATE 1, OPEN 30, JERK 10, seal 4:               69.6% / 99.6% / 86.6% / 1.15x
+#     round 6b: sigma 2/hw 4, GATE 1, OPEN 30, no jerk term:   78.3% / 99.6% / 88.3% / 1.84x
+#     round 7: gate after the smoothing, GATE 3, JERK 15, OPEN 3: 78.2% / 95.1% / 92.4% / 0.77x
+#     round 7b: as 7 with OPEN 8:                              80.2% / 98.7% / 91.9% / 0.91x
+#   (the opening cue trades closure for opening; the jerk penalty removes jitter but, above
+#   ~10, also the short P/B/M closures; the speech gate alone does not make silences still:
+#   the student keeps the mouth moving through the ~100 ms audio tail after the last phone,
+#   where the teacher is already at rest)
+#     round 8 (the defaults below): SEAL 6, OPEN 2, JERK 3, GATE 1: see the shipped metrics.json
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
