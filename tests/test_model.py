@@ -27,7 +27,7 @@ def test_config_roundtrip_and_unknown_keys():
 def test_defaults_and_low_latency_variant():
     cfg, low = StudentConfig(), StudentConfig.low_latency()
     assert cfg.sample_rate == 16000 and cfg.frame_rate == 100 and cfg.n_mels == 80
-    assert (cfg.lookahead_ms, low.lookahead_ms) == (70, 20)
+    assert (cfg.lookahead_ms, low.lookahead_ms) == (60, 20)
     # live algorithmic latency = lookahead + ~23 ms of capture/batching must stay <= 100 ms
     assert cfg.lookahead_ms + 23 <= 100 and low.lookahead_ms + 23 <= 45
     assert (cfg.lookahead_frames, cfg.output_delay) == (7, 6)

@@ -92,7 +92,7 @@ def test_tiny_training_lowers_both_losses(tiny_run):
 
 def test_run_directory_contents(tiny_run, train_teacher_set):
     cfg = json.loads((tiny_run / T.CONFIG_FILE).read_text())
-    assert cfg["train"]["data"] == str(train_teacher_set) and cfg["student"]["lookahead_ms"] == 70
+    assert cfg["train"]["data"] == str(train_teacher_set) and cfg["student"]["lookahead_ms"] == 60
     assert cfg["commit"] and cfg["augment"]["p_noise"] == 0.5
     assert T.TrainConfig.load(tiny_run / T.CONFIG_FILE).epochs == TINY["epochs"]
     model, scfg, extra = load_checkpoint(tiny_run / T.CHECKPOINT)

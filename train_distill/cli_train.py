@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, metavar="M",
                         help="wall-clock budget; the one-cycle schedule is compressed to fit")
     parser.add_argument("--lookahead-ms", type=int, metavar="L",
-                        help="student lookahead in ms, a multiple of 10 (default 70; 20 = low latency)")
+                        help="student lookahead in ms, a multiple of 10 (default 60; 20 = low latency)")
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, help="torch threads (default 1)")
     parser.add_argument("--batch", type=int, help="crops per step (default 128)")

@@ -89,9 +89,10 @@ class StudentConfig:
     dilations: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
     """Dilation of each residual block (one block per entry). The default body (6 blocks,
     ~120k parameters, 2.5 s receptive field) is sized for rtf >= 2000 on one CPU thread."""
-    lookahead_ms: int = 70
+    lookahead_ms: int = 60
     """Audio after a frame's time that its output may use; a multiple of hop (10 ms).
-    70 ms keeps the live algorithmic latency (lookahead + ~23 ms) within 100 ms."""
+    60 ms keeps the live algorithmic latency (lookahead + 2 hops per model call + one
+    10 ms block + resampler, ~93 ms) within 100 ms."""
     feat2bs_hidden: int = 128
     """Hidden units of the Feat2BS MLP."""
     feat2bs_skip: bool = False

@@ -125,8 +125,8 @@ class TrainConfig:
     """Seed for torch, numpy and python; batch b of the run uses the stream (seed, b)."""
     threads: int = 1
     """torch intra-op threads."""
-    lookahead_ms: int = 70
-    """Student lookahead in ms (multiple of 10): 70 default, 20 low-latency."""
+    lookahead_ms: int = 60
+    """Student lookahead in ms (multiple of 10): 60 default, 20 low-latency."""
     model: dict = field(default_factory=dict)
     """Overrides of :class:`model.StudentConfig` fields (channels, dilations ...)."""
     augment: dict = field(default_factory=dict)
