@@ -30,7 +30,7 @@ def test_defaults_and_low_latency_variant():
     assert (cfg.lookahead_ms, low.lookahead_ms) == (60, 20)
     # live algorithmic latency = lookahead + ~23 ms of capture/batching must stay <= 100 ms
     assert cfg.lookahead_ms + 23 <= 100 and low.lookahead_ms + 23 <= 45
-    assert (cfg.lookahead_frames, cfg.output_delay) == (7, 6)
+    assert (cfg.lookahead_frames, cfg.output_delay) == (6, 5)
     assert (low.lookahead_frames, low.output_delay) == (2, 1)
     assert (cfg.smooth_sigma_frames, cfg.smooth_half_width, cfg.smooth_taps) == (1.0, 2, 5)
     assert cfg.receptive_field_frames == cfg.body_receptive_field + 4
