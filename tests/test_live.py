@@ -130,11 +130,13 @@ def test_measure_latency_reports_percentiles(exported_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "m.wav", 1.0, sr=16000)
-    out = measure_latency(WavSource(wav), StreamingEngine(exported_model, frames_per_call=1), fps=60)
+    engine = StreamingEngine(exported_model, frames_per_call=1)
+    look = float(engine.card.lookahead_ms)
+    out = measure_latency(WavSource(wav), engine, fps=60)
     assert out["measured_frames"] == out["frames"] == 60
-    assert out["algorithmic_ms"] > 80  # lookahead is part of it
+    assert out["algorithmic_ms"] >= look + 10  # lookahead + one 10 ms hop at least
     # Measured capture->arrival covers the lookahead and stays near the algorithmic bound.
-    assert out["p50_ms"] >= 0.8 * 80 and out["p99_ms"] < out["algorithmic_ms"] + 100
+    assert out["p50_ms"] >= 0.8 * look and out["p99_ms"] < out["algorithmic_ms"] + 100
 
 
 def _cli(*args, env=None, **kw):
