@@ -230,7 +230,7 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     torch.manual_seed(0)
     cfgs = {k: T.TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
             {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0},
-             "jerk": {"jerk_weight": 10.0}}.items()}
+             "jerk": {"jerk_weight": 10.0}, "still": {"still_weight": 10.0}}.items()}
     scfg = T.student_config(data, cfgs["plain"])
     model = Student(scfg).eval()
     assert model.gate_head is not None
@@ -242,5 +242,6 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     assert loss["gate"] - loss["plain"] == pytest.approx(np.log(2), abs=0.2)
     assert loss["open"] > loss["plain"]  # an untrained mouth under-opens where the teacher is open
     assert loss["jerk"] > loss["plain"]  # an untrained student's output is not piecewise quadratic
+    assert loss["still"] > loss["plain"]  # an untrained student moves where the teacher rests
     with pytest.raises(T.TrainError, match="jerk_weight"):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()

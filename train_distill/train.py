@@ -110,6 +110,12 @@ class TrainConfig:
     its weights. L1, so small frame-to-frame jitter costs as much per unit as a real
     movement and is pushed to zero, while the teacher's few sharp onsets stay affordable
     (the teacher's own jerk is sparse: its L1 is ~2x lower than its L2 would suggest)."""
+    still_weight: float = 0.0
+    """Weight of a stillness cue (0 = off): where the teacher's mouth is at rest (the gate's
+    target is 0: no talk landmark beyond ``gate_rest_eps``, ``gate_dilate`` frames away
+    from any motion), the student's frame-to-frame weight change (L1, summed over
+    shapes) is penalised, so it settles when the teacher does instead of drifting
+    through the audio tail after the last phone."""
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
@@ -193,6 +199,8 @@ class TrainConfig:
         if not isinstance(self.model, dict) or not isinstance(self.augment, dict):
             bad("'model' and 'augment' must be JSON objects of overrides")
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+        if self.still_weight < 0:
+            bad(f"still_weight must be >= 0, got {self.still_weight}")
         if self.jerk_weight < 0:
             bad(f"jerk_weight must be >= 0, got {self.jerk_weight}")
         if self.open_weight < 0 or not 0 < self.open_min < 1:
@@ -493,8 +501,15 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
         j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
         j_w = pw.diff(n=3, dim=1).abs().mean()
         total = total + cfg.jerk_weight * (j_gap + j_w)
-    if gl is not None and cfg.gate_weight > 0:
+    target = None
+    if cfg.still_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
+        rest = 1.0 - target[:, 1:]
+        speed = (pw[:, 1:] - pw[:, :-1]).abs().sum(-1)
+        total = total + cfg.still_weight * (speed * rest).sum() / rest.sum().clamp_min(1.0)
+    if gl is not None and cfg.gate_weight > 0:
+        if target is None:
+            target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
         lg = nn_functional().binary_cross_entropy_with_logits(gl[:, ctx:], target)
         total = total + cfg.gate_weight * lg
     ls = None
