@@ -10,7 +10,7 @@
 #   SEAL (lip-sealing cue weight, default 6: on a 20-minute set 4 raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
-#   GATE (speech gate cross-entropy), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
+#   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames). The defaults reproduce the shipped models (round 1).
@@ -33,7 +33,10 @@
 #   ~10, also the short P/B/M closures; the speech gate alone does not make silences still:
 #   the student keeps the mouth moving through the ~100 ms audio tail after the last phone,
 #   where the teacher is already at rest)
-#     round 8 (the defaults below): SEAL 6, OPEN 2, JERK 3, GATE 1: see the shipped metrics.json
+#     round 8: SEAL 6, OPEN 2, JERK 3, GATE 1 (lowlatency: 87.0 / 93.7 / 88.4 / 1.88x):
+#                                                              96.3% / 93.9% / 92.9% / 1.51x
+#     round 9 (the defaults below): round 8 plus STILL 10 (stillness cue where the teacher
+#       rests): see the shipped metrics.json
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -54,6 +57,7 @@ SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
 OPEN=${OPEN:-2}
 JERK=${JERK:-3}
+STILL=${STILL:-10}
 LOOKAHEAD=${LOOKAHEAD:-60}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
 SMOOTH_HW=${SMOOTH_HW:-3}
@@ -69,7 +73,7 @@ train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
     anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" --gap-asym "$GAP_ASYM" --vel-weight "$VEL" \
         --smooth-sigma "$sigma" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON" \
-        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$JERK" \
+        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$JERK" --still-weight "$STILL" \
         --no-progress "${resume[@]}" \
         > "$RUNS/$name.log" 2>&1
 }
