@@ -35,8 +35,14 @@
 #   where the teacher is already at rest)
 #     round 8: SEAL 6, OPEN 2, JERK 3, GATE 1 (lowlatency: 87.0 / 93.7 / 88.4 / 1.88x):
 #                                                              96.3% / 93.9% / 92.9% / 1.51x
-#     round 9 (the defaults below): round 8 plus STILL 10 (stillness cue where the teacher
-#       rests): see the shipped metrics.json
+#     round 8c: round 8 with EPOCHS 30 (23 min):                96.6% / 94.8% / 93.7% / 1.47x
+#       (better on these voices, but on the real ALSA voice silence 78.6% and Noise.wav moved
+#       the jaw to 0.13: not shipped)
+#     round 9 (shipped, the defaults below): round 8 plus STILL 10 (stillness cue where the
+#       teacher rests):                                        94.9% / 94.3% / 98.7% / 1.71x
+#       lowlatency:                                            82.4% / 92.6% / 96.6% / 2.12x
+#       real ALSA voice (scripts/eval_real_voice.sh): silence 99.9%, lip-gap corr 0.889;
+#       Noise.wav and 2 s of digital silence: closed and still on every frame
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
