@@ -270,13 +270,6 @@ class SealCue:
 
 
 # ------------------------------------------------------------------------ helpers
-def nn_functional():
-    """``torch.nn.functional`` (imported late: torch is an optional extra)."""
-    import torch.nn.functional as F
-
-    return F
-
-
 def _seed_all(seed: int) -> None:
     import torch
 
@@ -510,7 +503,7 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
     if gl is not None and cfg.gate_weight > 0:
         if target is None:
             target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
-        lg = nn_functional().binary_cross_entropy_with_logits(gl[:, ctx:], target)
+        lg = torch.nn.functional.binary_cross_entropy_with_logits(gl[:, ctx:], target)
         total = total + cfg.gate_weight * lg
     ls = None
     if seal is not None and cfg.seal_weight > 0:
