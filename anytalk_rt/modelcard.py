@@ -10,7 +10,8 @@ Streaming graph layout (format version 1):
   start; ``state_pcm`` is the front end's last ``history_samples`` PCM samples,
   ``state_<i>`` block i's cached causal-conv inputs (1, channels, (kernel-1)*dilation),
   ``state_smooth`` (when the student's fixed smoothing FIR is on) that FIR's cached
-  inputs (1, channels, taps-1);
+  inputs (1, channels, taps-1), ``state_smooth_weights`` (when the FIR on the output
+  weights is on) the last weights before it (1, N, taps-1);
 * outputs ``feat`` (1, k, 14, 2), ``weights`` (1, k, N) in [0, 1] and one
   ``<state>_out`` per state, to feed back as that state on the next call.
 

@@ -79,3 +79,30 @@ def test_cli_export(tmp_path, random_run, capsys):
     assert out.is_file() and json.loads(out.with_suffix(".json").read_text())["format"] == "anytalk-rt-student"
     assert "parity" in capsys.readouterr().out
     assert main(["export", str(tmp_path / "nope"), "-o", str(out)]) == 2
+
+
+def test_weight_smoothing_layout_exports_and_streams_like_offline(tmp_path):
+    """The features FIR + gate + weight FIR layout: export (its parity check runs inside),
+    the extra state in the card and graph, and the runtime engine == PyTorch offline."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.train_distill.model import save_checkpoint
+    from fixtures_model import make_random_student
+
+    model = make_random_student(7, smooth_on="features", speech_gate=True, smooth_sigma_frames=1.5,
+                                smooth_half_width=3, smooth_weights_sigma=1.0, smooth_weights_half_width=2)
+    run = tmp_path / "run"
+    save_checkpoint(run / "checkpoint.pt", model, {"note": "random init (tests)"})
+    out = tmp_path / "m.onnx"
+    export_run(run, out)
+    card = ModelCard.load(out.with_suffix(".json"))
+    assert card.states["state_smooth_weights"] == [1, 52, 4]
+    assert card.receptive_field_frames == model.cfg.body_receptive_field + 6 + 4
+    x = speech_like_signal(2.0, seed=11)
+    with torch.no_grad():
+        ref = model(torch.from_numpy(x)[None], n_frames=len(x) // 160)[1][0].numpy()
+    eng = StreamingEngine(out)
+    assert np.abs(eng.frames(x, 16000).weights - ref).max() <= 1e-5
+    parts = [eng.push(x[i:i + 333], 16000).weights for i in range(0, len(x), 333)]
+    w = np.concatenate(parts + [eng.flush().weights])
+    assert w.shape == ref.shape
+    assert np.abs(w - ref).max() <= 1e-5

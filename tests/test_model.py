@@ -92,10 +92,15 @@ def test_lookahead_is_exact(lookahead_ms):
 
 @pytest.mark.parametrize("overrides", [
     {}, {"n_fft": 400, "lookahead_ms": 20},
-    {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4}])
+    {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4},
+    {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 1.5, "smooth_half_width": 3,
+     "smooth_weights_sigma": 1.0, "smooth_weights_half_width": 2},
+    {"lookahead_ms": 20, "smooth_on": "features", "speech_gate": True, "smooth_weights_sigma": 1.0,
+     "smooth_weights_half_width": 3}])
 def test_streaming_matches_offline_in_torch(overrides):
     """Both streaming framings (PCM blocks as frame halves, n_fft = 2 hop, and general frames),
-    and the feature-smoothing + speech-gate layout."""
+    the feature-smoothing + speech-gate layout, and the weight FIR (also with a history
+    longer than the output delay, where offline pads it with zeros as a fresh stream does)."""
     m = make_random_student(2, **overrides)
     cfg = m.cfg
     x = torch.from_numpy(speechlike(1.3, seed=5))[None]
@@ -127,7 +132,39 @@ def test_streaming_matches_offline_in_torch(overrides):
         [(cfg.kernel_size - 1) * d for d in cfg.dilations]
     smooth_channels = 28 if cfg.smooth_on == "features" else cfg.channels
     assert shapes["state_smooth"] == (1, smooth_channels, 2 * cfg.smooth_half_width)
-    assert list(shapes)[-1] == "state_smooth"
+    if cfg.smooth_weights_sigma > 0:
+        assert list(shapes)[-2:] == ["state_smooth", "state_smooth_weights"]
+        assert shapes["state_smooth_weights"] == (1, cfg.n_shapes, 2 * cfg.smooth_weights_half_width)
+        assert cfg.receptive_field_frames == (cfg.body_receptive_field + 2 * cfg.smooth_half_width
+                                              + 2 * cfg.smooth_weights_half_width)
+    else:
+        assert list(shapes)[-1] == "state_smooth"
+
+
+def test_weight_smoothing_validation_frozen_and_smoother():
+    for bad in ({"smooth_weights_sigma": -1.0}, {"smooth_weights_sigma": float("nan")},
+                {"smooth_weights_half_width": 2.5}, {"smooth_weights_half_width": 99}):
+        with pytest.raises(ModelError, match="smooth_weights"):
+            StudentConfig.from_dict({**StudentConfig().to_dict(), **bad})
+    assert Student(StudentConfig()).smooth_weights is None  # off by default: older models unchanged
+    on = make_random_student(4, smooth_weights_sigma=1.0, smooth_weights_half_width=2)
+    off = make_random_student(4)
+    assert list(on.smooth_weights.parameters()) == [] and on.n_parameters() == off.n_parameters()
+    assert not any(k.startswith("smooth") for k in on.state_dict())
+    x = torch.from_numpy(speechlike(2.0, seed=6))[None]
+    with torch.no_grad():
+        (f_on, w_on), (f_off, w_off) = on(x), off(x)
+    # the features are untouched; the weights are the causal FIR of the unsmoothed weights
+    assert torch.equal(f_on, f_off)
+    taps = torch.from_numpy(smoothing_taps(1.0, 2))
+    with torch.no_grad():  # every body frame, unsmoothed (no frames dropped)
+        w_full = off.heads(off.trunk(off.project_in(off.frontend.log_mel(off.frames(x)))))[1]
+    d = off.cfg.output_delay
+    ref = sum(taps[j] * w_full[:, d - 4 + j: w_full.shape[1] - 4 + j] for j in range(5))
+    assert float((w_on - ref).abs().max()) < 1e-6
+    assert float(w_on.min()) >= 0.0 and float(w_on.max()) <= 1.0
+    j3 = lambda w: float(np.abs(np.diff(w[0].numpy(), n=3, axis=0)).mean())  # noqa: E731
+    assert j3(w_on) < 0.5 * j3(w_off), (j3(w_on), j3(w_off))
 
 
 def test_smoothing_config_validation_and_off():

@@ -245,3 +245,19 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     assert loss["still"] > loss["plain"]  # an untrained student moves where the teacher rests
     with pytest.raises(T.TrainError, match="jerk_weight"):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
+
+
+def test_cli_smoothing_options_reach_the_student_config(tmp_path):
+    import argparse
+
+    from anytalk_rt.train_distill.cli_train import add_arguments, resolve_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--data", "x", "--out", str(tmp_path / "r"), "--smooth-on", "features",
+                              "--smooth-weights-sigma", "1.0", "--smooth-weights-half-width", "2"])
+    model = resolve_config(args).model
+    assert (model["smooth_on"], model["smooth_weights_sigma"], model["smooth_weights_half_width"]) == \
+        ("features", 1.0, 2)
+    defaults = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r")])).model
+    assert "smooth_weights_sigma" not in defaults  # off unless asked for: the student's default (0)

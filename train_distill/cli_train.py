@@ -56,6 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smooth-on", choices=("hidden", "features"),
                         help="run that smoothing on the body's hidden sequence (default) or on the "
                              "talk-landmark features just before Feat2BS")
+    parser.add_argument("--smooth-weights-sigma", type=float, metavar="FRAMES",
+                        help="a second fixed causal Gaussian, on the output weights after Feat2BS: "
+                             "sigma in 10 ms frames (default 0 = off)")
+    parser.add_argument("--smooth-weights-half-width", type=int, metavar="FRAMES",
+                        help="half-width of the weight smoothing kernel in frames (taps = 2*W+1; default 0)")
     parser.add_argument("--speech-gate", action="store_true",
                         help="add the speech-presence gate (features x gate; still in silence)")
     parser.add_argument("--gate-weight", type=float,
@@ -85,7 +90,8 @@ def resolve_config(args: argparse.Namespace):
     if args.no_progress:
         base["progress"] = False
     for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width"),
-                     ("smooth_on", "smooth_on")):
+                     ("smooth_on", "smooth_on"), ("smooth_weights_sigma", "smooth_weights_sigma"),
+                     ("smooth_weights_half_width", "smooth_weights_half_width")):
         v = getattr(args, opt, None)
         if v is not None:
             base["model"] = {**base.get("model", {}), key: v}

@@ -21,7 +21,10 @@ Design (streaming-exact by construction):
   models), and damps frame-to-frame jitter of the outputs (jerk). Its group delay
   (``smooth_half_width`` frames) is learned away end to end, and because it uses past
   frames only the total lookahead stays ``lookahead_ms``. In streaming it is one more
-  cached conv (state ``state_smooth``).
+  cached conv (state ``state_smooth``). An optional second FIR of the same kind
+  (``smooth_weights_sigma``) runs on the output weights after Feat2BS and the gate, the
+  last stage of the graph, so nothing after it can add jitter back (state
+  ``state_smooth_weights``).
 * **Heads.** Audio2Feat: 1x1 conv -> normalised features ``z`` (F,14,2); the physical
   features are ``z * feat_std``. With ``speech_gate`` a second 1x1 conv gives a
   per-frame gate ``g = sigmoid(.)`` trained towards "the teacher's mouth is away from
@@ -116,6 +119,16 @@ class StudentConfig:
     the per-frame MLP then only ever sees smooth input, which cut the lip-gap jerk of a
     trained model from 4.0x to 0.8x the teacher's at sigma 2 in a post-hoc test, where
     smoothing the hidden sequence left the heads free to add jitter back)."""
+    smooth_weights_sigma: float = 0.0
+    """Std (frames) of a second fixed causal Gaussian FIR, on the N output weights after
+    Feat2BS (0 = off). The feature FIR cannot catch what the per-frame MLP and the gate add
+    back: a post-hoc zero-phase Gaussian of 0.7-1 frame on the weights of a trained model
+    cut its lip-gap jerk from 1.7x to 0.85-1.1x the teacher's at a cost of ~1 point of
+    closure. Trained end to end, its delay (``smooth_weights_half_width`` frames) is learned
+    away like the feature FIR's. It is the same FIR for every shape, so a retargeted Feat2BS
+    (another rig, another N) gets it too."""
+    smooth_weights_half_width: int = 0
+    """Half width of the weight FIR in frames (``2*w + 1`` taps, all in the past); 0 = off."""
     speech_gate: bool = False
     """A speech-presence gate: a 1x1 head on the smoothed hidden state gives ``g`` in
     (0,1) per frame (trained towards "the teacher's mouth is away from rest") and the
@@ -145,9 +158,14 @@ class StudentConfig:
         return 2 * int(self.smooth_half_width) + 1 if self.smooth_sigma_frames > 0 else 1
 
     @property
+    def weight_smooth_taps(self) -> int:
+        """Taps of the causal FIR on the output weights (1 = off)."""
+        return 2 * int(self.smooth_weights_half_width) + 1 if self.smooth_weights_sigma > 0 else 1
+
+    @property
     def receptive_field_frames(self) -> int:
-        """Body frames one output frame depends on: the body's field widened by the FIR."""
-        return self.body_receptive_field + self.smooth_taps - 1
+        """Body frames one output frame depends on: the body's field widened by the FIRs."""
+        return self.body_receptive_field + self.smooth_taps - 1 + self.weight_smooth_taps - 1
 
     @property
     def receptive_field_ms(self) -> float:
@@ -188,6 +206,12 @@ class StudentConfig:
             bad(f"smooth_sigma_frames must be a finite number >= 0 (0 = off), got {sigma!r}")
         if not isinstance(self.smooth_half_width, int) or not 0 <= self.smooth_half_width <= 50:
             bad(f"smooth_half_width must be an int in 0..50 (0 = off), got {self.smooth_half_width!r}")
+        sigma_w = self.smooth_weights_sigma
+        if not (isinstance(sigma_w, (int, float)) and math.isfinite(sigma_w) and sigma_w >= 0):
+            bad(f"smooth_weights_sigma must be a finite number >= 0 (0 = off), got {sigma_w!r}")
+        if not isinstance(self.smooth_weights_half_width, int) or not 0 <= self.smooth_weights_half_width <= 50:
+            bad("smooth_weights_half_width must be an int in 0..50 (0 = off), got "
+                f"{self.smooth_weights_half_width!r}")
         if self.smooth_on not in ("hidden", "features"):
             bad(f"smooth_on must be 'hidden' or 'features', got {self.smooth_on!r}")
         if len(self.shape_names) != self.n_shapes:
@@ -210,8 +234,10 @@ class StudentConfig:
         cfg = cls(**check_config_keys(cls, data, "student config", ModelError))
         cfg.dilations = [int(d) for d in cfg.dilations]
         cfg.shape_names = [str(n) for n in cfg.shape_names]
-        if isinstance(cfg.smooth_sigma_frames, int) and not isinstance(cfg.smooth_sigma_frames, bool):
-            cfg.smooth_sigma_frames = float(cfg.smooth_sigma_frames)
+        for key in ("smooth_sigma_frames", "smooth_weights_sigma"):
+            v = getattr(cfg, key)
+            if isinstance(v, int) and not isinstance(v, bool):
+                setattr(cfg, key, float(v))
         cfg.validate()
         return cfg
 
@@ -395,6 +421,8 @@ class Student(nn.Module):
         smooth_channels = N_TALK * 2 if cfg.smooth_on == "features" else cfg.channels
         self.smooth = CausalSmoother(smooth_channels, taps) if len(taps) > 1 else None
         self.smooth_features = self.smooth is not None and cfg.smooth_on == "features"
+        w_taps = smoothing_taps(cfg.smooth_weights_sigma, cfg.smooth_weights_half_width)
+        self.smooth_weights = CausalSmoother(cfg.n_shapes, w_taps) if len(w_taps) > 1 else None
         self.feat_head = nn.Conv1d(cfg.channels, N_TALK * 2, 1)
         self.gate_head = nn.Conv1d(cfg.channels, 1, 1) if cfg.speech_gate else None
         f2b_in = N_TALK * 2 + (cfg.channels if cfg.feat2bs_skip else 0)
@@ -505,10 +533,17 @@ class Student(nn.Module):
         z, gate_logit = self.features(h)
         if self.smooth_features:
             z = self.smooth(z)
-        if skip:
-            z, h = z[:, :, skip:], h[:, :, skip:]
-            gate_logit = gate_logit[:, :, skip:] if gate_logit is not None else None
+        # The weight FIR needs the skipped frames' weights as its history (as streaming has).
+        keep = max(0, skip - (self.smooth_weights.context if self.smooth_weights is not None else 0))
+        if keep:
+            z, h = z[:, :, keep:], h[:, :, keep:]
+            gate_logit = gate_logit[:, :, keep:] if gate_logit is not None else None
         feat, weights = self.decode(self.gated(z, gate_logit), h)
+        if self.smooth_weights is not None:
+            weights = self.smooth_weights(weights.transpose(1, 2)).transpose(1, 2)
+        if skip - keep:
+            feat, weights = feat[:, skip - keep:], weights[:, skip - keep:]
+            gate_logit = gate_logit[:, :, skip - keep:] if gate_logit is not None else None
         if return_gate:
             return feat, weights, (gate_logit[:, 0] if gate_logit is not None else None)
         return feat, weights
@@ -535,7 +570,8 @@ class StreamingStudent(nn.Module):
     ``state_pcm`` (1, history_samples) holds the last PCM samples; ``state_i``
     (1, channels, (kernel_size-1)*dilation_i) the last inputs of block i's causal conv;
     ``state_smooth`` (1, channels, smooth_taps-1), present when smoothing is on, the last
-    inputs of the smoothing FIR.
+    inputs of the smoothing FIR; ``state_smooth_weights`` (1, N, weight_smooth_taps-1),
+    present when the weight FIR is on, the last weights before it.
     All states start as zeros. The outputs of call after call form the body's frame
     sequence: the first ``output_delay`` frames ever emitted belong to negative times and
     are dropped by the caller; frame ``n`` of the sequence is output frame ``n - D``.
@@ -558,6 +594,9 @@ class StreamingStudent(nn.Module):
             shapes[f"state_{i}"] = (1, cfg.channels, blk.context)
         if self.student.smooth is not None:
             shapes["state_smooth"] = (1, self.student.smooth.channels, self.student.smooth.context)
+        if self.student.smooth_weights is not None:
+            sw = self.student.smooth_weights
+            shapes["state_smooth_weights"] = (1, sw.channels, sw.context)
         return shapes
 
     def initial_state(self) -> list[torch.Tensor]:
@@ -594,6 +633,11 @@ class StreamingStudent(nn.Module):
             z, c = s.smooth.step(z, states[len(s.blocks)])
             new_states.append(c)
         feat, weights = s.decode(s.gated(z, gate_logit), h)
+        if s.smooth_weights is not None:
+            k = len(s.blocks) + (1 if s.smooth is not None else 0)
+            wt, c = s.smooth_weights.step(weights.transpose(1, 2), states[k])
+            weights = wt.transpose(1, 2)
+            new_states.append(c)
         return (feat, weights, new_pcm, *new_states)
 
 
