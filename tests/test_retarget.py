@@ -191,6 +191,9 @@ def test_cli_write_map(tmp_path, second_rig):
     assert set(mapping) == {"A", "I", "U", "E", "O", "Blink"}
     r = _cli("retarget", "--rig", vrm)
     assert r.returncode == 2 and "--out MODEL_DIR" in r.stderr
+    r = _cli("retarget", "--rig", vrm, "--out", tmp_path / "m", "--still-weight", "-1")
+    assert r.returncode == 2 and "--still-weight" in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "m").exists()
 
 
 def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):
@@ -259,3 +262,37 @@ def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path,
     assert {p.name: p.stat().st_mtime_ns for p in first.rglob("*.npz")} == stamp  # nothing rebuilt
     with pytest.raises(AnyTalkError, match="--clips"):
         default_teacher_set(3, 1, progress=False)
+
+
+def test_rest_pairs_are_consecutive_frames_away_from_motion():
+    from anytalk_rt.train_distill.retarget import RetargetConfig, SolvedSet, _rest_pairs
+
+    n = 30
+    feat = np.zeros((n, 14, 2), np.float32)
+    feat[10:15, 3, 1] = 0.05  # the teacher moves on frames 10..14
+    pred = np.arange(n * 28, dtype=np.float32).reshape(n, 14, 2)
+    solved = SolvedSet(["c"], ["train"], [feat], [np.zeros((n, 4))], [[]], 100.0, 0.3, pred_feats=[pred])
+    a, b = _rest_pairs(solved, [0], RetargetConfig(rest_dilate=2))
+    starts = (a[:, 0] / 28).astype(int)
+    # rest = frames 0..7 and 17..29 (2 frames of margin); pairs need both frames at rest
+    assert list(starts) == list(range(0, 7)) + list(range(17, 29))
+    np.testing.assert_array_equal(b, a + 28)  # (t, t+1) of the same clip
+    no_audio = SolvedSet(["c"], ["train"], [feat], [np.zeros((n, 4))], [[]], 100.0, 0.3)
+    assert _rest_pairs(no_audio, [0], RetargetConfig())[0].shape == (0, 28)
+
+
+def test_fit_cues_enter_the_loss(second_rig, tiny_teacher_set, random_run, tmp_path):
+    """The stillness and opening cues change the fit (and are off when their weight is 0)."""
+    from anytalk_rt.train_distill.retarget import RetargetConfig, retarget
+
+    def fit(**kw):
+        cfg = RetargetConfig(minutes=0.0, min_steps=60, max_steps=60, max_clips=6, **kw)
+        out = tmp_path / "_".join(f"{k}{v}" for k, v in kw.items())
+        return retarget(second_rig, tiny_teacher_set, out, random_run, cfg, progress=False).report["fit"]
+
+    base = fit(still_weight=0.0, open_weight=0.0)
+    with_still = fit(still_weight=50.0, open_weight=0.0)
+    with_open = fit(still_weight=0.0, open_weight=200.0)
+    assert base["rest_pairs"] == with_still["rest_pairs"] > 100
+    assert with_still["rest_motion"] < 0.7 * base["rest_motion"], (with_still, base)
+    assert with_open["under_opening_rel"] < 0.9 * base["under_opening_rel"], (with_open, base)

@@ -49,6 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'wav2csv --map' and exit")
     parser.add_argument("--seal-weight", type=float, default=None, metavar="W",
                         help="weight of the lip-sealing cue on P/B/M frames (default 16; 0 = off)")
+    parser.add_argument("--open-weight", type=float, default=None, metavar="W",
+                        help="weight of the opening cue where the solved mouth is clearly open "
+                             "(default 8; 0 = off)")
+    parser.add_argument("--still-weight", type=float, default=None, metavar="W",
+                        help="weight of the stillness cue where the teacher's mouth rests "
+                             "(default 1; 0 = off; needs the audio pass)")
     parser.add_argument("--no-audio-pass", action="store_true",
                         help="fit Feat2BS on the teacher's features only (skip running Audio2Feat "
                              "over the set's audio; faster, closures less reliable)")
@@ -109,10 +115,14 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
     from .retarget import RetargetConfig, retarget
 
+    extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("open_weight", args.open_weight),
+                               ("still_weight", args.still_weight)) if v is not None}
+    if any(v < 0 for v in extra.values()):
+        raise AnyTalkError("--seal-weight, --open-weight and --still-weight must be >= 0")
+
     if not args.data:
         args.data = str(default_teacher_set(args.clips, args.workers, progress=not args.no_progress))
 
-    extra = {} if args.seal_weight is None else {"seal_weight": args.seal_weight}
     cfg = RetargetConfig(**extra, minutes=args.minutes, seed=args.seed, threads=args.threads, max_clips=args.max_clips,
                          audio_pass=not args.no_audio_pass)
     res = retarget(rig, args.data, args.out, args.run, cfg, progress=not args.no_progress,

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..config import check_config_keys, config_to_dict
 from ..errors import ModelError, RigError
-from ..landmarks import INNER_PAIR, TALK_LANDMARKS, RigLandmarks
+from ..landmarks import INNER_PAIR, N_TALK, TALK_LANDMARKS, RigLandmarks
 from ..rig import Rig
 
 #: A solved rig whose bilabial closure rate is below this is flagged "lips do not close".
@@ -85,6 +85,21 @@ class RetargetConfig:
     seal_weight: float = 16.0
     """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
     "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
+    open_weight: float = 8.0
+    """Weight of the opening cue: where the solved weights open the lips to at least
+    ``open_min`` of the rig's jaw gap, the squared under-opening of the fit (mouth widths;
+    0 = off). MSE alone undershoots vowel peaks on a new rig as it did in training."""
+    open_min: float = 0.3
+    """Solved inner-lip gap (jaw-gap units) above which the opening cue applies."""
+    still_weight: float = 1.0
+    """Weight of the stillness cue (needs the audio pass; 0 = off): on pairs of consecutive
+    audio-pass frames where the teacher's mouth rests, the L1 change of the fitted weights
+    between them. The jointly trained Feat2BS learned to ignore the small gated features
+    Audio2Feat leaves in silence; a per-frame refit does not unless asked."""
+    rest_eps: float = 0.004
+    """Largest teacher talk-landmark displacement (mouth widths) counted as "at rest"."""
+    rest_dilate: int = 3
+    """Frames of motion-free margin around a rest frame (as the training's gate target)."""
     audio_pass: bool = True
     """Also fit on the features the run's Audio2Feat predicts from each clip's audio (paired
     with the weights solved from the teacher's features), so Feat2BS learns to read the
@@ -369,6 +384,8 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         X, Y, S = X[keep], Y[keep], S[keep]
     Xt, Yt = torch.from_numpy(X.astype(np.float32)), torch.from_numpy(Y.astype(np.float32))
     St = torch.from_numpy(S.astype(np.float32))
+    still_a, still_b = _rest_pairs(solved, train, cfg)
+    Ra, Rb = torch.from_numpy(still_a / std), torch.from_numpy(still_b / std)
     opening = opening_per_shape(rl)
     gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
     jaw = float(max(opening.max(), 1e-6))
@@ -385,12 +402,21 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         net[2].bias.copy_(torch.log(mean / (1 - mean)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
 
-    def loss_fn(xb, yb, sb):
+    def loss_fn(xb, yb, sb, pair):
         pred = torch.sigmoid(net(xb))
         lw = torch.mean((pred - yb) ** 2)
         ll = torch.mean(((pred - yb) @ B) ** 2)
-        seal = torch.mean(sb * torch.relu(gap0 + pred @ Ot - 0.05 * jaw) ** 2)
-        return lw + cfg.landmark_weight * ll + cfg.seal_weight * seal, lw, ll
+        gap_p = gap0 + pred @ Ot
+        seal = torch.mean(sb * torch.relu(gap_p - 0.05 * jaw) ** 2)
+        total = lw + cfg.landmark_weight * ll + cfg.seal_weight * seal
+        if cfg.open_weight > 0:
+            gap_t = gap0 + yb @ Ot
+            m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
+            total = total + cfg.open_weight * (m * torch.relu(gap_t - gap_p) ** 2).sum() / m.sum().clamp_min(1.0)
+        if pair is not None:
+            still = (torch.sigmoid(net(Rb[pair])) - torch.sigmoid(net(Ra[pair]))).abs().sum(-1).mean()
+            total = total + cfg.still_weight * still
+        return total, lw, ll
 
     budget = max(cfg.minutes, 0.0) * 60.0
     t0 = time.perf_counter()
@@ -402,7 +428,9 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         for g in opt.param_groups:
             g["lr"] = lr
         idx = torch.from_numpy(rng.integers(0, len(Xt), cfg.batch))
-        loss, lw, ll = loss_fn(Xt[idx], Yt[idx], St[idx])
+        pair = (torch.from_numpy(rng.integers(0, len(Ra), max(cfg.batch // 4, 1)))
+                if cfg.still_weight > 0 and len(Ra) else None)
+        loss, lw, ll = loss_fn(Xt[idx], Yt[idx], St[idx], pair)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -421,6 +449,15 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
                              round(time.perf_counter() - t0, 2), "final_loss": last[0],
                              "final_weight_mse": last[1], "final_landmark_mse": last[2]}
     stats["audio_pass"] = bool(solved.pred_feats)
+    with torch.no_grad():  # what the two cues act on, measured on the training frames
+        if len(Ra):
+            stats["rest_pairs"] = int(len(Ra))
+            stats["rest_motion"] = float((torch.sigmoid(net(Rb)) - torch.sigmoid(net(Ra))).abs().sum(-1).mean())
+        gap_t = gap0 + Yt @ Ot
+        m = gap_t >= cfg.open_min * jaw
+        if bool(m.any()):
+            gap_p = gap0 + torch.sigmoid(net(Xt[m])) @ Ot
+            stats["under_opening_rel"] = float(torch.relu(gap_t[m] - gap_p).mean() / jaw)
     for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
         if not val or not feats:
             continue
@@ -432,6 +469,32 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         stats[f"val_{label}weight_mse"] = float(np.mean((pv - Yv) ** 2))
         stats[f"val_{label}lip_gap_corr"] = _corr(rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv))
     return net, stats
+
+
+def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Audio-pass features (flattened) of consecutive frames (t, t+1) where the teacher rests.
+
+    A frame rests when no teacher talk landmark is displaced by more than ``rest_eps`` within
+    ``rest_dilate`` frames of it. Empty arrays without the audio pass.
+    """
+    empty = np.zeros((0, N_TALK * 2), np.float32)
+    if not solved.pred_feats:
+        return empty, empty
+    a, b = [], []
+    for i in clips:
+        f, pred = solved.feats[i], solved.pred_feats[i]
+        moving = np.abs(f).reshape(len(f), -1).max(axis=1) > cfg.rest_eps
+        grown = moving.copy()
+        for k in range(1, cfg.rest_dilate + 1):
+            grown[k:] |= moving[:-k]
+            grown[:-k] |= moving[k:]
+        both = np.flatnonzero(~grown[:-1] & ~grown[1:])
+        flat = pred.reshape(len(pred), -1)
+        a.append(flat[both])
+        b.append(flat[both + 1])
+    if not a:
+        return empty, empty
+    return np.concatenate(a).astype(np.float32), np.concatenate(b).astype(np.float32)
 
 
 def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
