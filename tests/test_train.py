@@ -230,7 +230,8 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     torch.manual_seed(0)
     cfgs = {k: T.TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
             {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0},
-             "jerk": {"jerk_weight": 10.0}, "still": {"still_weight": 10.0}}.items()}
+             "jerk": {"jerk_weight": 10.0}, "still": {"still_weight": 10.0},
+             "excess": {"jerk_weight": 10.0, "jerk_mode": "excess"}}.items()}
     scfg = T.student_config(data, cfgs["plain"])
     model = Student(scfg).eval()
     assert model.gate_head is not None
@@ -243,6 +244,11 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     assert loss["open"] > loss["plain"]  # an untrained mouth under-opens where the teacher is open
     assert loss["jerk"] > loss["plain"]  # an untrained student's output is not piecewise quadratic
     assert loss["still"] > loss["plain"]  # an untrained student moves where the teacher rests
+    # excess mode charges only the jerk beyond the teacher's: less than all of it, but not 0
+    assert loss["plain"] < loss["excess"] < loss["jerk"]
+    for bad in ({"jerk_mode": "relative"}, {"jerk_window": 4}, {"jerk_window": 0}):
+        with pytest.raises(T.TrainError, match="jerk_"):
+            T.TrainConfig(data="x", out="y", **bad).validate()
     with pytest.raises(T.TrainError, match="jerk_weight"):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
 
@@ -261,3 +267,20 @@ def test_cli_smoothing_options_reach_the_student_config(tmp_path):
         ("features", 1.0, 2)
     defaults = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r")])).model
     assert "smooth_weights_sigma" not in defaults  # off unless asked for: the student's default (0)
+
+
+def test_excess_jerk_charges_only_jerk_beyond_the_teachers():
+    import torch
+
+    t = torch.zeros(2, 40)
+    t[:, 15:22] = 1.0  # a sharp closure-like step up and down: large, sparse teacher jerk
+    assert float(T.excess_jerk(t, t, 5)) == 0.0
+    assert float(T.excess_jerk(t.roll(1, 1), t, 5)) == 0.0  # one frame off: within the window
+    assert float(T.excess_jerk(t.roll(1, 1), t, 1)) > 0.0  # ... but not without it
+    jitter = 0.01 * torch.randn(2, 40, generator=torch.Generator().manual_seed(0))
+    quiet = torch.zeros(2, 40)
+    # jitter where the teacher is still costs its whole jerk
+    assert float(T.excess_jerk(jitter, quiet, 5)) == pytest.approx(
+        float(jitter.diff(n=3, dim=1).abs().mean()), rel=1e-6)
+    w = torch.zeros(2, 40, 3)
+    assert float(T.excess_jerk(w + jitter[..., None], w, 5)) > 0.0  # (B, F, N) weights too

@@ -20,7 +20,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
             "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
-            "jerk_weight": "jerk_weight", "still_weight": "still_weight"}
+            "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
+            "jerk_window": "jerk_window"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "clearly open (default 0)")
     parser.add_argument("--jerk-weight", type=float,
                         help="weight of the L1 jerk penalty on the student's lip gap and weights (default 0)")
+    parser.add_argument("--jerk-mode", choices=("absolute", "excess"),
+                        help="jerk penalty on all of the student's jerk (default) or only on its excess "
+                             "over the teacher's (within --jerk-window frames)")
+    parser.add_argument("--jerk-window", type=int, metavar="FRAMES",
+                        help="odd window over which the teacher's jerk is max-pooled in excess mode (default 5)")
     parser.add_argument("--still-weight", type=float,
                         help="weight of the stillness cue where the teacher's mouth is at rest (default 0)")
     parser.add_argument("--smooth-sigma", type=float, metavar="FRAMES",

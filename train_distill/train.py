@@ -110,6 +110,16 @@ class TrainConfig:
     its weights. L1, so small frame-to-frame jitter costs as much per unit as a real
     movement and is pushed to zero, while the teacher's few sharp onsets stay affordable
     (the teacher's own jerk is sparse: its L1 is ~2x lower than its L2 would suggest)."""
+    jerk_mode: str = "absolute"
+    """What the jerk penalty counts: ``absolute`` (all of the student's jerk, as above) or
+    ``excess`` (only the student's jerk beyond the teacher's largest within
+    ``jerk_window`` frames, per frame: |d3 s| - maxpool(|d3 t|), clipped at 0). The
+    teacher's own sharp onsets and closures then cost nothing, so the penalty removes
+    jitter without taking the short P/B/M closures with it (the lip-gap jerk check is a
+    ratio to the teacher's L1 jerk, which is sparse)."""
+    jerk_window: int = 5
+    """Frames (odd) over which the teacher's jerk is max-pooled in ``excess`` mode, so a
+    student onset a frame or two off the teacher's is not charged."""
     still_weight: float = 0.0
     """Weight of a stillness cue (0 = off): where the teacher's mouth is at rest (the gate's
     target is 0: no talk landmark beyond ``gate_rest_eps``, ``gate_dilate`` frames away
@@ -203,6 +213,10 @@ class TrainConfig:
             bad(f"still_weight must be >= 0, got {self.still_weight}")
         if self.jerk_weight < 0:
             bad(f"jerk_weight must be >= 0, got {self.jerk_weight}")
+        if self.jerk_mode not in ("absolute", "excess"):
+            bad(f"jerk_mode must be 'absolute' or 'excess', got {self.jerk_mode!r}")
+        if not isinstance(self.jerk_window, int) or self.jerk_window < 1 or self.jerk_window % 2 == 0:
+            bad(f"jerk_window must be an odd int >= 1, got {self.jerk_window!r}")
         if self.open_weight < 0 or not 0 < self.open_min < 1:
             bad("open_weight must be >= 0 and open_min in (0, 1)")
         if self.gate_weight < 0 or self.gate_rest_eps < 0 or self.gate_dilate < 0:
@@ -466,6 +480,22 @@ def gate_target(feat: np.ndarray, rest_eps: float, dilate: int) -> np.ndarray:
     return active.astype(np.float32)
 
 
+def excess_jerk(student, teacher, window: int):
+    """Mean over frames of relu(|d3 student| - max over ``window`` frames of |d3 teacher|).
+
+    ``student``/``teacher``: (B, F) or (B, F, N) torch tensors (time on dim 1).
+    """
+    import torch
+
+    js = student.diff(n=3, dim=1).abs()
+    jt = teacher.diff(n=3, dim=1).abs()
+    if window > 1:
+        flat = jt.unsqueeze(-1) if jt.dim() == 2 else jt
+        pooled = torch.nn.functional.max_pool1d(flat.transpose(1, 2), window, stride=1, padding=window // 2)
+        jt = pooled.transpose(1, 2).reshape(jt.shape)
+    return torch.relu(js - jt).mean()
+
+
 def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
     import torch
 
@@ -491,8 +521,12 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
         lo = (torch.relu(gt - gs).square() * m).sum() / m.sum().clamp_min(1.0)
         total = total + cfg.open_weight * lo
     if seal is not None and cfg.jerk_weight > 0:
-        j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
-        j_w = pw.diff(n=3, dim=1).abs().mean()
+        if cfg.jerk_mode == "excess":
+            j_gap = excess_jerk(seal.gap(pw), seal.gap(tw), cfg.jerk_window)
+            j_w = excess_jerk(pw, tw, cfg.jerk_window)
+        else:
+            j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
+            j_w = pw.diff(n=3, dim=1).abs().mean()
         total = total + cfg.jerk_weight * (j_gap + j_w)
     target = None
     if cfg.still_weight > 0:
