@@ -34,12 +34,14 @@ def _card(lookahead_ms: int, frames_per_call: int = 4) -> ModelCard:
 
 
 @pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
-    (60, 48000, 2, 10.0, "standard", 93.17),  # the retrained default model
-    (70, 48000, 1, 10.0, "standard", 93.17),  # k=2 would be 103 ms
-    (20, 48000, 1, 5.0, "standard", 38.17),  # low latency: 10 ms blocks would be 43 ms
-    (20, 44100, 1, 5.0, "standard", 38.16),
-    (20, 16000, 1, 10.0, "standard", 40.0),  # no resampler: 10 ms blocks fit exactly
-    (20, 8000, 1, 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only the low-delay filter fits
+    (60, 48000, 3, 8.0, "low-delay", 99.29),  # the default model: 3 hops fit with 8 ms blocks
+    (60, 44100, 3, 8.0, "low-delay", 99.28),
+    (60, 16000, 3, 10.0, "standard", 100.0),  # no resampler: 10 ms blocks fit exactly
+    (70, 48000, 2, 8.0, "low-delay", 99.29),  # 2 hops with 10 ms blocks would be 103 ms
+    (20, 48000, 1, 8.0, "low-delay", 39.29),  # low latency: 10 ms blocks would be 43 ms
+    (20, 44100, 1, 8.0, "low-delay", 39.28),
+    (20, 16000, 1, 10.0, "standard", 40.0),
+    (20, 8000, 1, 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only 5 ms blocks fit
 ])
 def test_plan_from_card(lookahead, sr, k, block, res, alg):
     card = _card(lookahead)
@@ -57,7 +59,10 @@ def test_plan_keeps_given_values_and_reports_misses():
     p = plan_live(card, 48000, block_ms=5.0, resampler="standard")
     assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 3  # 98 ms
     assert plan_live(_card(60, frames_per_call=1), 48000).frames_per_call == 1  # never above the card
-    assert "93.2 ms" in plan_live(card, 48000).describe()
+    assert "99.3 ms" in plan_live(card, 48000).describe()
+    # the order of preference: more frames per call beats a longer block beats the resampler
+    p = plan_live(card, 48000, frames_per_call=2)
+    assert (p.block_ms, p.resampler) == (10.0, "standard") and p.algorithmic_ms == pytest.approx(93.17, abs=0.01)
 
 
 def test_plan_applies_to_engine_and_source(exported_model, tmp_path):
