@@ -11,6 +11,8 @@
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
+#   JERK_MODE (absolute|excess: all of the student's jerk, or only its excess over the teacher's),
+#   SMOOTH_W_SIGMA / SMOOTH_W_HW (a second fixed causal Gaussian, on the output weights; 0 = off),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames). The defaults reproduce the shipped models (round 1).
@@ -64,6 +66,9 @@ GATE=${GATE:-1.0}
 OPEN=${OPEN:-2}
 JERK=${JERK:-3}
 STILL=${STILL:-10}
+JERK_MODE=${JERK_MODE:-absolute}
+SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
+SMOOTH_W_HW=${SMOOTH_W_HW:-0}
 LOOKAHEAD=${LOOKAHEAD:-60}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
 SMOOTH_HW=${SMOOTH_HW:-3}
@@ -79,6 +84,7 @@ train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
     anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" --gap-asym "$GAP_ASYM" --vel-weight "$VEL" \
         --smooth-sigma "$sigma" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON" \
+        --smooth-weights-sigma "$SMOOTH_W_SIGMA" --smooth-weights-half-width "$SMOOTH_W_HW" --jerk-mode "$JERK_MODE" \
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$JERK" --still-weight "$STILL" \
         --no-progress "${resume[@]}" \
         > "$RUNS/$name.log" 2>&1

@@ -85,10 +85,12 @@ class RetargetConfig:
     seal_weight: float = 16.0
     """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
     "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
-    open_weight: float = 8.0
+    open_weight: float = 0.02
     """Weight of the opening cue: where the solved weights open the lips to at least
-    ``open_min`` of the rig's jaw gap, the squared under-opening of the fit (mouth widths;
-    0 = off). MSE alone undershoots vowel peaks on a new rig as it did in training."""
+    ``open_min`` of the rig's jaw gap, the squared under-opening of the fit in jaw-gap
+    units (0 = off). MSE alone undershoots vowel peaks on a new rig as it did in
+    training. Keep it small: next to the weight MSE (~1e-3) a weight of 8 pulled every
+    frame open (closure 67%, no silence closed, on the retarget check)."""
     open_min: float = 0.3
     """Solved inner-lip gap (jaw-gap units) above which the opening cue applies."""
     still_weight: float = 1.0
@@ -412,7 +414,8 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         if cfg.open_weight > 0:
             gap_t = gap0 + yb @ Ot
             m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
-            total = total + cfg.open_weight * (m * torch.relu(gap_t - gap_p) ** 2).sum() / m.sum().clamp_min(1.0)
+            under = torch.relu(gap_t - gap_p) / jaw
+            total = total + cfg.open_weight * (m * under ** 2).sum() / m.sum().clamp_min(1.0)
         if pair is not None:
             still = (torch.sigmoid(net(Rb[pair])) - torch.sigmoid(net(Ra[pair]))).abs().sum(-1).mean()
             total = total + cfg.still_weight * still
