@@ -45,6 +45,14 @@
 #       lowlatency:                                            82.4% / 92.6% / 96.6% / 2.12x
 #       real ALSA voice (scripts/eval_real_voice.sh): silence 99.9%, lip-gap corr 0.889;
 #       Noise.wav and 2 s of digital silence: closed and still on every frame
+#   From round 10: the output weights get a second fixed causal Gaussian (SMOOTH_W_SIGMA 1,
+#   SMOOTH_W_HW 2; a post-hoc zero-phase sigma of 1 frame had cut round 9's jerk to 0.85x):
+#     round 10a: round 9 + weight smoothing:                  91.5% / 95.5% / 98.2% / 1.14x
+#     round 10b: as 10a with JERK 1:                          93.7% / 95.8% / 98.0% / 1.34x
+#     round 11a: SEAL 12, JERK 5 JERK_MODE excess:            96.0% / 93.5% / 98.0% / 1.23x
+#     round 11b: SEAL 12, JERK 1 (absolute):                  96.6% / 93.2% / 98.3% / 1.44x
+#   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
+#   third of them P/B/M under 50 ms; excess-mode jerk costs less closure per unit of jerk)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
