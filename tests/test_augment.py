@@ -128,6 +128,19 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     cfg.p_nonspeech = 1.0
     y, f3, w3 = Augmenter(cfg)(_tone(1.0)[: n * A.HOP], f.copy(), w.copy(), rng)
     assert not w3.any() and not f3.any() and A.rms(y) > 0
+    # the room tone's level follows nonspeech_range_db (below the speech RMS)
+    x = _tone(1.0)[: n * A.HOP]
+    loud, quiet = AugmentConfig.off(), AugmentConfig.off()
+    loud.p_nonspeech = quiet.p_nonspeech = 1.0
+    loud.nonspeech_range_db, quiet.nonspeech_range_db = (5.0, 5.0), (45.0, 45.0)
+    y_loud = Augmenter(loud)(x, f.copy(), w.copy(), np.random.default_rng(4))[0]
+    y_quiet = Augmenter(quiet)(x, f.copy(), w.copy(), np.random.default_rng(4))[0]
+    # same seed, same breaths and clicks: the difference is the room tone alone, whose RMS
+    # (unit-RMS noise) is the speech RMS times 10^(-5/20) - 10^(-45/20)
+    ratio = A.rms(y_loud - y_quiet) / A.rms(x)
+    assert ratio == pytest.approx(10 ** (-5 / 20) - 10 ** (-45 / 20), rel=0.02)
+    with pytest.raises(A.AugmentConfigError, match="nonspeech_range_db"):
+        AugmentConfig(nonspeech_range_db=(30.0, 10.0)).validate()
 
 
 def test_full_augmenter_shapes_finite_range_and_determinism():

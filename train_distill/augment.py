@@ -15,7 +15,8 @@ What each does, with its range (defaults):
 * **events** (``p_events``): breaths (band-passed noise bursts with a smooth envelope),
   clicks (short decaying impulses) and room-noise patches placed in the crop's silent
   stretches, labelled neutral (zero weights, zero features). ``p_nonspeech``: the whole
-  crop is replaced by such non-speech and room tone, all targets neutral. Without
+  crop is replaced by such non-speech and room tone (``nonspeech_range_db`` below the
+  speech level), all targets neutral. Without
   these the student moved its mouth in silence.
 * **reverb** (``p_reverb``, RT60 0.1-0.8 s, direct-to-reverberant ratio -3..+12 dB):
   convolution with a synthetic room impulse response (exponentially decaying noise
@@ -61,6 +62,10 @@ class AugmentConfig:
     """Probability of breaths/clicks/room noise in the crop's silent stretches."""
     p_nonspeech: float = 0.05
     """Probability that the whole crop becomes non-speech with neutral targets."""
+    nonspeech_range_db: tuple[float, float] = (20.0, 50.0)
+    """Level of the non-speech crop's room tone below the crop's speech RMS, dB. The
+    shipped models up to round 12 used (20, 50): a pink-noise recording at -30 dBFS on
+    its own (alsa-utils Noise.wav) then opened some models' jaws to 0.1-0.16."""
     p_reverb: float = 0.4
     """Probability of simulated-room reverberation."""
     rt60_range: tuple[float, float] = (0.1, 0.8)
@@ -414,7 +419,7 @@ class Augmenter:
 
     def _nonspeech(self, n: int, level: float, rng: np.random.Generator) -> np.ndarray:
         room = colored_noise(n, ("white", "pink", "brown")[rng.integers(3)], rng) * level * 10 ** (
-            -rng.uniform(20, 50) / 20)
+            -rng.uniform(*self.cfg.nonspeech_range_db) / 20)
         x = room.astype(np.float32)
         for _ in range(int(rng.integers(1, 4))):
             k = int(rng.uniform(0.05, 0.6) * SR)
