@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the lip-sealing cue on P/B/M frames (default 16; 0 = off)")
     parser.add_argument("--open-weight", type=float, default=None, metavar="W",
                         help="weight of the opening cue where the solved mouth is clearly open "
-                             "(default 0.02; 0 = off)")
+                             "(default 0.1; 0 = off)")
     parser.add_argument("--still-weight", type=float, default=None, metavar="W",
                         help="weight of the stillness cue where the teacher's mouth rests "
                              "(default 1; 0 = off; needs the audio pass)")

@@ -85,12 +85,13 @@ class RetargetConfig:
     seal_weight: float = 16.0
     """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
     "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
-    open_weight: float = 0.02
+    open_weight: float = 0.1
     """Weight of the opening cue: where the solved weights open the lips to at least
     ``open_min`` of the rig's jaw gap, the squared under-opening of the fit in jaw-gap
     units (0 = off). MSE alone undershoots vowel peaks on a new rig as it did in
-    training. Keep it small: next to the weight MSE (~1e-3) a weight of 8 pulled every
-    frame open (closure 67%, no silence closed, on the retarget check)."""
+    training. On the retarget check (scripts/retarget_check.py) opening went from 90.8%
+    (off) to 92.9% at 0.02 and 95.3% at 0.1, closure staying >= 95%; a weight of 8 in
+    mouth-width units pulled every frame open (closure 67%, no silence closed)."""
     open_min: float = 0.3
     """Solved inner-lip gap (jaw-gap units) above which the opening cue applies."""
     still_weight: float = 1.0
