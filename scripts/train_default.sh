@@ -51,8 +51,11 @@
 #     round 10b: as 10a with JERK 1:                          93.7% / 95.8% / 98.0% / 1.34x
 #     round 11a: SEAL 12, JERK 5 JERK_MODE excess:            96.0% / 93.5% / 98.0% / 1.23x
 #     round 11b: SEAL 12, JERK 1 (absolute):                  96.6% / 93.2% / 98.3% / 1.44x
+#     round 12a: SEAL 9, OPEN 4, JERK 8 excess:                90.4% / 96.7% / 96.9% / 1.11x
+#     round 12b: SEAL 9, OPEN 4, JERK 20 excess:               89.5% / 95.9% / 97.0% / 0.89x
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
-#   third of them P/B/M under 50 ms; excess-mode jerk costs less closure per unit of jerk)
+#   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
+#   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
