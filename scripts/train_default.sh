@@ -53,6 +53,11 @@
 #     round 11b: SEAL 12, JERK 1 (absolute):                  96.6% / 93.2% / 98.3% / 1.44x
 #     round 12a: SEAL 9, OPEN 4, JERK 8 excess:                90.4% / 96.7% / 96.9% / 1.11x
 #     round 12b: SEAL 9, OPEN 4, JERK 20 excess:               89.5% / 95.9% / 97.0% / 0.89x
+#     round 13: SEAL 12, OPEN 3, JERK 15 excess, EPOCHS 30, louder non-speech crops
+#       (augment p_nonspeech 0.08, nonspeech_range_db 5-50):    93.0% / 95.9% / 95.6% / 0.95x
+#       lowlatency:                                            79.1% / 82.0% / 90.8% / 1.14x
+#       (silence misses are the jaw still closing > 50 ms after the last phone; on the real
+#       ALSA voice silence 84.4% and 2 s of digital silence moved the jaw: not shipped)
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
 #   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
 #   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
