@@ -7,7 +7,7 @@
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
 #   RUNS_DIR     where the two run directories go (default: runs/)
 # Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 28),
-#   SEAL (lip-sealing cue weight, default 6: on a 20-minute set 4 raised P/B/M closure
+#   SEAL (lip-sealing cue weight, default 12: on a 20-minute set 4 raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
@@ -15,7 +15,10 @@
 #   SMOOTH_W_SIGMA / SMOOTH_W_HW (a second fixed causal Gaussian, on the output weights; 0 = off),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
-#   and half-width in 10 ms frames). The defaults reproduce the shipped models (round 1).
+#   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
+#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW the same for the low-latency variant. The defaults
+#   reproduce the shipped models: default = round 14, lowlatency = round 9. DRY_RUN=1 prints
+#   the two training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
 #   jerk x teacher); rounds 1-4 had a 70 ms lookahead and smoothing on the hidden sequence:
 #     round 1 (shipped until 2026-12-16): sigma 1/hw 2, seal 4:  97.7% / 93.3% / 94.8% / 4.18x
@@ -40,7 +43,7 @@
 #     round 8c: round 8 with EPOCHS 30 (23 min):                96.6% / 94.8% / 93.7% / 1.47x
 #       (better on these voices, but on the real ALSA voice silence 78.6% and Noise.wav moved
 #       the jaw to 0.13: not shipped)
-#     round 9 (shipped, the defaults below): round 8 plus STILL 10 (stillness cue where the
+#     round 9 (the shipped lowlatency model): round 8 plus STILL 10 (stillness cue where the
 #       teacher rests):                                        94.9% / 94.3% / 98.7% / 1.71x
 #       lowlatency:                                            82.4% / 92.6% / 96.6% / 2.12x
 #       real ALSA voice (scripts/eval_real_voice.sh): silence 99.9%, lip-gap corr 0.889;
@@ -58,6 +61,12 @@
 #       lowlatency:                                            79.1% / 82.0% / 90.8% / 1.14x
 #       (silence misses are the jaw still closing > 50 ms after the last phone; on the real
 #       ALSA voice silence 84.4% and 2 s of digital silence moved the jaw: not shipped)
+#     round 14 (the shipped default model, the defaults above): SEAL 12, OPEN 2, JERK 12
+#       JERK_MODE excess, STILL 15, weight FIR:                 95.8% / 91.9% / 98.8% / 1.03x
+#       lowlatency with the same recipe:                       81.2% / 74.3% / 90.6% / 1.03x
+#       (so the low-latency variant keeps round 9's recipe)
+#       real ALSA voice: silence 99.8%, lip-gap corr 0.839, jerk 1.56x (round 9: 99.9%, 0.889,
+#       2.71x); Noise.wav and 2 s of digital silence closed and still on every frame
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
 #   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
 #   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
@@ -73,42 +82,61 @@ DATA=${1:?usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]}
 RUNS=${2:-runs}
 EPOCHS=${EPOCHS:-22}
 MINUTES=${MINUTES:-28}
-SEAL=${SEAL:-6}
 GAP=${GAP:-0}
 GAP_ASYM=${GAP_ASYM:-3}
 VEL=${VEL:-0}
 SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
 OPEN=${OPEN:-2}
-JERK=${JERK:-3}
-STILL=${STILL:-10}
-JERK_MODE=${JERK_MODE:-absolute}
-SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
-SMOOTH_W_HW=${SMOOTH_W_HW:-0}
 LOOKAHEAD=${LOOKAHEAD:-60}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
 SMOOTH_HW=${SMOOTH_HW:-3}
+# The default variant's recipe (round 14) ...
+SEAL=${SEAL:-12}
+JERK=${JERK:-12}
+JERK_MODE=${JERK_MODE:-excess}
+STILL=${STILL:-15}
+SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-1.0}
+SMOOTH_W_HW=${SMOOTH_W_HW:-2}
+# ... and the low-latency one's (round 9): its 20 ms lookahead cannot learn away the
+# weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms: opening 74%).
+LOW_SEAL=${LOW_SEAL:-6}
+LOW_JERK=${LOW_JERK:-3}
+LOW_JERK_MODE=${LOW_JERK_MODE:-absolute}
+LOW_STILL=${LOW_STILL:-10}
+LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
+LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
 
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS"
 
-train_variant() {  # name lookahead_ms seed smooth_sigma smooth_half_width
-    local name=$1 la=$2 seed=$3 sigma=$4 hw=$5 resume=()
+train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width
+    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
-    anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed" \
-        --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$SEAL" --gap-weight "$GAP" --gap-asym "$GAP_ASYM" --vel-weight "$VEL" \
-        --smooth-sigma "$sigma" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON" \
-        --smooth-weights-sigma "$SMOOTH_W_SIGMA" --smooth-weights-half-width "$SMOOTH_W_HW" --jerk-mode "$JERK_MODE" \
-        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$JERK" --still-weight "$STILL" \
-        --no-progress "${resume[@]}" \
-        > "$RUNS/$name.log" 2>&1
+    local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
+        --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
+        --gap-asym "$GAP_ASYM" --vel-weight "$VEL"
+        --smooth-sigma "$SMOOTH_SIGMA" --smooth-half-width "$SMOOTH_HW" --smooth-on "$SMOOTH_ON"
+        --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
+        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
+        --no-progress "${resume[@]}")
+    if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
+    "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
 
+if [[ -n "${DRY_RUN:-}" ]]; then  # print the two training commands and stop
+    train_variant default "$LOOKAHEAD" 0 "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW"
+    train_variant lowlatency 20 1 "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" "$LOW_SMOOTH_W_SIGMA" \
+        "$LOW_SMOOTH_W_HW"
+    exit 0
+fi
 echo "training default ($LOOKAHEAD ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
-train_variant default "$LOOKAHEAD" 0 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_default=$!
-train_variant lowlatency 20 1 "$SMOOTH_SIGMA" "$SMOOTH_HW" & pid_low=$!
+train_variant default "$LOOKAHEAD" 0 "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW" &
+pid_default=$!
+train_variant lowlatency 20 1 "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" "$LOW_SMOOTH_W_SIGMA" \
+    "$LOW_SMOOTH_W_HW" & pid_low=$!
 rc=0
 wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
 wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }
