@@ -205,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--auto-landmarks", action="store_true",
                     help="write the character without landmark ids: retarget and eval assign them (dlib)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the vertex shuffle (default 0)")
+    for name in ("seal", "open", "still"):
+        ap.add_argument(f"--{name}-weight", type=float, default=None, metavar="W",
+                        help=f"passed to retarget: its {name} cue's weight (default: retarget's)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars from retarget")
     args = ap.parse_args(argv)
 
@@ -229,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     cmd += ["--run", args.run] if args.run else []
     cmd += ["--minutes", f"{args.minutes:g}"] if args.minutes is not None else []
     cmd += ["--no-progress"] if args.no_progress else []
+    for opt in ("seal_weight", "open_weight", "still_weight"):  # the fit's cues, when given
+        if getattr(args, opt) is not None:
+            cmd += ["--" + opt.replace("_", "-"), f"{getattr(args, opt):g}"]
     print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     rc = subprocess.run(cmd).returncode

@@ -7,7 +7,7 @@
 #   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
 #   RUNS_DIR     where the two run directories go (default: runs/)
 # Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 28),
-#   SEAL (lip-sealing cue weight, default 12: on a 20-minute set 4 raised P/B/M closure
+#   SEAL (lip-sealing cue weight, default 6: on a 20-minute set 4 raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
@@ -17,7 +17,7 @@
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW the same for the low-latency variant. The defaults
-#   reproduce the shipped models: default = round 14, lowlatency = round 9. DRY_RUN=1 prints
+#   reproduce the shipped models (both round 9). DRY_RUN=1 prints
 #   the two training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
 #   jerk x teacher); rounds 1-4 had a 70 ms lookahead and smoothing on the hidden sequence:
@@ -43,7 +43,7 @@
 #     round 8c: round 8 with EPOCHS 30 (23 min):                96.6% / 94.8% / 93.7% / 1.47x
 #       (better on these voices, but on the real ALSA voice silence 78.6% and Noise.wav moved
 #       the jaw to 0.13: not shipped)
-#     round 9 (the shipped lowlatency model): round 8 plus STILL 10 (stillness cue where the
+#     round 9 (shipped, the defaults below): round 8 plus STILL 10 (stillness cue where the
 #       teacher rests):                                        94.9% / 94.3% / 98.7% / 1.71x
 #       lowlatency:                                            82.4% / 92.6% / 96.6% / 2.12x
 #       real ALSA voice (scripts/eval_real_voice.sh): silence 99.9%, lip-gap corr 0.889;
@@ -61,12 +61,15 @@
 #       lowlatency:                                            79.1% / 82.0% / 90.8% / 1.14x
 #       (silence misses are the jaw still closing > 50 ms after the last phone; on the real
 #       ALSA voice silence 84.4% and 2 s of digital silence moved the jaw: not shipped)
-#     round 14 (the shipped default model, the defaults above): SEAL 12, OPEN 2, JERK 12
-#       JERK_MODE excess, STILL 15, weight FIR:                 95.8% / 91.9% / 98.8% / 1.03x
+#     round 14: SEAL 12, OPEN 2, JERK 12 JERK_MODE excess, STILL 15, weight FIR (SMOOTH_W_SIGMA 1
+#       SMOOTH_W_HW 2):                                        95.8% / 91.9% / 98.8% / 1.03x
 #       lowlatency with the same recipe:                       81.2% / 74.3% / 90.6% / 1.03x
-#       (so the low-latency variant keeps round 9's recipe)
 #       real ALSA voice: silence 99.8%, lip-gap corr 0.839, jerk 1.56x (round 9: 99.9%, 0.889,
-#       2.71x); Noise.wav and 2 s of digital silence closed and still on every frame
+#       2.71x); Noise.wav and 2 s of digital silence closed and still on every frame.
+#       Not shipped: opening 2.4 points below round 9, held-out lip-gap correlation 0.765
+#       (round 9: 0.798), and a 50-shape retarget from it reaches closure 87% (93% with
+#       the fit's seal cue at 48) where round 9's passes (95.4% / 95.3% / 98.3%).
+#       Reproduce: SEAL=12 JERK=12 JERK_MODE=excess STILL=15 SMOOTH_W_SIGMA=1 SMOOTH_W_HW=2
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
 #   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
 #   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
@@ -91,15 +94,16 @@ OPEN=${OPEN:-2}
 LOOKAHEAD=${LOOKAHEAD:-60}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
 SMOOTH_HW=${SMOOTH_HW:-3}
-# The default variant's recipe (round 14) ...
-SEAL=${SEAL:-12}
-JERK=${JERK:-12}
-JERK_MODE=${JERK_MODE:-excess}
-STILL=${STILL:-15}
-SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-1.0}
-SMOOTH_W_HW=${SMOOTH_W_HW:-2}
-# ... and the low-latency one's (round 9): its 20 ms lookahead cannot learn away the
-# weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms: opening 74%).
+# The default variant's recipe (round 9) ...
+SEAL=${SEAL:-6}
+JERK=${JERK:-3}
+JERK_MODE=${JERK_MODE:-absolute}
+STILL=${STILL:-10}
+SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
+SMOOTH_W_HW=${SMOOTH_W_HW:-0}
+# ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
+# learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
+# opening 74%), so a default recipe with the weight FIR needs another one here.
 LOW_SEAL=${LOW_SEAL:-6}
 LOW_JERK=${LOW_JERK:-3}
 LOW_JERK_MODE=${LOW_JERK_MODE:-absolute}

@@ -297,23 +297,3 @@ def test_fit_cues_enter_the_loss(second_rig, tiny_teacher_set, random_run, tmp_p
     assert with_still["rest_motion"] < 0.7 * base["rest_motion"], (with_still, base)
     assert with_open["under_opening_rel"] < 0.9 * base["under_opening_rel"], (with_open, base)
 
-
-def test_retargeted_model_keeps_the_weight_fir_delay_without_its_smoothing(second_rig):
-    """A source with a weight FIR: the retargeted student delays its weights by the FIR's
-    half-width (what Audio2Feat anticipates) but does not smooth the per-frame refit."""
-    import torch
-
-    from anytalk_rt.train_distill.model import smoothing_taps
-    from anytalk_rt.train_distill.retarget import PURE_DELAY_SIGMA, retargeted_student
-    from fixtures_model import make_random_student
-
-    source = make_random_student(3, smooth_on="features", speech_gate=True,
-                                 smooth_weights_sigma=1.0, smooth_weights_half_width=2)
-    n = second_rig.n_shapes
-    feat2bs = torch.nn.Sequential(torch.nn.Linear(28, source.cfg.feat2bs_hidden), torch.nn.ReLU(),
-                                  torch.nn.Linear(source.cfg.feat2bs_hidden, n))
-    model = retargeted_student(source, feat2bs, second_rig)
-    assert model.cfg.smooth_weights_half_width == 2 and model.cfg.smooth_weights_sigma == PURE_DELAY_SIGMA
-    np.testing.assert_array_equal(smoothing_taps(model.cfg.smooth_weights_sigma, 2), [0, 0, 1, 0, 0])
-    assert model.smooth_weights.channels == n
-    assert model.cfg.receptive_field_frames == source.cfg.receptive_field_frames  # same timing

@@ -53,9 +53,6 @@ OPENING_FLAG = 0.90
 MIN_OPENING = 0.02
 #: A solved shape whose weight never exceeds this is reported as unused.
 UNUSED_BELOW = 0.02
-#: Weight-FIR sigma (frames) of a retargeted model: its Gaussian taps are then exactly a
-#: unit impulse at the centre, a delay of half-width frames with no smoothing.
-PURE_DELAY_SIGMA = 0.01
 #: Names that mark eye/brow shapes on rigs without ARKit names (kept out of the solve).
 _NON_SPEECH_WORDS = ("eye", "blink", "brow", "wink", "look", "lid")
 
@@ -545,12 +542,6 @@ def retargeted_student(source, feat2bs, rig: Rig):
 
     d = source.cfg.to_dict()
     d.update(n_shapes=rig.n_shapes, shape_names=list(rig.names), rig_id=rig.rig_id)
-    if d.get("smooth_weights_sigma", 0) > 0 and d.get("smooth_weights_half_width", 0) > 0:
-        # The source's Feat2BS was trained through its weight FIR and learned to sharpen
-        # closures ahead of it; the refit one is fitted per frame and would have them
-        # smeared (closure 87% instead of 95% on the retarget check). Keep the FIR's delay,
-        # which Audio2Feat was trained to anticipate, as a pure delay of half-width frames.
-        d["smooth_weights_sigma"] = PURE_DELAY_SIGMA
     model = Student(StudentConfig.from_dict(d))
     state = {k: v for k, v in source.state_dict().items() if not k.startswith("feat2bs.")}
     missing, unexpected = model.load_state_dict(state, strict=False)
