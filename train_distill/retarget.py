@@ -479,20 +479,19 @@ def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) ->
     """Audio-pass features (flattened) of consecutive frames (t, t+1) where the teacher rests.
 
     A frame rests when no teacher talk landmark is displaced by more than ``rest_eps`` within
-    ``rest_dilate`` frames of it. Empty arrays without the audio pass.
+    ``rest_dilate`` frames of it: the training's speech-gate target
+    (:func:`train.gate_target`) is 0. Empty arrays without the audio pass.
     """
+    from .train import gate_target
+
     empty = np.zeros((0, N_TALK * 2), np.float32)
     if not solved.pred_feats:
         return empty, empty
     a, b = [], []
     for i in clips:
         f, pred = solved.feats[i], solved.pred_feats[i]
-        moving = np.abs(f).reshape(len(f), -1).max(axis=1) > cfg.rest_eps
-        grown = moving.copy()
-        for k in range(1, cfg.rest_dilate + 1):
-            grown[k:] |= moving[:-k]
-            grown[:-k] |= moving[k:]
-        both = np.flatnonzero(~grown[:-1] & ~grown[1:])
+        rest = gate_target(np.asarray(f)[None], cfg.rest_eps, cfg.rest_dilate)[0] < 0.5
+        both = np.flatnonzero(rest[:-1] & rest[1:])
         flat = pred.reshape(len(pred), -1)
         a.append(flat[both])
         b.append(flat[both + 1])
