@@ -391,7 +391,6 @@ class LivePipeline:
         self._missing = None if self._cols is None else (self._cols < 0)
         self.post = PostProcessor(self.names, post or PostConfig())
         self.meter = LevelMeter(source.sample_rate)
-        self._metered = 0  # samples given to the meter
         self.clock = CaptureClock(source.sample_rate)
         self.reconnect = reconnect
         self.reconnect_timeout = reconnect_timeout
@@ -439,21 +438,6 @@ class LivePipeline:
                 self.on_frame(frame, sent)
         if self.post.gate is not None:
             self.stats.gate_open = self.post.gate.is_open
-
-    def _meter_push(self, mono: np.ndarray) -> None:
-        """Feed the level meter in pieces that end on its hop boundaries: whole hops take
-        its one-dot-product path, so a read of several blocks costs a dot product per
-        hop rather than the general path's temporaries."""
-        hop, pos, n = self.meter.hop, self._metered, len(mono)
-        self._metered += n
-        head = min(n, (-pos) % hop)
-        if head:
-            self.meter.push(mono[:head])
-        end = head + (n - head) // hop * hop
-        for a in range(head, end, hop):
-            self.meter.push(mono[a:a + hop])
-        if end < n:
-            self.meter.push(mono[end:])
 
     def _handle_loss(self, exc: DeviceLost) -> bool:
         """Reconnect per the flag; returns False when the run must end."""
@@ -515,7 +499,7 @@ class LivePipeline:
             self.stats.last_block = (blk.end, blk.wall_end)
             x = blk.samples
             mono = x[:, 0] if x.shape[1] == 1 else x.mean(axis=1, dtype=np.float32)
-            self._meter_push(mono)
+            self.meter.push(mono)
             self.stats.input_db = self.meter.latest
             self.stats.audio_seconds = blk.end / sr
             self.stats.overrun_samples = ring.overrun_samples

@@ -133,28 +133,43 @@ class LevelMeter:
         self.sample_rate = int(sample_rate)
         self.hop = max(1, int(round(sample_rate * hop_s)))
         self.hop_s = self.hop / self.sample_rate
-        self._pending = np.zeros(0, dtype=np.float32)
+        self._pending = np.zeros(self.hop, dtype=np.float32)  # start of an unfinished hop
+        self._n_pending = 0
         self._levels: list[float] = []
         self._first_hop = 0  # index of _levels[0]
         self._keep = int(keep_s / self.hop_s)
 
+    def _add(self, mean_square: np.ndarray) -> None:
+        db = 10.0 * np.log10(np.maximum(mean_square, 1e-12))  # -120 dB floor
+        self._levels.extend(db.tolist())
+
     def push(self, mono: np.ndarray) -> None:
-        """Add samples (continuing the stream)."""
-        mono = np.asarray(mono, dtype=np.float32)
-        if len(self._pending) == 0 and len(mono) == self.hop:
-            # The live case: one source block = one hop; a dot product, no temporaries.
-            ms = float(np.dot(mono, mono)) / self.hop
-            self._levels.append(max(10.0 * math.log10(ms), -120.0) if ms > 0 else -120.0)
-            self._trim()
-            return
-        x = np.concatenate([self._pending, mono])
-        n = len(x) // self.hop
-        if n:
-            hops = x[: n * self.hop].reshape(n, self.hop).astype(np.float64)
-            ms = np.mean(hops * hops, axis=1)
-            db = np.where(ms > 0, 10.0 * np.log10(np.maximum(ms, 1e-30)), -120.0)
-            self._levels.extend(np.maximum(db, -120.0).tolist())
-        self._pending = x[n * self.hop:]
+        """Add samples (continuing the stream), any length.
+
+        One pass per call whatever the length (live reads span several hops and rarely
+        start on a hop boundary): the unfinished hop left by the previous call is
+        completed first, the whole hops in between are reduced in one ``einsum``.
+        """
+        mono = np.asarray(mono, dtype=np.float32).reshape(-1)
+        hop, n, pos = self.hop, len(mono), 0
+        if self._n_pending:
+            take = min(n, hop - self._n_pending)
+            self._pending[self._n_pending:self._n_pending + take] = mono[:take]
+            self._n_pending += take
+            pos = take
+            if self._n_pending < hop:
+                return
+            x = self._pending.astype(np.float64)
+            self._add(np.array([np.dot(x, x) / hop]))
+            self._n_pending = 0
+        m = (n - pos) // hop
+        if m:
+            hops = mono[pos:pos + m * hop].reshape(m, hop).astype(np.float64)
+            self._add(np.einsum("ij,ij->i", hops, hops) / hop)
+            pos += m * hop
+        if pos < n:
+            self._pending[:n - pos] = mono[pos:]
+            self._n_pending = n - pos
         self._trim()
 
     def _trim(self) -> None:
@@ -247,10 +262,12 @@ class ClosureSmoother:
                                     for c, n in zip(canon, shape_names)], dtype=bool)
         self._fast_up = np.array([c in SEALING_SHAPES for c in canon], dtype=bool)
         self._state: np.ndarray | None = None
-        self._sm = np.zeros(len(canon), dtype=np.float32)
-        self._mask = np.zeros(len(canon), dtype=bool)
-        self._tmp = np.zeros(len(canon), dtype=bool)
-        self._alpha_dt: tuple[float, float] = (-1.0, 0.0)
+        self._diff = np.zeros(len(canon), dtype=np.float32)
+        self._falling = np.zeros(len(canon), dtype=bool)
+        self._coef = np.zeros(len(canon), dtype=np.float32)
+        # Per-shape step fractions for falling / rising weights (1 = follow at once),
+        # rebuilt when the frame spacing changes.
+        self._by_dir: tuple[float, np.ndarray, np.ndarray] = (-1.0, self._coef, self._coef)
 
     def step(self, w: np.ndarray, dt: float) -> np.ndarray:
         """Smooth one frame ``w`` (N,) taken ``dt`` seconds after the previous one."""
@@ -258,22 +275,20 @@ class ClosureSmoother:
         if self._state is None or self.tau == 0:
             self._state = w.copy()
             return self._state.copy()
-        if self._alpha_dt[0] != dt:  # frames are evenly spaced: cache exp()
-            self._alpha_dt = (dt, 1.0 - math.exp(-dt / self.tau))
-        alpha = np.float32(self._alpha_dt[1])
-        st, sm, inst, tmp = self._state, self._sm, self._mask, self._tmp
-        # sm = st + alpha * (w - st), in place (this runs per output frame).
-        np.subtract(w, st, out=sm)
-        sm *= alpha
-        sm += st
-        np.less(w, st, out=inst)
-        inst &= self._fast_down
-        np.greater(w, st, out=tmp)
-        tmp &= self._fast_up
-        inst |= tmp
-        np.copyto(sm, w, where=inst)
-        st[:] = sm
-        return sm.copy()
+        if self._by_dir[0] != dt:  # frames are evenly spaced: cache exp()
+            alpha = np.float32(1.0 - math.exp(-dt / self.tau))
+            self._by_dir = (dt, np.where(self._fast_down, np.float32(1.0), alpha).astype(np.float32),
+                            np.where(self._fast_up, np.float32(1.0), alpha).astype(np.float32))
+        _, down, up = self._by_dir
+        st, d = self._state, self._diff
+        # st += (w - st) * (down where falling else up): five small ufuncs per frame.
+        np.subtract(w, st, out=d)
+        np.less(d, 0.0, out=self._falling)
+        np.copyto(self._coef, up)
+        np.copyto(self._coef, down, where=self._falling)
+        d *= self._coef
+        st += d
+        return st.copy()
 
 
 # ---------------------------------------------------------------- blinks
@@ -300,7 +315,10 @@ class BlinkGenerator:
         if t >= self._start + self.duration:  # schedule the next one after this ends
             self._start = self._start + self.duration + float(self.rng.uniform(*self.interval))
             self.count += 1
-        return float(min(1.0, self.peak * float(blink_ramp(t, self._start, self.duration))))
+        # blink_ramp's triangle on a scalar (no numpy temporaries per frame).
+        x, d = t - self._start, self.duration
+        ramp = x / d if 0.0 <= x < d / 2 else (d - x) / d if d / 2 <= x < d else 0.0
+        return min(1.0, self.peak * ramp)
 
 
 # ---------------------------------------------------------------- the chain
@@ -342,9 +360,12 @@ class PostProcessor:
         dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
         self._last_t = t
         w = np.asarray(weights, dtype=np.float32)
-        w = w.copy() if self._unit_gains else w * self.gains
+        if not self._unit_gains:
+            w = w * self.gains
         if self.smoother is not None:
-            w = self.smoother.step(w, dt)
+            w = self.smoother.step(w, dt)  # a new array
+        elif self._unit_gains:
+            w = w.copy()  # never write into the caller's frame
         if self.gate is not None:
             g = self.gate.step(level_db, dt)
             if g != 1.0:

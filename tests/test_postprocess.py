@@ -86,6 +86,25 @@ def test_level_meter_sine_level():
     assert rms_db(np.zeros(10)) == -120.0
 
 
+def test_level_meter_same_levels_whatever_the_chunking():
+    """Live reads span several hops and start anywhere in one: the per-hop levels must
+    not depend on how the stream was cut (including silence at the -120 dB floor)."""
+    rng = np.random.default_rng(3)
+    sr = 48000
+    x = (0.05 * rng.standard_normal(sr)).astype(np.float32)
+    x[10000:20000] = 0.0
+    whole = LevelMeter(sr)
+    whole.push(x)
+    for size in (1, 7, 480, 1440, 1441, 5000):
+        m = LevelMeter(sr)
+        for k in range(0, len(x), size):
+            m.push(x[k:k + size])
+        assert len(m._levels) == len(whole._levels) == len(x) // m.hop
+        np.testing.assert_allclose(m._levels, whole._levels, atol=1e-6)
+    assert min(whole._levels) == pytest.approx(-120.0)
+    assert whole.latest == whole._levels[-1]
+
+
 def _closure_signal(closure_s=0.06, fps=FPS):
     n = int(1.0 * fps)
     jaw = np.full(n, 0.5, np.float32)
