@@ -15,11 +15,14 @@ Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
    audio clock.
 
 ``algorithmic_ms`` is the latency fixed by design (model lookahead + batching + one
-block + one engine frame + resampler delay), reported apart from the measured values.
+block + resampler delay, + one engine frame for interpolated output frames), reported
+apart from the measured values. With held output frames
+(:class:`anytalk_rt.runtime.live.FrameResampler`) latency is measured from the sample
+whose pose a frame shows, not from the frame's nominal time.
 The settings are those ``anytalk-rt live`` would choose
-(:func:`anytalk_rt.runtime.live.plan_live`: frames per call, block length and resampler
-from the model card) unless given; they are reported as ``frames_per_call``,
-``block_ms``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
+(:func:`anytalk_rt.runtime.live.plan_live`: frames per call, output frame sampling,
+block length and resampler from the model card) unless given; they are reported as
+``frames_per_call``, ``frame_sampling``, ``block_ms``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
 (CPU <= 5% of a core, p99 <= algorithmic + 20 ms, algorithmic within the budget).
 """
 from __future__ import annotations
@@ -50,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="source block in ms (default: as live plans it)")
     parser.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                         help="input resampler design (default auto: as live plans it)")
+    parser.add_argument("--frame-sampling", choices=("auto", "linear", "hold"), default="auto",
+                        help="output frame sampling (default auto: as live plans it)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -73,7 +78,8 @@ def _synthetic_wav(folder: Path) -> Path:
 
 def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
               simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int | None = None,
-              block_ms: float | None = None, resampler: str | None = None) -> dict:
+              block_ms: float | None = None, resampler: str | None = None,
+              sampling: str | None = None) -> dict:
     """Run both measurements; returns the JSON-able result (see the module docstring)."""
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
@@ -86,9 +92,10 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         wav = Path(input_wav) if input_wav else _synthetic_wav(Path(tmp))
         engine = StreamingEngine(model)
         source = MicSource(device) if device else WavSource(wav, loop=True)
-        plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler)
+        plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler,
+                         sampling=sampling)
         plan.apply(engine, source)
-        live = measure_latency(source, engine, fps=fps, duration=seconds)
+        live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
                                        "cpu_percent_runtime", "cpu_percent_probe",
                                        "send_p50_ms", "send_p95_ms", "send_p99_ms", "late", "dropped")}
@@ -99,7 +106,7 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         result["input_latency_ms"] = live["input_latency_ms"]
         result["lookahead_ms"] = float(engine.card.lookahead_ms)
         result.update(frames_per_call=plan.frames_per_call, block_ms=plan.block_ms,
-                      resampler=plan.resampler, budget_ms=plan.budget_ms,
+                      resampler=plan.resampler, frame_sampling=plan.sampling, budget_ms=plan.budget_ms,
                       sample_rate=source.sample_rate)
         result["targets"] = {"cpu_percent": 5.0, "p99_ms": round(plan.algorithmic_ms + 20.0, 2),
                              "algorithmic_ms": plan.budget_ms}
@@ -109,7 +116,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
             engine.reset()
             sim_src = WavSource(wav, loop=True, speed=0, max_seconds=simulate_minutes * 60)
             sim_src.set_block_ms(plan.block_ms)
-            stats = LivePipeline(sim_src, engine, [], fps=fps, warn=lambda m: None).run()
+            stats = LivePipeline(sim_src, engine, [], fps=fps, warn=lambda m: None,
+                                 sampling=plan.sampling).run()
             result["drift_frames"] = stats.drift_frames()
             result["simulated_minutes"] = simulate_minutes
             result["simulated_frames"] = stats.frames
@@ -128,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if args.frames_per_call is not None and args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
     res = run_bench(model, args.input, args.device, args.seconds, args.simulate_minutes, args.fps,
-                    args.frames_per_call, args.block_ms, None if args.resampler == "auto" else args.resampler)
+                    args.frames_per_call, args.block_ms, None if args.resampler == "auto" else args.resampler,
+                    None if args.frame_sampling == "auto" else args.frame_sampling)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -136,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
           f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms of a "
           f"{res['budget_ms']:.0f} ms budget, lookahead {res['lookahead_ms']:.0f} ms)")
     print(f"settings: {res['frames_per_call']} frame(s) per call, {res['block_ms']:g} ms blocks, "
-          f"{res['resampler']} resampler, input {res['sample_rate']} Hz")
+          f"{res['resampler']} resampler, {res['frame_sampling']} output frames, "
+          f"input {res['sample_rate']} Hz")
     print(f"CPU {res['cpu_percent']:.1f}% of one core ({res['cpu_percent_runtime']:.1f}% without the "
           f"loopback receiver); late {res['late']}, dropped {res['dropped']}; "
           f"drift {res['drift_frames']} frames"

@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                      help="input resampler when the input rate is not the model's: standard "
                           "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")
+    lat.add_argument("--frame-sampling", choices=("auto", "linear", "hold"), default="auto",
+                     help="output frames from the 100 Hz model frames: linear (interpolated, waits "
+                          "10 ms for the next model frame) or hold (the latest model frame, up to "
+                          "10 ms old, sent at once); auto: hold only where it saves a model call")
 
     out = parser.add_argument_group("outputs")
     out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],
@@ -212,7 +216,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         source = _source(args)
         plan = plan_live(engine.card, source.sample_rate, args.frames_per_call, args.block_ms,
-                         None if args.resampler == "auto" else args.resampler)
+                         None if args.resampler == "auto" else args.resampler,
+                         sampling=None if args.frame_sampling == "auto" else args.frame_sampling)
         plan.apply(engine, source)
     except BaseException:
         for s in sinks:
@@ -221,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     try:  # a sink may refuse the model's shapes (Live Link needs ARKit names)
         pipe = LivePipeline(source, engine, sinks, fps=args.fps, post=post, reconnect=args.reconnect,
                             reconnect_timeout=args.reconnect_timeout,
-                            on_frame=probe.on_frame if probe else None)
+                            on_frame=probe.on_frame if probe else None, sampling=plan.sampling)
     except BaseException as exc:
         for s in sinks:
             s.close()

@@ -2,8 +2,10 @@
 
 Clock: every frame is stamped with *audio* time (samples delivered / rate), never
 wall time. The engine produces frames at its own rate (100 Hz); :class:`FrameResampler`
-turns them into frames at ``fps`` by linear interpolation on audio time, emitting frame
-``j`` (time ``j / fps``) as soon as an engine frame at or after that time exists. No
+turns them into frames at ``fps`` on audio time, either by linear interpolation
+(emitting frame ``j``, time ``j / fps``, as soon as an engine frame at or after that
+time exists) or by holding the latest engine frame at or before it (emitted with that
+engine frame, showing the pose of up to one engine hop earlier). No
 frame index is ever skipped; audio lost to ring-buffer overruns is counted and reported
 as dropped frames, frames sent later than the algorithmic latency plus a margin are
 counted as late.
@@ -11,10 +13,11 @@ counted as late.
 Latency bookkeeping: each block read from the ring carries the monotonic time its last
 sample arrived; the capture time of a sample at audio time ``t`` is estimated from that
 (``arrival - (block_end - t)``). The measured latency of a frame is its send time minus
-the capture time of the sample at the frame's time, so it includes the model's
+the capture time of the sample whose pose the frame shows (its own time when
+interpolated, the held engine frame's when held), so it includes the model's
 lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
 the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + batching + one
-block + one engine frame + resampler delay).
+block + resampler delay, + one engine frame for interpolated frames).
 
 Latency plan (:func:`plan_live`, used by ``anytalk-rt live`` and ``bench live``): the
 batching (``frames_per_call``), the source block and the input resampler are chosen
@@ -22,12 +25,14 @@ from the model card, never per model file. The budget is ``min(100 ms, 2 x looka
 (the runtime's own buffering may add at most the model's lookahead again, and nothing
 goes past the 100 ms lip-sync tolerance). The planner picks the cheapest settings that
 fit: the largest ``frames_per_call`` up to the card's (fewest graph calls; each call after
-a sleep costs ~0.5-1 ms with cold caches, the biggest share of live CPU), then the
-longest source block (fewest wake-ups of the audio thread) among 10, 8 and 5 ms, then
-the standard resampler before the low-delay one. With 48 kHz input: a 60 ms model gets
-3 frames per call with 8 ms blocks and the low-delay resampler (99.3 ms; 2 calls in 3 of
-the 2-frame plan, about 15% less live CPU measured side by side), a 20 ms one 1 frame
-per call with 8 ms blocks and the low-delay resampler (39.3 ms).
+a sleep costs ~0.5-1 ms with cold caches, the biggest share of live CPU), then
+interpolated before held output frames, then the longest source block (fewest wake-ups of
+the audio thread) among 10, 8 and 5 ms, then the standard resampler before the low-delay
+one. Held frames save the engine hop an interpolated frame waits for, which is what lets
+one more hop into each call. With 48 kHz input: a 60 ms model gets 4 frames per call,
+held frames, 8 ms blocks and the low-delay resampler (99.3 ms; 3 calls where the
+interpolated plan makes 4, ~15% less live CPU measured side by side); a 20 ms one 2 frames
+per call the same way (39.3 ms; half the calls of the every-hop plan).
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's
@@ -37,7 +42,7 @@ expressions) carry its own shapes in its own order. Each sink is told which by
 Cost is kept small (the live budget is a few % of one core): the consumer sleeps on the
 ring until the samples the engine's next graph call needs have arrived
 (:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes once
-per graph call, not once per audio block; the level meter is one dot product, the
+per graph call, not once per audio block; the level meter takes one pass per read, the
 post-processing works in place and the sinks patch floats into precomputed datagrams.
 
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
@@ -72,21 +77,50 @@ def _stderr_warn(msg: str) -> None:
 
 
 # ---------------------------------------------------------------- frame clock
-class FrameResampler:
-    """Engine frames (increasing audio times) -> frames at ``fps`` on the audio clock."""
+SAMPLINGS = ("linear", "hold")
+"""How output frames are taken from the 100 Hz engine frames (see :class:`FrameResampler`)."""
 
-    def __init__(self, fps: float):
+
+class FrameResampler:
+    """Engine frames (increasing audio times) -> frames at ``fps`` on the audio clock.
+
+    ``sampling="linear"`` interpolates between the engine frames either side of an output
+    frame's time, so a frame waits for the engine frame after it (one engine hop of
+    latency). ``"hold"`` gives an output frame the latest engine frame at or before its
+    time (``step`` = engine frame spacing, s): it goes out as soon as that frame exists,
+    one hop sooner, showing the pose of up to one hop earlier (at 60 fps from 100 Hz:
+    0, 6.7 or 3.3 ms). Each output is ``(index, time, weights, pose_time)``, where
+    ``pose_time`` is the audio time of the pose the weights show (``time`` when
+    interpolated); latency is measured from it.
+    """
+
+    def __init__(self, fps: float, sampling: str = "linear", step: float | None = None):
         if not fps > 0 or not math.isfinite(fps):
             raise AnyTalkError(f"--fps must be a positive number, got {fps}")
+        if sampling not in SAMPLINGS:
+            raise AnyTalkError(f"frame sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+        if sampling == "hold" and not (step is not None and step > 0):
+            raise AnyTalkError("held frames need the engine frame spacing (step > 0 s)")
         self.fps = float(fps)
+        self.sampling = sampling
+        self.step = None if step is None else float(step)
         self.next_index = 0
         self._prev_t: float | None = None
         self._prev_w: np.ndarray | None = None
 
-    def feed(self, times: np.ndarray, weights: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
-        """Add engine frames; returns the output frames ``(index, time, weights)`` now due."""
+    def feed(self, times: np.ndarray, weights: np.ndarray) -> list[tuple[int, float, np.ndarray, float]]:
+        """Add engine frames; returns the output frames ``(index, time, weights, pose_time)`` now due."""
         out = []
-        for t, w in zip(np.asarray(times, dtype=np.float64).tolist(), np.asarray(weights, dtype=np.float32)):
+        ts = np.asarray(times, dtype=np.float64).tolist()
+        ws = np.asarray(weights, dtype=np.float32)
+        if self.sampling == "hold":
+            step = self.step
+            for t, w in zip(ts, ws):  # frames before t + step take this one (never copied:
+                while self.next_index / self.fps < t + step - 1e-9:  # post-processing does)
+                    out.append((self.next_index, self.next_index / self.fps, w, t))
+                    self.next_index += 1
+            return out
+        for t, w in zip(ts, ws):
             while self.next_index / self.fps <= t + 1e-9:
                 tj = self.next_index / self.fps
                 if self._prev_t is None or tj <= self._prev_t or t <= self._prev_t:
@@ -94,7 +128,7 @@ class FrameResampler:
                 else:
                     a = (tj - self._prev_t) / (t - self._prev_t)
                     wj = self._prev_w + (w - self._prev_w) * np.float32(a)
-                out.append((self.next_index, tj, wj))
+                out.append((self.next_index, tj, wj, tj))
                 self.next_index += 1
             self._prev_t, self._prev_w = float(t), w
         return out
@@ -290,21 +324,23 @@ def _resampler_ms(card, sample_rate: int, resampler: str) -> float:
 
 
 def latency_ms_for(card, sample_rate: int, frames_per_call: int, block_ms: float,
-                   resampler: str = "standard") -> float:
+                   resampler: str = "standard", sampling: str = "linear") -> float:
     """Algorithmic latency, ms, of a model card with these live settings: lookahead +
-    ``(frames_per_call - 1)`` hops of batching + one source block + one engine hop (an
-    output frame waits for the engine frame at or after its time) + the input
-    resampler's look-ahead at ``sample_rate``."""
+    ``(frames_per_call - 1)`` hops of batching + one source block + the input
+    resampler's look-ahead at ``sample_rate`` + one engine hop with ``linear`` frame
+    sampling (an output frame waits for the engine frame after its time; ``hold``
+    frames do not wait, see :class:`FrameResampler`)."""
     hop_ms = 1000.0 * card.hop / card.sample_rate
-    return (float(card.lookahead_ms) + (int(frames_per_call) - 1) * hop_ms + float(block_ms) + hop_ms
+    wait_ms = hop_ms if sampling == "linear" else 0.0
+    return (float(card.lookahead_ms) + (int(frames_per_call) - 1) * hop_ms + float(block_ms) + wait_ms
             + _resampler_ms(card, sample_rate, resampler))
 
 
-def algorithmic_latency_ms(engine, source: Source) -> float:
+def algorithmic_latency_ms(engine, source: Source, sampling: str = "linear") -> float:
     """Latency fixed by design, ms, of ``engine`` fed by ``source`` (see :func:`latency_ms_for`)."""
     block_ms = 1000.0 * getattr(source, "block", 0) / source.sample_rate
     return latency_ms_for(engine.card, source.sample_rate, int(getattr(engine, "frames_per_call", 1)),
-                          block_ms, getattr(engine, "resampler", "standard"))
+                          block_ms, getattr(engine, "resampler", "standard"), sampling)
 
 
 @dataclass(frozen=True)
@@ -321,6 +357,8 @@ class LivePlan:
     """Resulting algorithmic latency, ms."""
     budget_ms: float
     """The budget it was planned for, ms."""
+    sampling: str = "linear"
+    """Output frame sampling (``linear`` / ``hold``, see :class:`FrameResampler`)."""
 
     @property
     def fits(self) -> bool:
@@ -334,13 +372,16 @@ class LivePlan:
 
     def describe(self) -> str:
         """One line for the start-up message."""
+        frames = "held" if self.sampling == "hold" else "interpolated"
         return (f"{self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks, "
-                f"{self.resampler} resampler: algorithmic latency {self.algorithmic_ms:.1f} ms "
+                f"{self.resampler} resampler, {frames} output frames: "
+                f"algorithmic latency {self.algorithmic_ms:.1f} ms "
                 f"(budget {self.budget_ms:.0f} ms)")
 
 
 def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_ms: float | None = None,
-              resampler: str | None = None, budget_ms: float | None = None) -> LivePlan:
+              resampler: str | None = None, budget_ms: float | None = None,
+              sampling: str | None = None) -> LivePlan:
     """Choose live settings for a model card and input rate (see the module docstring).
 
     Given values are kept as they are; the others are chosen to fit ``budget_ms``
@@ -350,24 +391,31 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
     if frames_per_call is not None and int(frames_per_call) < 1:
         raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
+    if sampling is not None and sampling not in SAMPLINGS:
+        raise AnyTalkError(f"frame sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
     ks = [int(frames_per_call)] if frames_per_call is not None else list(range(card.frames_per_call, 0, -1))
     blocks = [float(block_ms)] if block_ms is not None else list(PLAN_BLOCKS_MS)
+    samplings = [sampling] if sampling is not None else list(SAMPLINGS)
     if int(sample_rate) == card.sample_rate:
         res_options = ["standard" if resampler is None else resampler]
     else:
         res_options = [resampler] if resampler is not None else list(PLAN_RESAMPLERS)
 
-    def plan(k: int, b: float, r: str) -> LivePlan:
-        return LivePlan(k, b, r, latency_ms_for(card, sample_rate, k, b, r), budget)
+    def plan(k: int, b: float, r: str, m: str) -> LivePlan:
+        return LivePlan(k, b, r, latency_ms_for(card, sample_rate, k, b, r, m), budget, m)
 
-    for k in ks:  # fewest graph calls, then the longest block, then the standard resampler
-        for b in blocks:
-            for r in res_options:
-                p = plan(k, b, r)
-                if p.fits:
-                    return p
+    # Fewest graph calls, then interpolated frames, then the longest block, then the
+    # standard resampler.
+    for k in ks:
+        for m in samplings:
+            for b in blocks:
+                for r in res_options:
+                    p = plan(k, b, r, m)
+                    if p.fits:
+                        return p
     k = ks[-1]
-    return min((plan(k, b, r) for r in res_options for b in blocks), key=lambda p: p.algorithmic_ms)
+    return min((plan(k, b, r, m) for m in samplings for r in res_options for b in blocks),
+               key=lambda p: p.algorithmic_ms)
 
 
 # ---------------------------------------------------------------- pipeline
@@ -378,12 +426,14 @@ class LivePipeline:
                  post: PostConfig | None = None, reconnect: bool = False,
                  reconnect_timeout: float | None = 30.0, late_margin_ms: float = 50.0,
                  warn: Warn = _stderr_warn,
-                 on_frame: Callable[[Frame, float], None] | None = None):
+                 on_frame: Callable[[Frame, float], None] | None = None,
+                 sampling: str = "linear"):
         self.source = source
         self.engine = engine
         self.sinks = list(sinks)
         self.fps = float(fps)
-        self.resampler = FrameResampler(fps)
+        card = engine.card
+        self.resampler = FrameResampler(fps, sampling, step=card.hop / card.sample_rate)
         self.model_names = list(engine.card.shape_names)
         self.names, self._cols = frame_layout(self.model_names)
         for sink in self.sinks:  # may refuse the layout (AnyTalkError) before anything starts
@@ -396,7 +446,7 @@ class LivePipeline:
         self.reconnect_timeout = reconnect_timeout
         self.warn = warn
         self.on_frame = on_frame
-        self.stats = LiveStats(fps=self.fps, algorithmic_ms=algorithmic_latency_ms(engine, source),
+        self.stats = LiveStats(fps=self.fps, algorithmic_ms=algorithmic_latency_ms(engine, source, sampling),
                                late_margin_ms=late_margin_ms, sample_rate=source.sample_rate)
         # The gate may look as far ahead as the model does (that audio is already in).
         self.stats.pending_s = self._pending_s()
@@ -421,14 +471,14 @@ class LivePipeline:
             weights[:, self._missing] = 0.0
         stats, sinks, post, meter = self.stats, self.sinks, self.post, self.meter
         late_ms = stats.algorithmic_ms + stats.late_margin_ms
-        for j, t, w in self.resampler.feed(times, weights):
+        for j, t, w, pose_t in self.resampler.feed(times, weights):
             w = post.process(t, w, meter.level(t - 0.01, t + self._gate_ahead))
-            frame = Frame(j, t, w)
+            frame = Frame(j, t, w, pose_t)
             for sink in sinks:
                 sink.send(frame)
             sent = time.monotonic()
             stats.frames += 1
-            captured = self.clock.wall_of(t)
+            captured = self.clock.wall_of(pose_t)  # from the sample whose pose is shown
             if captured is not None:
                 lat = 1000.0 * (sent - captured)
                 stats.latencies_ms.append(lat)
@@ -632,7 +682,7 @@ class LatencyProbe:
     def on_frame(self, frame: Frame, sent: float) -> None:
         """``on_frame`` hook: remember the capture time of the frame's sample."""
         if self._clock is not None:
-            c = self._clock.wall_of(frame.time)
+            c = self._clock.wall_of(frame.pose_time)
             if c is not None:
                 self.captured[frame.index] = c
 
@@ -654,7 +704,8 @@ class LatencyProbe:
 
 
 def measure_latency(source: Source, engine, fps: float = 60.0, duration: float | None = None,
-                    post: PostConfig | None = None, extra_sinks: Sequence[Sink] = ()) -> dict:
+                    post: PostConfig | None = None, extra_sinks: Sequence[Sink] = (),
+                    sampling: str = "linear") -> dict:
     """Run ``source`` through the pipeline into a loopback Live Link receiver.
 
     Returns the run summary plus ``p50_ms``/``p95_ms``/``p99_ms`` of capture-to-arrival
@@ -668,7 +719,7 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
     try:
         sink = LiveLinkSink("127.0.0.1", probe.port, fps=fps, subject="latency-probe")
         pipe = LivePipeline(source, engine, [sink, *extra_sinks], fps=fps, post=post,
-                            on_frame=probe.on_frame)
+                            on_frame=probe.on_frame, sampling=sampling)
         probe.attach(pipe)
         stats = pipe.run(duration=duration)
         time.sleep(0.05)  # let the last datagrams land

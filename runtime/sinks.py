@@ -93,6 +93,13 @@ class Frame:
     index: int
     time: float
     weights: np.ndarray
+    shown_time: float | None = None
+    """Audio time of the pose the weights show, when it is not ``time`` (held frames)."""
+
+    @property
+    def pose_time(self) -> float:
+        """Audio time of the pose the weights show (latency is measured from it)."""
+        return self.time if self.shown_time is None else self.shown_time
 
 
 def arkit_vector(names: Sequence[str], weights: np.ndarray) -> np.ndarray:

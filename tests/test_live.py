@@ -13,6 +13,7 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 
 from anytalk_rt.arkit import ARKIT_52
+from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.runtime.live import FrameResampler, LivePipeline, measure_latency
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
@@ -49,11 +50,39 @@ def test_frame_resampler_interpolates_on_audio_time_without_skipping():
     fr = FrameResampler(60)
     for a in range(0, 200, 7):  # any chunking
         out += fr.feed(times[a:a + 7], ramp[a:a + 7])
-    idx = [j for j, _, _ in out]
+    idx = [j for j, _, _, _ in out]
     assert idx == list(range(len(idx))) and len(idx) == int(1.99 * 60) + 1
-    t = np.array([tj for _, tj, _ in out])
+    t = np.array([tj for _, tj, _, _ in out])
     np.testing.assert_allclose(t, np.arange(len(idx)) / 60)
-    np.testing.assert_allclose(np.stack([w for _, _, w in out])[:, 0], t, atol=1e-6)
+    np.testing.assert_allclose(np.stack([w for _, _, w, _ in out])[:, 0], t, atol=1e-6)
+    assert all(pose == tj for _, tj, _, pose in out)  # interpolated: the pose is the frame's time
+
+
+def test_frame_resampler_hold_sends_each_frame_with_the_latest_engine_frame():
+    """Held frames: no index skipped, each takes the latest engine frame at or before its
+    time (at most one engine hop older), and goes out with that engine frame, not the next."""
+    step = 0.01
+    times = np.arange(200) * step
+    ramp = np.stack([times, 1 - times], axis=1).astype(np.float32)
+    fr = FrameResampler(60, "hold", step=step)
+    out, due_with = [], []
+    for i in range(200):  # one engine frame at a time, as a live run may deliver them
+        got = fr.feed(times[i:i + 1], ramp[i:i + 1])
+        out += got
+        due_with += [i] * len(got)
+    idx = [j for j, _, _, _ in out]
+    assert idx == list(range(len(idx))) and len(idx) == int(2.0 * 60)  # frames up to 1.99 + step
+    t = np.array([tj for _, tj, _, _ in out])
+    pose = np.array([p for _, _, _, p in out])
+    np.testing.assert_allclose(t, np.arange(len(idx)) / 60)
+    np.testing.assert_allclose(pose, np.floor(t / step + 1e-6) * step, atol=1e-9)
+    assert np.all(t - pose >= -1e-9) and np.all(t - pose < step)
+    np.testing.assert_allclose(np.stack([w for _, _, w, _ in out])[:, 0], pose, atol=1e-6)
+    np.testing.assert_array_equal(np.array(due_with), np.round(pose / step).astype(int))
+    with pytest.raises(AnyTalkError, match="step"):
+        FrameResampler(60, "hold")
+    with pytest.raises(AnyTalkError, match="frame sampling"):
+        FrameResampler(60, "cubic")
 
 
 def test_wav_source_is_paced_in_real_time_and_loops(tmp_path):

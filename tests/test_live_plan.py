@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.modelcard import ModelCard
 from anytalk_rt.runtime.live import (LivePipeline, algorithmic_latency_ms, latency_budget_ms,
                                      latency_ms_for, measure_latency, plan_live)
@@ -33,36 +34,63 @@ def _card(lookahead_ms: int, frames_per_call: int = 4) -> ModelCard:
                                output_delay_frames=la - 1, frames_per_call=frames_per_call)
 
 
-@pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
-    (60, 48000, 3, 8.0, "low-delay", 99.29),  # the default model: 3 hops fit with 8 ms blocks
-    (60, 44100, 3, 8.0, "low-delay", 99.28),
-    (60, 16000, 3, 10.0, "standard", 100.0),  # no resampler: 10 ms blocks fit exactly
-    (70, 48000, 2, 8.0, "low-delay", 99.29),  # 2 hops with 10 ms blocks would be 103 ms
-    (20, 48000, 1, 8.0, "low-delay", 39.29),  # low latency: 10 ms blocks would be 43 ms
-    (20, 44100, 1, 8.0, "low-delay", 39.28),
-    (20, 16000, 1, 10.0, "standard", 40.0),
-    (20, 8000, 1, 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only 5 ms blocks fit
+# Held output frames do not wait for the next engine frame, which buys one more hop per
+# call in the same latency; the planner takes it (fewest graph calls first).
+@pytest.mark.parametrize("lookahead,sr,k,sampling,block,res,alg", [
+    (60, 48000, 4, "hold", 8.0, "low-delay", 99.29),  # the default model
+    (60, 44100, 4, "hold", 8.0, "low-delay", 99.28),
+    (60, 16000, 4, "hold", 10.0, "standard", 100.0),  # no resampler: 10 ms blocks fit exactly
+    (70, 48000, 3, "hold", 8.0, "low-delay", 99.29),
+    (20, 48000, 2, "hold", 8.0, "low-delay", 39.29),  # low latency: every other hop
+    (20, 44100, 2, "hold", 8.0, "low-delay", 39.28),
+    (20, 16000, 2, "hold", 10.0, "standard", 40.0),
+    (20, 8000, 2, "hold", 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only 5 ms blocks fit
 ])
-def test_plan_from_card(lookahead, sr, k, block, res, alg):
+def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
     card = _card(lookahead)
     plan = plan_live(card, sr)
-    assert (plan.frames_per_call, plan.block_ms, plan.resampler) == (k, block, res)
+    assert (plan.frames_per_call, plan.sampling, plan.block_ms, plan.resampler) == (k, sampling, block, res)
     assert plan.algorithmic_ms == pytest.approx(alg, abs=0.01) and plan.fits
     assert plan.budget_ms == latency_budget_ms(card) == min(100.0, 2 * lookahead)
-    assert plan.algorithmic_ms == pytest.approx(latency_ms_for(card, sr, k, block, res))
+    assert plan.algorithmic_ms == pytest.approx(latency_ms_for(card, sr, k, block, res, sampling))
+
+
+@pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
+    (60, 48000, 3, 8.0, "low-delay", 99.29),  # 3 hops fit with 8 ms blocks
+    (60, 16000, 3, 10.0, "standard", 100.0),
+    (70, 48000, 2, 8.0, "low-delay", 99.29),  # 2 hops with 10 ms blocks would be 103 ms
+    (20, 48000, 1, 8.0, "low-delay", 39.29),  # 10 ms blocks would be 43 ms
+    (20, 8000, 1, 5.0, "low-delay", 37.69),
+])
+def test_plan_with_interpolated_frames(lookahead, sr, k, block, res, alg):
+    """``--frame-sampling linear`` keeps interpolation: one engine hop more per frame."""
+    card = _card(lookahead)
+    plan = plan_live(card, sr, sampling="linear")
+    assert (plan.frames_per_call, plan.sampling, plan.block_ms, plan.resampler) == (k, "linear", block, res)
+    assert plan.algorithmic_ms == pytest.approx(alg, abs=0.01) and plan.fits
+    hop_ms = 1000.0 * card.hop / card.sample_rate
+    assert latency_ms_for(card, sr, k, block, res, "linear") == pytest.approx(
+        latency_ms_for(card, sr, k, block, res, "hold") + hop_ms)
 
 
 def test_plan_keeps_given_values_and_reports_misses():
     card = _card(60)
-    p = plan_live(card, 48000, frames_per_call=4)  # 4 x 10 ms does not fit: shorter blocks, then...
+    p = plan_live(card, 48000, frames_per_call=4, sampling="linear")  # does not fit: lowest latency
     assert p.frames_per_call == 4 and not p.fits and p.block_ms == 5.0 and p.resampler == "low-delay"
     p = plan_live(card, 48000, block_ms=5.0, resampler="standard")
-    assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 3  # 98 ms
+    assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 4  # 98 ms held
     assert plan_live(_card(60, frames_per_call=1), 48000).frames_per_call == 1  # never above the card
     assert "99.3 ms" in plan_live(card, 48000).describe()
-    # the order of preference: more frames per call beats a longer block beats the resampler
+    assert "held output frames" in plan_live(card, 48000).describe()
+    # the order of preference: more frames per call beats interpolation beats a longer
+    # block beats the resampler
     p = plan_live(card, 48000, frames_per_call=2)
-    assert (p.block_ms, p.resampler) == (10.0, "standard") and p.algorithmic_ms == pytest.approx(93.17, abs=0.01)
+    assert (p.sampling, p.block_ms, p.resampler) == ("linear", 10.0, "standard")
+    assert p.algorithmic_ms == pytest.approx(93.17, abs=0.01)
+    p = plan_live(card, 48000, frames_per_call=3)
+    assert (p.sampling, p.block_ms, p.resampler) == ("linear", 8.0, "low-delay")
+    with pytest.raises(AnyTalkError, match="frame sampling"):
+        plan_live(card, 48000, sampling="nearest")
 
 
 def test_plan_applies_to_engine_and_source(exported_model, tmp_path):
@@ -126,6 +154,29 @@ def test_batched_live_run_matches_offline(exported_model, tmp_path, k, block_ms)
     np.testing.assert_allclose(live, weights[:, order], atol=2e-5)
 
 
+def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
+    """Held frames (the default plan's): every frame is sent, each equal to the offline
+    100 Hz engine frame at or before its time."""
+    from anytalk_rt.arkit import LLF_SHAPE_ORDER
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "h.wav", 1.2, sr=48000)
+    engine = StreamingEngine(exported_model, frames_per_call=4)
+    src = WavSource(wav, speed=0, block_ms=8.0)
+    rec = tmp_path / "rec.csv"
+    stats = LivePipeline(src, engine, [CsvRecorder(str(rec), 60)], fps=60, post=OFF, sampling="hold").run()
+    n = int(np.ceil(1.2 * 60))
+    assert stats.error is None and stats.frames == n and stats.drift_frames() == 0
+    audio, sr = read_audio(wav)
+    offline = StreamingEngine(exported_model).frames(to_mono(audio), sr)
+    rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
+    live = np.array([[float(v) for v in r[2:54]] for r in rows])
+    order = [list(engine.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
+    held = np.minimum(np.floor(np.arange(n) * 100 / 60 + 1e-6).astype(int), len(offline.weights) - 1)
+    np.testing.assert_allclose(live, offline.weights[held][:, order], atol=2e-5)
+
+
 def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
     """Real-time run with 5 ms blocks: measured latency tracks the algorithmic bound
     (the median below it; generous p99 margin for a loaded machine)."""
@@ -141,16 +192,41 @@ def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
     assert 0 <= out["cpu_percent_probe"] <= out["cpu_percent"]
 
 
+def test_held_frames_latency_counts_from_the_pose_shown(exported_model, tmp_path):
+    """With held frames latency is measured from the sample whose pose is shown (up to a
+    hop before the frame's time), so the default plan's bound is still checked honestly."""
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "m.wav", 1.5, sr=48000)
+    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    plan = plan_live(engine.card, src.sample_rate, frames_per_call=2, block_ms=5.0, sampling="hold")
+    plan.apply(engine, src)
+    out = measure_latency(src, engine, fps=60, sampling=plan.sampling)
+    assert out["algorithmic_ms"] == pytest.approx(plan.algorithmic_ms, abs=0.01)
+    assert out["measured_frames"] == out["frames"] == 90
+    # The engine frame is out (lookahead + block + batching) after its pose's sample; a
+    # measurement from the nominal frame time would read up to 6.7 ms less.
+    assert out["p50_ms"] >= engine.card.lookahead_ms
+    assert out["p50_ms"] <= out["algorithmic_ms"] + 5
+    assert out["p99_ms"] < out["algorithmic_ms"] + 100
+
+
 def test_cli_live_prints_the_plan(exported_model, tmp_path):
     wav = write_test_wav(tmp_path / "c.wav", 0.5, sr=48000)
     p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(wav), "--speed", "0",
                         "--model", str(exported_model), "--frames-per-call", "2", "--block-ms", "5",
                         "--osc", "127.0.0.1:9", "--json"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    assert "2 frame(s) per call, 5 ms blocks" in p.stderr
+    # 2 hops fit with interpolated frames, which the planner prefers for a given K
+    assert "2 frame(s) per call, 5 ms blocks" in p.stderr and "interpolated output frames" in p.stderr
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["frames"] == 30
     bad = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(wav),
                           "--model", str(exported_model), "--block-ms", "0"], capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error:")
+    lin = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(wav), "--speed", "0",
+                          "--model", str(exported_model), "--frame-sampling", "hold",
+                          "--osc", "127.0.0.1:9", "--json"], capture_output=True, text=True, timeout=60)
+    assert lin.returncode == 0, lin.stderr
+    assert "held output frames" in lin.stderr and json.loads(lin.stdout.strip().splitlines()[-1])["frames"] == 30
