@@ -108,15 +108,24 @@ class FrameResampler:
         self._prev_t: float | None = None
         self._prev_w: np.ndarray | None = None
 
-    def feed(self, times: np.ndarray, weights: np.ndarray) -> list[tuple[int, float, np.ndarray, float]]:
-        """Add engine frames; returns the output frames ``(index, time, weights, pose_time)`` now due."""
+    def feed(self, times: np.ndarray, weights: np.ndarray,
+             end: float | None = None) -> list[tuple[int, float, np.ndarray, float]]:
+        """Add engine frames; returns the output frames ``(index, time, weights, pose_time)`` now due.
+
+        ``end`` (s): the end of the audio, when these are the stream's last frames. Held
+        frames stop before it (``ceil(duration x fps)`` frames in all, as interpolated
+        frames and ``wav2csv``); the last engine frame would otherwise cover a hop past it.
+        """
         out = []
         ts = np.asarray(times, dtype=np.float64).tolist()
         ws = np.asarray(weights, dtype=np.float32)
         if self.sampling == "hold":
             step = self.step
             for t, w in zip(ts, ws):  # frames before t + step take this one (never copied:
-                while self.next_index / self.fps < t + step - 1e-9:  # post-processing does)
+                stop = t + step - 1e-9  # post-processing does)
+                if end is not None:
+                    stop = min(stop, end - 1e-9)
+                while self.next_index / self.fps < stop:
                     out.append((self.next_index, self.next_index / self.fps, w, t))
                     self.next_index += 1
             return out
@@ -462,7 +471,7 @@ class LivePipeline:
                                     getattr(self.engine, "resampler", "standard")) / 1000.0
 
     # -- frames
-    def _emit(self, result) -> None:
+    def _emit(self, result, end: float | None = None) -> None:
         times, weights = _engine_frames(result)
         if len(times) == 0:
             return
@@ -471,7 +480,7 @@ class LivePipeline:
             weights[:, self._missing] = 0.0
         stats, sinks, post, meter = self.stats, self.sinks, self.post, self.meter
         late_ms = stats.algorithmic_ms + stats.late_margin_ms
-        for j, t, w, pose_t in self.resampler.feed(times, weights):
+        for j, t, w, pose_t in self.resampler.feed(times, weights, end):
             w = post.process(t, w, meter.level(t - 0.01, t + self._gate_ahead))
             frame = Frame(j, t, w, pose_t)
             for sink in sinks:
@@ -535,7 +544,7 @@ class LivePipeline:
             blk = ring.read()
             if blk is None:
                 if src.finished and ring.available == 0:
-                    self._emit(self.engine.flush())
+                    self._emit(self.engine.flush(), end=self.stats.audio_seconds)
                     self.stats.flushed = True
                     self.stats.finished_reason = "end of input"
                     break

@@ -176,6 +176,15 @@ def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
     held = np.minimum(np.floor(np.arange(n) * 100 / 60 + 1e-6).astype(int), len(offline.weights) - 1)
     np.testing.assert_allclose(live, offline.weights[held][:, order], atol=2e-5)
 
+    # A length whose last engine frame covers a 60 fps frame past the end: still
+    # ceil(duration x fps) frames, as wav2csv writes.
+    n_samples = 23120  # 0.48167 s: 49 engine frames reach 0.49 s, 28.9 -> 29 output frames
+    short = write_test_wav(tmp_path / "short.wav", (n_samples + 0.5) / 48000, sr=48000)
+    assert read_audio(short)[0].shape[0] == n_samples
+    stats = LivePipeline(WavSource(short, speed=0, block_ms=8.0), StreamingEngine(exported_model, frames_per_call=4),
+                         [], fps=60, post=OFF, sampling="hold").run()
+    assert stats.frames == int(np.ceil(n_samples / 48000 * 60)) == 29
+
 
 def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
     """Real-time run with 5 ms blocks: measured latency tracks the algorithmic bound
