@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
                      help="model frames per inference call: more saves CPU and adds (K-1) x 10 ms")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
-                     help="audio block length in ms (10 or 5; shorter = lower latency, more wake-ups)")
+                     help="audio block length in ms (10, 8 or 5; shorter = lower latency, more wake-ups)")
     lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                      help="input resampler when the input rate is not the model's: standard "
                           "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")
