@@ -70,6 +70,17 @@
 #       (round 9: 0.798), and a 50-shape retarget from it reaches closure 87% (93% with
 #       the fit's seal cue at 48) where round 9's passes (95.4% / 95.3% / 98.3%).
 #       Reproduce: SEAL=12 JERK=12 JERK_MODE=excess STILL=15 SMOOTH_W_SIGMA=1 SMOOTH_W_HW=2
+#     round 15a: round 14 with OPEN 3, EPOCHS 30 (23 min):    93.6% / 95.6% / 97.7% / 1.11x
+#     round 15b: round 14 with EPOCHS 36 (26 min):             96.3% / 92.8% / 98.1% / 0.98x
+#     round 16a: no FIRs (SMOOTH_SIGMA 0 SMOOTH_HW 0), JERK 20 excess, STILL 15, EPOCHS 30:
+#                                                              67.3% / 87.0% / 99.4% / 1.24x
+#       (a jerk penalty alone flattens the motion: the fixed FIRs are the better smoother)
+#     round 16b: round 14 with a 2.2x wider body (channels 96, expand 192, via --config;
+#       27 epochs in the 29-minute budget):                   96.7% / 93.0% / 97.5% / 1.01x
+#   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
+#   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
+#   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
+#   held-out voices alone would not close the gap)
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
 #   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
 #   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
