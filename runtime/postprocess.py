@@ -139,16 +139,18 @@ class LevelMeter:
         self._first_hop = 0  # index of _levels[0]
         self._keep = int(keep_s / self.hop_s)
 
-    def _add(self, mean_square: np.ndarray) -> None:
-        db = 10.0 * np.log10(np.maximum(mean_square, 1e-12))  # -120 dB floor
-        self._levels.extend(db.tolist())
+    def _add(self, hop: np.ndarray) -> None:
+        # A dot product and math.log10 per 10 ms hop: after a sleep each distinct numpy
+        # function costs tens of microseconds the first time, a repeated one ~1 us.
+        ms = float(np.dot(hop, hop)) / self.hop
+        self._levels.append(10.0 * math.log10(ms) if ms > 1e-12 else -120.0)
 
     def push(self, mono: np.ndarray) -> None:
         """Add samples (continuing the stream), any length.
 
-        One pass per call whatever the length (live reads span several hops and rarely
-        start on a hop boundary): the unfinished hop left by the previous call is
-        completed first, the whole hops in between are reduced in one ``einsum``.
+        Live reads span several hops and rarely start on a hop boundary: the unfinished
+        hop left by the previous call is completed first, then every whole hop is read
+        in place (no copies), and the tail is kept for the next call.
         """
         mono = np.asarray(mono, dtype=np.float32).reshape(-1)
         hop, n, pos = self.hop, len(mono), 0
@@ -159,14 +161,11 @@ class LevelMeter:
             pos = take
             if self._n_pending < hop:
                 return
-            x = self._pending.astype(np.float64)
-            self._add(np.array([np.dot(x, x) / hop]))
+            self._add(self._pending)
             self._n_pending = 0
-        m = (n - pos) // hop
-        if m:
-            hops = mono[pos:pos + m * hop].reshape(m, hop).astype(np.float64)
-            self._add(np.einsum("ij,ij->i", hops, hops) / hop)
-            pos += m * hop
+        while pos + hop <= n:
+            self._add(mono[pos:pos + hop])
+            pos += hop
         if pos < n:
             self._pending[:n - pos] = mono[pos:]
             self._n_pending = n - pos
