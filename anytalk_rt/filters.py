@@ -36,14 +36,17 @@ def gaussian_filter_time(weights: np.ndarray, sigma: float) -> np.ndarray:
     return np.clip(sm, 0.0, 1.0).astype(out_dtype)
 
 
-def blink_ramp(t: np.ndarray | float, s: float, d: float) -> np.ndarray:
+def blink_ramp(t: np.ndarray | float, s: float, d: float) -> np.ndarray | float:
     """The paper's triangular blink weight at time(s) ``t`` for a blink starting at ``s``
     lasting ``d`` (same unit as ``t``, e.g. seconds or frames).
 
     ``w = (t-s)/d`` for ``s <= t < s+d/2``, ``(d-t+s)/d`` for ``s+d/2 <= t < s+d``, else 0.
+    A plain ``float`` ``t`` gives a float, without numpy (the live path, once per frame).
     """
     if not d > 0:
         raise AnyTalkError(f"blink duration must be > 0, got {d}")
+    if type(t) is float:
+        return (t - s) / d if s <= t < s + d / 2 else (d - t + s) / d if s + d / 2 <= t < s + d else 0.0
     t = np.asarray(t, dtype=np.float64)
     up = (t >= s) & (t < s + d / 2)
     down = (t >= s + d / 2) & (t < s + d)

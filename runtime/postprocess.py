@@ -266,7 +266,7 @@ class ClosureSmoother:
         self._coef = np.zeros(len(canon), dtype=np.float32)
         # Per-shape step fractions for falling / rising weights (1 = follow at once),
         # rebuilt when the frame spacing changes.
-        self._by_dir: tuple[float, np.ndarray, np.ndarray] = (-1.0, self._coef, self._coef)
+        self._by_dir: tuple[float, np.ndarray, np.ndarray] | None = None
 
     def step(self, w: np.ndarray, dt: float) -> np.ndarray:
         """Smooth one frame ``w`` (N,) taken ``dt`` seconds after the previous one."""
@@ -274,7 +274,7 @@ class ClosureSmoother:
         if self._state is None or self.tau == 0:
             self._state = w.copy()
             return self._state.copy()
-        if self._by_dir[0] != dt:  # frames are evenly spaced: cache exp()
+        if self._by_dir is None or self._by_dir[0] != dt:  # frames are evenly spaced: cache exp()
             alpha = np.float32(1.0 - math.exp(-dt / self.tau))
             self._by_dir = (dt, np.where(self._fast_down, np.float32(1.0), alpha).astype(np.float32),
                             np.where(self._fast_up, np.float32(1.0), alpha).astype(np.float32))
@@ -314,10 +314,7 @@ class BlinkGenerator:
         if t >= self._start + self.duration:  # schedule the next one after this ends
             self._start = self._start + self.duration + float(self.rng.uniform(*self.interval))
             self.count += 1
-        # blink_ramp's triangle on a scalar (no numpy temporaries per frame).
-        x, d = t - self._start, self.duration
-        ramp = x / d if 0.0 <= x < d / 2 else (d - x) / d if d / 2 <= x < d else 0.0
-        return min(1.0, self.peak * ramp)
+        return min(1.0, self.peak * blink_ramp(float(t), self._start, self.duration))
 
 
 # ---------------------------------------------------------------- the chain

@@ -158,6 +158,9 @@ def test_blink_ramp_is_the_papers_triangle():
     assert v.max() == pytest.approx(0.5, abs=0.01)  # the formula's apex at s + d/2
     gaps = np.diff(t[starts])
     assert np.all(gaps >= 2.0 + 0.3 - 0.01) and np.all(gaps <= 6.0 + 0.3 + 0.01)
+    # the live path's scalar form is the same triangle, edges included
+    for x in (s - 0.01, s, s + 0.1, s + 0.15, s + 0.2, s + 0.3, s + 0.31):
+        assert blink_ramp(float(x), s, 0.3) == pytest.approx(float(blink_ramp(np.array([x]), s, 0.3)[0]))
     again = BlinkGenerator(seed=7, interval=(2.0, 6.0), duration=0.3, peak=1.0)
     np.testing.assert_array_equal(v, [again.value(x) for x in t])  # seeded
     full = BlinkGenerator(seed=7, interval=(2.0, 6.0), duration=0.3, peak=2.0)
