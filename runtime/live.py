@@ -81,6 +81,11 @@ SAMPLINGS = ("linear", "hold")
 """How output frames are taken from the 100 Hz engine frames (see :class:`FrameResampler`)."""
 
 
+def _check_sampling(sampling: str) -> None:
+    if sampling not in SAMPLINGS:
+        raise AnyTalkError(f"frame sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+
+
 class FrameResampler:
     """Engine frames (increasing audio times) -> frames at ``fps`` on the audio clock.
 
@@ -97,8 +102,7 @@ class FrameResampler:
     def __init__(self, fps: float, sampling: str = "linear", step: float | None = None):
         if not fps > 0 or not math.isfinite(fps):
             raise AnyTalkError(f"--fps must be a positive number, got {fps}")
-        if sampling not in SAMPLINGS:
-            raise AnyTalkError(f"frame sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+        _check_sampling(sampling)
         if sampling == "hold" and not (step is not None and step > 0):
             raise AnyTalkError("held frames need the engine frame spacing (step > 0 s)")
         self.fps = float(fps)
@@ -121,8 +125,10 @@ class FrameResampler:
         ws = np.asarray(weights, dtype=np.float32)
         if self.sampling == "hold":
             step = self.step
-            for t, w in zip(ts, ws):  # frames before t + step take this one (never copied:
-                stop = t + step - 1e-9  # post-processing does)
+            # Frames before t + step take this engine frame's weights as they are (shared,
+            # not copied: post-processing writes into a copy of its own).
+            for t, w in zip(ts, ws):
+                stop = t + step - 1e-9
                 if end is not None:
                     stop = min(stop, end - 1e-9)
                 while self.next_index / self.fps < stop:
@@ -400,8 +406,8 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
     if frames_per_call is not None and int(frames_per_call) < 1:
         raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
-    if sampling is not None and sampling not in SAMPLINGS:
-        raise AnyTalkError(f"frame sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+    if sampling is not None:
+        _check_sampling(sampling)
     ks = [int(frames_per_call)] if frames_per_call is not None else list(range(card.frames_per_call, 0, -1))
     blocks = [float(block_ms)] if block_ms is not None else list(PLAN_BLOCKS_MS)
     samplings = [sampling] if sampling is not None else list(SAMPLINGS)
