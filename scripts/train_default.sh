@@ -77,6 +77,9 @@
 #       (a jerk penalty alone flattens the motion: the fixed FIRs are the better smoother)
 #     round 16b: round 14 with a 2.2x wider body (channels 96, expand 192, via --config;
 #       27 epochs in the 29-minute budget):                   96.7% / 93.0% / 97.5% / 1.01x
+#     round 17a: SMOOTH_SIGMA 1 SMOOTH_HW 2, weight FIR, SEAL 12, OPEN 2.5, JERK 20 excess,
+#       STILL 15, EPOCHS 30:                                   95.1% / 92.2% / 98.2% / 1.03x
+#     round 17b: as 17a without the weight FIR:               94.1% / 92.2% / 98.8% / 1.24x
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
