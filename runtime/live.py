@@ -42,7 +42,7 @@ expressions) carry its own shapes in its own order. Each sink is told which by
 Cost is kept small (the live budget is a few % of one core): the consumer sleeps on the
 ring until the samples the engine's next graph call needs have arrived
 (:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes once
-per graph call, not once per audio block; the level meter takes one pass per read, the
+per graph call, not once per audio block; the level meter is a dot product per 10 ms hop, the
 post-processing works in place and the sinks patch floats into precomputed datagrams.
 
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
