@@ -20,7 +20,7 @@ apart from the measured values. With held output frames
 (:class:`anytalk_rt.runtime.live.FrameResampler`) latency is measured from the sample
 whose pose a frame shows, not from the frame's nominal time.
 The settings are those ``anytalk-rt live`` would choose
-(:func:`anytalk_rt.runtime.live.plan_live`: frames per call, output frame sampling,
+(:func:`anytalk_rt.runtime.live.plan_live`: least frames per call, output frame sampling,
 block length and resampler from the model card) unless given; they are reported as
 ``frames_per_call``, ``frame_sampling``, ``block_ms``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
 (CPU <= 5% of a core, p99 <= algorithmic + 20 ms, algorithmic within the budget).

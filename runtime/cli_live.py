@@ -49,16 +49,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "latency plan", "By default chosen from the model card: the cheapest settings whose "
         "algorithmic latency fits min(100 ms, 2 x lookahead); printed at start-up.")
     lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
-                     help="model frames per inference call: more saves CPU and adds (K-1) x 10 ms")
+                     help="least model frames per inference call (default 1: one call per audio "
+                          "block); K > 1 adds (K-1) x 10 ms and only saves CPU with short blocks")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
-                     help="audio block length in ms (10, 8 or 5; shorter = lower latency, more wake-ups)")
+                     help="audio block length in ms (default: the longest that fits, e.g. 38 ms; "
+                          "shorter = lower latency, more wake-ups)")
     lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                      help="input resampler when the input rate is not the model's: standard "
                           "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")
     lat.add_argument("--frame-sampling", choices=("auto", "linear", "hold"), default="auto",
                      help="output frames from the 100 Hz model frames: linear (interpolated, waits "
                           "10 ms for the next model frame) or hold (the latest model frame, up to "
-                          "10 ms old, sent at once); auto: hold only where it saves a model call")
+                          "10 ms old, sent at once); auto: hold where it allows longer blocks")
 
     out = parser.add_argument_group("outputs")
     out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],

@@ -37,6 +37,8 @@ from .models import resolve_model
 
 #: Most frames one graph call processes (bounds memory on long offline files).
 MAX_CALL_FRAMES = 2048
+#: Longest call (hops) run through preallocated IO bindings (live pushes are far shorter).
+MAX_BOUND_FRAMES = 32
 #: Input resampler designs (names of :data:`anytalk_rt.runtime.resample.PROFILES`; kept
 #: here so that importing the engine does not import the resampler).
 RESAMPLERS = ("standard", "low-delay")
@@ -144,14 +146,16 @@ def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
 class _GraphStream:
     """One stream through the graph: states, pending samples, frame counters.
 
-    States live in two preallocated sets that the calls ping-pong between. Calls of
-    exactly ``call_frames`` hops (every streaming call) go through two onnxruntime IO
-    bindings made once per stream: the inputs (``pcm`` and the states of one set) and
-    the outputs (``feat``, ``weights`` and the states of the other set) are bound to
-    :class:`onnxruntime.OrtValue` views of these numpy buffers, so a call converts and
-    allocates nothing (about 20% less time per call than :meth:`InferenceSession.run`
-    between sleeps, measured). Calls of other sizes (offline clips, flush, a push that
-    completed more hops) use ``run`` on the same buffers.
+    States live in two preallocated sets that the calls ping-pong between. A streaming
+    push runs every whole hop it completed in *one* graph call (one call per wake-up of
+    the live loop, however long the audio block). Calls of up to
+    :data:`MAX_BOUND_FRAMES` hops go through onnxruntime IO bindings, two per call size
+    (state set 0 -> 1 and 1 -> 0), made the first time that size is run: the inputs
+    (``pcm`` and the states of one set) and the outputs (``feat``, ``weights`` and the
+    states of the other set) are bound to :class:`onnxruntime.OrtValue` views of numpy
+    buffers, so a call converts and allocates nothing (about 20% less time per call
+    than :meth:`InferenceSession.run` between sleeps, measured). Longer calls (offline
+    clips, a large flush) use ``run`` on the same state buffers.
     """
 
     def __init__(self, session, card: ModelCard, call_frames: int = 1, bind: bool = True):
@@ -168,44 +172,63 @@ class _GraphStream:
         self.n_in = 0  # model-rate samples received
         self.n_body = 0  # body frames computed so far (output frame = body frame - delay)
         self._step = card.hop / card.sample_rate
-        self._bindings = self._bind() if bind else None
+        self._bound: dict[int, tuple] = {}  # call size (hops) -> (pcm, feat, weights, bindings)
+        self._state_values = self._wrap_states() if bind else None
 
-    def _bind(self):
-        """Two IO bindings (state set 0 -> 1 and 1 -> 0) for calls of ``k`` hops, or None
-        where the session does not offer them (any failure: plain ``run`` is used)."""
+    def _wrap_states(self):
+        """OrtValue views of both state sets (shared by every call size's bindings), or
+        None where this onnxruntime has no IO binding (plain ``run`` is used then)."""
         try:
             from onnxruntime import OrtValue
 
-            k, card = self.k, self.card
-            self._pcm = np.zeros((1, k * card.hop), np.float32)
-            self._w = np.zeros((1, k, card.n_shapes), np.float32)
-            self._f = np.zeros((1, k, 14, 2), np.float32)
+            if not hasattr(self.session, "io_binding"):
+                return None
+            return [{n: OrtValue.ortvalue_from_numpy(a) for n, a in st.items()} for st in self._sets]
+        except Exception:  # an onnxruntime without OrtValue, or a wrapped session
+            return None
+
+    def _binding(self, n: int):
+        """The bound buffers and two IO bindings for calls of ``n`` hops (made once), or None."""
+        rec = self._bound.get(n)
+        if rec is not None or self._state_values is None or n > MAX_BOUND_FRAMES:
+            return rec
+        try:
+            from onnxruntime import OrtValue
+
+            card = self.card
+            pcm = np.zeros((1, n * card.hop), np.float32)
+            w = np.zeros((1, n, card.n_shapes), np.float32)
+            f = np.zeros((1, n, 14, 2), np.float32)
             wrap = OrtValue.ortvalue_from_numpy  # shares the numpy memory (CPU)
-            pcm, w, f = wrap(self._pcm), wrap(self._w), wrap(self._f)
-            sets = [{n: wrap(a) for n, a in st.items()} for st in self._sets]
+            values = (wrap(pcm), wrap(w), wrap(f))
+            sets = self._state_values
             bindings = []
             for i in (0, 1):
                 b = self.session.io_binding()
-                b.bind_ortvalue_input("pcm", pcm)
-                for n in self.state_names:
-                    b.bind_ortvalue_input(n, sets[i][n])
-                    b.bind_ortvalue_output(n + "_out", sets[1 - i][n])
-                b.bind_ortvalue_output("feat", f)
-                b.bind_ortvalue_output("weights", w)
+                b.bind_ortvalue_input("pcm", values[0])
+                for name in self.state_names:
+                    b.bind_ortvalue_input(name, sets[i][name])
+                    b.bind_ortvalue_output(name + "_out", sets[1 - i][name])
+                b.bind_ortvalue_output("feat", values[2])
+                b.bind_ortvalue_output("weights", values[1])
                 bindings.append(b)
-            self._ortvalues = (pcm, w, f, sets)  # keep the wrappers alive with the bindings
-            return bindings
-        except Exception:  # an onnxruntime without IO binding, or a wrapped session
+        except Exception:  # binding refused: plain run from now on
+            self._state_values = None
             return None
+        rec = (pcm, f, w, bindings, values)  # the OrtValues stay alive with the bindings
+        self._bound[n] = rec
+        return rec
 
     def _run(self, pcm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One graph call on ``pcm`` (n * hop samples) -> (feat (n, 14, 2), weights (n, N))."""
         cur = self._cur
-        if self._bindings is not None and len(pcm) == len(self._pcm[0]):
-            self._pcm[0] = pcm
-            self.session.run_with_iobinding(self._bindings[cur])
+        rec = self._binding(len(pcm) // self.hop)
+        if rec is not None:
+            buf, f, w, bindings = rec[0], rec[1], rec[2], rec[3]
+            buf[0] = pcm
+            self.session.run_with_iobinding(bindings[cur])
             self._cur = 1 - cur
-            return self._f[0].copy(), self._w[0].copy()
+            return f[0].copy(), w[0].copy()
         out = self.session.run(self.out_names, {"pcm": pcm[None], **self._sets[cur]})
         nxt = self._sets[1 - cur]
         for name, value in zip(self.state_names, out[2:]):
@@ -225,7 +248,7 @@ class _GraphStream:
     def feed(self, x: np.ndarray, min_frames: int, limit: int | None = None) -> Frames:
         """Append samples; run the graph on whole hops if >= ``min_frames`` are pending.
 
-        Hops are run ``k`` at a time (the bound calls), the rest in one more call."""
+        All pending whole hops go into one call (up to :data:`MAX_CALL_FRAMES`)."""
         card, hop = self.card, self.hop
         if limit is None:
             self.n_in += len(x)
@@ -241,12 +264,8 @@ class _GraphStream:
             self._append(x)
             src, rest = self._buf, None
         feats, weights, pos = [], [], 0
-        while pos < n_full:
-            left = n_full - pos
-            if self._bindings is not None and left < 4 * self.k:
-                n = self.k if left >= self.k else left  # streaming: bound k-hop calls, then the rest
-            else:  # offline: as large as allowed
-                n = min(MAX_CALL_FRAMES, left)
+        while pos < n_full:  # one call for a streaming push; offline, calls as large as allowed
+            n = min(MAX_CALL_FRAMES, n_full - pos)
             f, w = self._run(src[pos * hop:(pos + n) * hop])
             feats.append(f)
             weights.append(w)

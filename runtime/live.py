@@ -16,23 +16,26 @@ sample arrived; the capture time of a sample at audio time ``t`` is estimated fr
 the capture time of the sample whose pose the frame shows (its own time when
 interpolated, the held engine frame's when held), so it includes the model's
 lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
-the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + batching + one
-block + resampler delay, + one engine frame for interpolated frames).
+the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + one block +
+resampler delay, + one engine frame for interpolated frames, + batching beyond one hop).
 
 Latency plan (:func:`plan_live`, used by ``anytalk-rt live`` and ``bench live``): the
-batching (``frames_per_call``), the source block and the input resampler are chosen
-from the model card, never per model file. The budget is ``min(100 ms, 2 x lookahead)``
-(the runtime's own buffering may add at most the model's lookahead again, and nothing
-goes past the 100 ms lip-sync tolerance). The planner picks the cheapest settings that
-fit: the largest ``frames_per_call`` up to the card's (fewest graph calls; each call after
-a sleep costs ~0.5-1 ms with cold caches, the biggest share of live CPU), then
-interpolated before held output frames, then the longest source block (fewest wake-ups of
-the audio thread) among 10, 8 and 5 ms, then the standard resampler before the low-delay
-one. Held frames save the engine hop an interpolated frame waits for, which is what lets
-one more hop into each call. With 48 kHz input: a 60 ms model gets 4 frames per call,
-held frames, 8 ms blocks and the low-delay resampler (99.3 ms; 3 calls where the
-interpolated plan makes 4, ~15% less live CPU measured side by side); a 20 ms one 2 frames
-per call the same way (39.3 ms; half the calls of the every-hop plan).
+source block, the least hops per graph call (``frames_per_call``), the output frame
+sampling and the input resampler are chosen from the model card, never per model file.
+The budget is ``min(100 ms, 2 x lookahead)`` (the runtime's own buffering may add at
+most the model's lookahead again, and nothing goes past the 100 ms lip-sync tolerance).
+Live CPU is set by wake-ups, not by arithmetic: after a sleep, a graph call with its
+frames costs ~1.7 ms of CPU with cold caches and an audio block ~0.25 ms, whatever
+their length. The engine runs all the whole hops a block completes in one call, so
+one call per block is the floor, and the planner picks the settings that fit with the
+least :func:`plan_cost` (calls and blocks per second, weighted), then interpolated
+before held frames, then the standard resampler before the low-delay one. That is the
+longest block that fits, one hop per call at least: with 48 kHz input a 60 ms model gets
+38 ms blocks, held frames and the low-delay resampler (99.3 ms; 26 calls and 26 blocks
+a second where 4-hop calls on 8 ms blocks made 25 and 125: ~15% less live CPU measured
+side by side); a 20 ms model 18 ms blocks (39.3 ms). Held frames save the engine hop an
+interpolated frame waits for: a 10 ms longer block. Short blocks (``--block-ms 5``) get
+several hops per call again, as that saves calls there.
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's
@@ -41,8 +44,9 @@ expressions) carry its own shapes in its own order. Each sink is told which by
 
 Cost is kept small (the live budget is a few % of one core): the consumer sleeps on the
 ring until the samples the engine's next graph call needs have arrived
-(:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes once
-per graph call, not once per audio block; the level meter is a dot product per 10 ms hop, the
+(:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes at most
+once per audio block; the audio thread copies raw bytes into the ring
+(:meth:`~anytalk_rt.runtime.ringbuffer.RingBuffer.write_frames`); the level meter is a dot product per 10 ms hop, the
 post-processing works in place and the sinks patch floats into precomputed datagrams.
 
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
@@ -319,10 +323,32 @@ def frame_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray | No
 
 #: Algorithmic latency the live planner never exceeds by choice, ms (lip-sync tolerance).
 LATENCY_BUDGET_MS = 100.0
-#: Source blocks the planner tries, ms, cheapest (fewest wake-ups) first.
-PLAN_BLOCKS_MS = (10.0, 8.0, 5.0)
+#: Source blocks the planner tries, whole ms, up to this (a 40 ms PortAudio period is routine).
+PLAN_MAX_BLOCK_MS = 40
 #: Input resampler designs the planner tries, best audio first.
 PLAN_RESAMPLERS = ("standard", "low-delay")
+#: Relative CPU cost of one wake-up of the inference thread (a graph call with the
+#: frames it completes) and of the audio thread (one block), measured on a 2-core VM
+#: with bench live: ~1.7 ms and ~0.25 ms of CPU after a sleep. Only their ratio matters.
+CALL_COST, BLOCK_COST = 7.0, 1.0
+
+
+def plan_cost(card, frames_per_call: int, block_ms: float) -> float:
+    """Relative live CPU of a plan: wake-ups per second, graph calls weighted by
+    :data:`CALL_COST`, audio blocks by :data:`BLOCK_COST`. The inference thread wakes
+    when a block brings its pending audio to ``frames_per_call`` hops and then runs
+    every whole hop in one call (keeping the part-hop rest), so it never wakes more
+    often than blocks arrive; the call rate is counted over 100 blocks."""
+    hop = card.hop
+    block = float(block_ms) * card.sample_rate / 1000.0  # model-rate samples per block
+    pending, calls, n = 0.0, 0, 100
+    for _ in range(n):
+        pending += block
+        if pending >= int(frames_per_call) * hop - 1e-6:
+            calls += 1
+            pending -= math.floor(pending / hop + 1e-9) * hop
+    blocks_per_s = 1000.0 / float(block_ms)
+    return CALL_COST * blocks_per_s * calls / n + BLOCK_COST * blocks_per_s
 
 
 def latency_budget_ms(card) -> float:
@@ -400,37 +426,38 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     """Choose live settings for a model card and input rate (see the module docstring).
 
     Given values are kept as they are; the others are chosen to fit ``budget_ms``
-    (default :func:`latency_budget_ms`). When nothing fits, the lowest-latency choice is
-    returned (its :attr:`LivePlan.fits` is False).
+    (default :func:`latency_budget_ms`) at the least :func:`plan_cost`, ties going to
+    interpolated frames, then the standard resampler. When nothing fits, the
+    lowest-latency choice is returned (its :attr:`LivePlan.fits` is False).
     """
     budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
     if frames_per_call is not None and int(frames_per_call) < 1:
         raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
     if sampling is not None:
         _check_sampling(sampling)
-    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(card.frames_per_call, 0, -1))
-    blocks = [float(block_ms)] if block_ms is not None else list(PLAN_BLOCKS_MS)
+    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(1, card.frames_per_call + 1))
+    blocks = [float(block_ms)] if block_ms is not None else [float(b) for b in range(PLAN_MAX_BLOCK_MS, 0, -1)]
     samplings = [sampling] if sampling is not None else list(SAMPLINGS)
     if int(sample_rate) == card.sample_rate:
         res_options = ["standard" if resampler is None else resampler]
     else:
         res_options = [resampler] if resampler is not None else list(PLAN_RESAMPLERS)
+    res_ms = {r: _resampler_ms(card, sample_rate, r) for r in res_options}
+    hop_ms = 1000.0 * card.hop / card.sample_rate
 
     def plan(k: int, b: float, r: str, m: str) -> LivePlan:
-        return LivePlan(k, b, r, latency_ms_for(card, sample_rate, k, b, r, m), budget, m)
+        alg = (float(card.lookahead_ms) + (k - 1) * hop_ms + b + (hop_ms if m == "linear" else 0.0)
+               + res_ms[r])  # latency_ms_for without building a resampler per candidate
+        return LivePlan(k, b, r, alg, budget, m)
 
-    # Fewest graph calls, then interpolated frames, then the longest block, then the
-    # standard resampler.
-    for k in ks:
-        for m in samplings:
-            for b in blocks:
-                for r in res_options:
-                    p = plan(k, b, r, m)
-                    if p.fits:
-                        return p
-    k = ks[-1]
-    return min((plan(k, b, r, m) for m in samplings for r in res_options for b in blocks),
-               key=lambda p: p.algorithmic_ms)
+    candidates = [plan(k, b, r, m) for k in ks for m in samplings for b in blocks for r in res_options]
+    fitting = [p for p in candidates if p.fits]
+    if not fitting:
+        return min(candidates, key=lambda p: p.algorithmic_ms)
+    # Least CPU, then interpolated frames, then the standard resampler, then lower latency.
+    return min(fitting, key=lambda p: (round(plan_cost(card, p.frames_per_call, p.block_ms), 6),
+                                       p.sampling != "linear", p.resampler != "standard",
+                                       p.algorithmic_ms))
 
 
 # ---------------------------------------------------------------- pipeline

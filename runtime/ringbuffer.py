@@ -1,8 +1,8 @@
 """Single-producer / single-consumer audio ring buffer.
 
 The producer is an audio callback (PortAudio thread) or a file/stdin reader thread;
-it must never block or allocate much, so :meth:`RingBuffer.write` only copies into a
-preallocated array and advances a counter. The consumer (the inference thread) reads
+it must never block or allocate much, so :meth:`RingBuffer.write_frames` only copies
+bytes into a preallocated array and advances a counter. The consumer (the inference thread) reads
 whatever is available. The two sides never write the same attribute: the writer owns
 ``_written`` and the block stamps, the reader owns ``_read`` — under the GIL that is
 enough for a lock-free SPSC queue of Python ints.
@@ -54,6 +54,9 @@ class RingBuffer:
         self.capacity = int(capacity)
         self.channels = int(channels)
         self._data = np.zeros((self.capacity, self.channels), dtype=np.float32)
+        self._bytes = memoryview(self._data).cast("B")  # the same memory, for byte copies
+        self._bytes_len = len(self._bytes)
+        self._frame_bytes = 4 * self.channels
         self._written = 0  # writer-owned: total samples ever written
         self._read = 0  # reader-owned: total samples consumed or skipped
         # Writer-owned ring of (end index, monotonic time) stamps, one per write (Python
@@ -77,28 +80,45 @@ class RingBuffer:
 
     # ---- producer side -------------------------------------------------
     def write(self, block: np.ndarray, wall: float | None = None) -> None:
-        """Copy ``block`` ((n,) or (n, channels)) in; never blocks. ``wall`` is the
-        monotonic time the block's last sample arrived (default: now)."""
-        if wall is None:
-            wall = time.monotonic()
-        a = block if type(block) is np.ndarray and block.dtype == np.float32 else \
-            np.asarray(block, dtype=np.float32)
+        """Copy ``block`` ((n,) or (n, channels), any real dtype) in; never blocks.
+        ``wall`` is the monotonic time the block's last sample arrived (default: now).
+        A mono block written to a multichannel ring goes to every channel."""
+        a = np.asarray(block, dtype=np.float32)
         if a.ndim == 1:
             a = a[:, None]
-        n = a.shape[0]
+        if a.ndim != 2 or a.shape[1] not in (1, self.channels):
+            raise ValueError(f"expected (n, {self.channels}) samples, got shape {a.shape}")
+        if a.shape[1] != self.channels:
+            a = np.repeat(a, self.channels, axis=1)
+        self.write_frames(np.ascontiguousarray(a), wall)
+
+    def write_frames(self, buf, wall: float | None = None) -> None:
+        """Copy interleaved float32 frames from any C-contiguous buffer (a cffi buffer
+        from a PortAudio callback, a memoryview of a file's samples, a float32 array);
+        never blocks. The copy is a plain byte copy between memoryviews: no numpy call,
+        because on a thread that just woke up the first numpy call costs tens of µs."""
+        if wall is None:
+            wall = time.monotonic()
+        mv = memoryview(buf)
+        if mv.format != "B" or mv.ndim != 1:
+            mv = mv.cast("B")
+        fb = self._frame_bytes
+        n, partial = divmod(mv.nbytes, fb)
+        if partial:
+            raise ValueError(f"{mv.nbytes} bytes is not a whole number of {self.channels}-channel "
+                             "float32 frames")
         if n == 0:
             return
+        skipped = 0
         if n > self.capacity:  # keep only what fits; the reader will count the rest as overrun
-            a = a[-self.capacity:]
             skipped = n - self.capacity
-        else:
-            skipped = 0
-        start = (self._written + skipped) % self.capacity
-        m = a.shape[0]
-        first = min(m, self.capacity - start)
-        self._data[start:start + first] = a[:first]
+            mv = mv[skipped * fb:]
+        start = ((self._written + skipped) % self.capacity) * fb
+        m = len(mv)
+        first = min(m, self._bytes_len - start)
+        self._bytes[start:start + first] = mv[:first]
         if first < m:
-            self._data[: m - first] = a[first:]
+            self._bytes[: m - first] = mv[first:]
         k = self._stamps % len(self._stamp_end)
         self._stamp_end[k] = self._written + n
         self._stamp_wall[k] = float(wall)

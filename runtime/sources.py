@@ -214,9 +214,10 @@ class MicSource(Source):
         self.status_flags = 0  # count of callbacks that reported over/underflow
 
     def _callback(self, indata, frames, time_info, status) -> None:
-        # Runs on the PortAudio thread: copy and return, nothing else.
+        # Runs on the PortAudio thread: copy the raw float32 frames and return. A raw
+        # stream hands over a cffi buffer, so no numpy array is made per block.
         now = time.monotonic()
-        self.ring.write(indata, now)
+        self.ring.write_frames(indata, now)
         self._last_callback = now
         if status:
             self.status_flags += 1
@@ -229,7 +230,7 @@ class MicSource(Source):
         self._closing = False
         self._stopped_by_error = False
         try:
-            stream = sd.InputStream(
+            stream = sd.RawInputStream(
                 device=self.device.index, samplerate=self.sample_rate, channels=self.channels,
                 dtype="float32", blocksize=self.block, latency="low",
                 callback=self._callback, finished_callback=self._finished)
@@ -301,7 +302,9 @@ class WavSource(Source):
                  max_seconds: float | None = None):
         self.path = Path(path)
         self.data, self.sample_rate = read_audio_file(self.path)
+        self.data = np.ascontiguousarray(self.data, dtype=np.float32)
         self.channels = self.data.shape[1]
+        self._raw = memoryview(self.data).cast("B")  # blocks are byte slices of this
         self.name = f"file {self.path.name}"
         self.loop = bool(loop)
         if speed < 0:
@@ -342,7 +345,8 @@ class WavSource(Source):
             else:  # as fast as possible, but never overrun the reader (blocking wait)
                 while not self.ring.wait_space(n, 0.1) and not self._stop.is_set():
                     pass
-            self.ring.write(self.data[pos:pos + n])
+            fb = 4 * self.channels
+            self.ring.write_frames(self._raw[pos * fb:(pos + n) * fb])
             pos += n
             sent += n
         self._done = not self._stop.is_set()  # end of input, not a stop request

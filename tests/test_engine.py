@@ -196,7 +196,6 @@ def test_batched_and_low_delay_streams_equal_offline(exported_model, resampler):
     x48 = resample(_clip(1.0), 16000, 48000).astype(np.float32)
     for k in (1, 2, 3):
         eng = StreamingEngine(exported_model, frames_per_call=k, resampler=resampler)
-        assert eng._stream._bindings is not None  # streaming calls go through IO bindings
         ref = eng.frames(x48, 48000)
         for chunk in (480, 240, 1111):
             _, w, f, _ = _stream(eng, x48, chunk, sr=48000)
@@ -205,6 +204,29 @@ def test_batched_and_low_delay_streams_equal_offline(exported_model, resampler):
     std = StreamingEngine(exported_model).frames(x48, 48000).weights
     if resampler == "low-delay":  # a different (shorter) filter: close, not identical
         assert 0 < np.abs(ref.weights - std).max() < 0.2
+
+
+def test_a_push_runs_all_its_whole_hops_in_one_bound_call(exported_model):
+    """However many hops an audio block completes, the live loop's push makes one graph
+    call (through an IO binding for that call size), and the frames equal offline."""
+    x = _clip(1.0)
+    eng = StreamingEngine(exported_model, frames_per_call=1)
+    ref = eng.frames(x, 16000)
+    calls = []
+    stream = eng._stream
+    run = stream._run
+    stream._run = lambda pcm: calls.append(len(pcm) // eng.card.hop) or run(pcm)
+    block = 38 * 16  # a 38 ms block: 3 or 4 whole hops per push
+    parts = []
+    for i in range(0, len(x), block):
+        before = len(calls)
+        parts.append(eng.push(x[i:i + block]))
+        assert len(calls) - before <= 1
+    assert set(calls[:-1]) <= {3, 4} and len(calls) >= 20  # the last block is short
+    assert sorted(stream._bound) == sorted(set(calls))  # each size bound once, then reused
+    parts.append(eng.flush())
+    w = np.concatenate([p.weights for p in parts])
+    assert w.shape == ref.weights.shape and np.abs(w - ref.weights).max() <= 1e-5
 
 
 def test_configure_rejects_bad_values(exported_model):

@@ -14,8 +14,9 @@ import pytest
 
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.modelcard import ModelCard
-from anytalk_rt.runtime.live import (LivePipeline, algorithmic_latency_ms, latency_budget_ms,
-                                     latency_ms_for, measure_latency, plan_live)
+from anytalk_rt.runtime.live import (BLOCK_COST, CALL_COST, LivePipeline, algorithmic_latency_ms,
+                                     latency_budget_ms, latency_ms_for, measure_latency, plan_cost,
+                                     plan_live)
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
 from anytalk_rt.runtime.sinks import CsvRecorder
@@ -34,17 +35,18 @@ def _card(lookahead_ms: int, frames_per_call: int = 4) -> ModelCard:
                                output_delay_frames=la - 1, frames_per_call=frames_per_call)
 
 
-# Held output frames do not wait for the next engine frame, which buys one more hop per
-# call in the same latency; the planner takes it (fewest graph calls first).
+# The planner minimises wake-ups: one graph call per audio block, with the longest block
+# that fits. Held output frames do not wait for the next engine frame, which buys a
+# 10 ms longer block in the same latency.
 @pytest.mark.parametrize("lookahead,sr,k,sampling,block,res,alg", [
-    (60, 48000, 4, "hold", 8.0, "low-delay", 99.29),  # the default model
-    (60, 44100, 4, "hold", 8.0, "low-delay", 99.28),
-    (60, 16000, 4, "hold", 10.0, "standard", 100.0),  # no resampler: 10 ms blocks fit exactly
-    (70, 48000, 3, "hold", 8.0, "low-delay", 99.29),
-    (20, 48000, 2, "hold", 8.0, "low-delay", 39.29),  # low latency: every other hop
-    (20, 44100, 2, "hold", 8.0, "low-delay", 39.28),
-    (20, 16000, 2, "hold", 10.0, "standard", 40.0),
-    (20, 8000, 2, "hold", 5.0, "low-delay", 37.69),  # upsampling 8 kHz: only 5 ms blocks fit
+    (60, 48000, 1, "hold", 38.0, "low-delay", 99.29),  # the default model
+    (60, 44100, 1, "hold", 38.0, "low-delay", 99.28),
+    (60, 16000, 1, "hold", 40.0, "standard", 100.0),  # no resampler: 40 ms blocks fit exactly
+    (70, 48000, 1, "hold", 28.0, "low-delay", 99.29),
+    (20, 48000, 1, "hold", 18.0, "low-delay", 39.29),  # low latency
+    (20, 44100, 1, "hold", 18.0, "low-delay", 39.28),
+    (20, 16000, 1, "hold", 20.0, "standard", 40.0),
+    (20, 8000, 1, "hold", 17.0, "low-delay", 39.69),  # upsampling 8 kHz: a longer resampler delay
 ])
 def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
     card = _card(lookahead)
@@ -56,11 +58,11 @@ def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
 
 
 @pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
-    (60, 48000, 3, 8.0, "low-delay", 99.29),  # 3 hops fit with 8 ms blocks
-    (60, 16000, 3, 10.0, "standard", 100.0),
-    (70, 48000, 2, 8.0, "low-delay", 99.29),  # 2 hops with 10 ms blocks would be 103 ms
-    (20, 48000, 1, 8.0, "low-delay", 39.29),  # 10 ms blocks would be 43 ms
-    (20, 8000, 1, 5.0, "low-delay", 37.69),
+    (60, 48000, 1, 28.0, "low-delay", 99.29),
+    (60, 16000, 1, 30.0, "standard", 100.0),
+    (70, 48000, 1, 18.0, "low-delay", 99.29),
+    (20, 48000, 1, 8.0, "low-delay", 39.29),
+    (20, 8000, 1, 7.0, "low-delay", 39.69),
 ])
 def test_plan_with_interpolated_frames(lookahead, sr, k, block, res, alg):
     """``--frame-sampling linear`` keeps interpolation: one engine hop more per frame."""
@@ -73,22 +75,32 @@ def test_plan_with_interpolated_frames(lookahead, sr, k, block, res, alg):
         latency_ms_for(card, sr, k, block, res, "hold") + hop_ms)
 
 
+def test_plan_cost_counts_calls_and_blocks():
+    """Graph calls happen at most once per block; short blocks share a call."""
+    card = _card(60)
+    assert plan_cost(card, 1, 38.0) == pytest.approx((CALL_COST + BLOCK_COST) * 1000 / 38)
+    assert plan_cost(card, 4, 8.0) == pytest.approx(CALL_COST * 25 + BLOCK_COST * 125)  # a call per 5 blocks
+    assert plan_cost(card, 1, 5.0) == pytest.approx(CALL_COST * 100 + BLOCK_COST * 200)
+    # 2 hops per call with 18 ms blocks: a part hop is left after each call, so calls
+    # come on most blocks, not every other one
+    assert plan_cost(card, 2, 18.0) > (CALL_COST * 0.5 + BLOCK_COST) * 1000 / 18
+
+
 def test_plan_keeps_given_values_and_reports_misses():
     card = _card(60)
     p = plan_live(card, 48000, frames_per_call=4, sampling="linear")  # does not fit: lowest latency
-    assert p.frames_per_call == 4 and not p.fits and p.block_ms == 5.0 and p.resampler == "low-delay"
-    p = plan_live(card, 48000, block_ms=5.0, resampler="standard")
+    assert p.frames_per_call == 4 and not p.fits and p.block_ms == 1.0 and p.resampler == "low-delay"
+    p = plan_live(card, 48000, block_ms=5.0, resampler="standard")  # short blocks: batch hops
     assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 4  # 98 ms held
-    assert plan_live(_card(60, frames_per_call=1), 48000).frames_per_call == 1  # never above the card
+    assert plan_live(_card(60, frames_per_call=2), 48000, block_ms=5.0).frames_per_call == 2  # card's max
     assert "99.3 ms" in plan_live(card, 48000).describe()
     assert "held output frames" in plan_live(card, 48000).describe()
-    # the order of preference: more frames per call beats interpolation beats a longer
-    # block beats the resampler
+    # fewer wake-ups beat interpolation, which beats the standard resampler
     p = plan_live(card, 48000, frames_per_call=2)
-    assert (p.sampling, p.block_ms, p.resampler) == ("linear", 10.0, "standard")
-    assert p.algorithmic_ms == pytest.approx(93.17, abs=0.01)
-    p = plan_live(card, 48000, frames_per_call=3)
-    assert (p.sampling, p.block_ms, p.resampler) == ("linear", 8.0, "low-delay")
+    assert (p.sampling, p.block_ms, p.resampler) == ("hold", 28.0, "low-delay")
+    assert p.algorithmic_ms == pytest.approx(99.29, abs=0.01)
+    p = plan_live(card, 48000, frames_per_call=1, block_ms=20.0)  # the same cost either way
+    assert (p.sampling, p.resampler) == ("linear", "standard")
     with pytest.raises(AnyTalkError, match="frame sampling"):
         plan_live(card, 48000, sampling="nearest")
 
@@ -132,7 +144,7 @@ def test_ring_wakes_reader_only_at_the_mark():
     assert rb.wait(0.0, 1) is False and rb.wait(0.0, 10 ** 9) is False
 
 
-@pytest.mark.parametrize("k,block_ms", [(2, 10.0), (1, 5.0), (3, 5.0)])
+@pytest.mark.parametrize("k,block_ms", [(2, 10.0), (1, 5.0), (3, 5.0), (1, 38.0)])
 def test_batched_live_run_matches_offline(exported_model, tmp_path, k, block_ms):
     """Any plan (frames per call, block length) sends every frame, equal to offline."""
     from anytalk_rt.arkit import LLF_SHAPE_ORDER
@@ -162,8 +174,8 @@ def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "h.wav", 1.2, sr=48000)
-    engine = StreamingEngine(exported_model, frames_per_call=4)
-    src = WavSource(wav, speed=0, block_ms=8.0)
+    engine = StreamingEngine(exported_model, frames_per_call=1)
+    src = WavSource(wav, speed=0, block_ms=38.0)
     rec = tmp_path / "rec.csv"
     stats = LivePipeline(src, engine, [CsvRecorder(str(rec), 60)], fps=60, post=OFF, sampling="hold").run()
     n = int(np.ceil(1.2 * 60))
@@ -181,9 +193,11 @@ def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
     n_samples = 23120  # 0.48167 s: 49 engine frames reach 0.49 s, 28.9 -> 29 output frames
     short = write_test_wav(tmp_path / "short.wav", (n_samples + 0.5) / 48000, sr=48000)
     assert read_audio(short)[0].shape[0] == n_samples
-    stats = LivePipeline(WavSource(short, speed=0, block_ms=8.0), StreamingEngine(exported_model, frames_per_call=4),
-                         [], fps=60, post=OFF, sampling="hold").run()
-    assert stats.frames == int(np.ceil(n_samples / 48000 * 60)) == 29
+    for k, block_ms in ((1, 38.0), (4, 8.0)):
+        stats = LivePipeline(WavSource(short, speed=0, block_ms=block_ms),
+                             StreamingEngine(exported_model, frames_per_call=k), [], fps=60, post=OFF,
+                             sampling="hold").run()
+        assert stats.frames == int(np.ceil(n_samples / 48000 * 60)) == 29
 
 
 def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
