@@ -109,7 +109,7 @@ def load_session(path: str | os.PathLike, threads: int = 1):
 
 def _finite(x: np.ndarray) -> bool:
     """True when no sample is NaN/Inf (a sum first: one pass, no temporary mask)."""
-    return bool(np.isfinite(np.add.reduce(x, dtype=np.float64))) or bool(np.isfinite(x).all())
+    return math.isfinite(np.add.reduce(x, dtype=np.float64)) or bool(np.isfinite(x).all())
 
 
 def _as_mono_float(samples, where: str = "audio") -> np.ndarray:
@@ -215,18 +215,28 @@ class _GraphStream:
         except Exception:  # binding refused: plain run from now on
             self._state_values = None
             return None
-        rec = (pcm, f, w, bindings, values)  # the OrtValues stay alive with the bindings
+        rec = (pcm, f, w, [self._runner(b) for b in bindings], bindings, values)  # values: kept alive
         self._bound[n] = rec
         return rec
+
+    def _runner(self, binding):
+        """A no-argument call running ``binding``: straight into onnxruntime's C++ session
+        where its Python wrapper exposes it (the wrapper's per-call WebGPU capture checks
+        cost ~40 µs after a sleep, for a CPU session that never captures), else the
+        public :meth:`InferenceSession.run_with_iobinding`."""
+        sess, raw = getattr(self.session, "_sess", None), getattr(binding, "_iobinding", None)
+        if sess is not None and raw is not None and hasattr(sess, "run_with_iobinding"):
+            return lambda: sess.run_with_iobinding(raw, None)
+        return lambda: self.session.run_with_iobinding(binding)
 
     def _run(self, pcm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One graph call on ``pcm`` (n * hop samples) -> (feat (n, 14, 2), weights (n, N))."""
         cur = self._cur
         rec = self._binding(len(pcm) // self.hop)
         if rec is not None:
-            buf, f, w, bindings = rec[0], rec[1], rec[2], rec[3]
+            buf, f, w, run = rec[0], rec[1], rec[2], rec[3]
             buf[0] = pcm
-            self.session.run_with_iobinding(bindings[cur])
+            run[cur]()
             self._cur = 1 - cur
             return f[0].copy(), w[0].copy()
         out = self.session.run(self.out_names, {"pcm": pcm[None], **self._sets[cur]})

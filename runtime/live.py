@@ -574,7 +574,7 @@ class LivePipeline:
                             if not self._handle_loss(exc):
                                 break
                         continue
-            blk = ring.read()
+            blk = ring.read(reuse=True)  # everything below copies what it keeps
             if blk is None:
                 if src.finished and ring.available == 0:
                     self._emit(self.engine.flush(), end=self.stats.audio_seconds)

@@ -366,7 +366,8 @@ class PostProcessor:
             g = self.gate.step(level_db, dt)
             if g != 1.0:
                 w *= np.float32(g)
-        np.clip(w, 0.0, 1.0, out=w)
+        np.maximum(w, 0.0, out=w)  # clip to [0, 1] in two ufuncs (np.clip is slow to call)
+        np.minimum(w, 1.0, out=w)
         if self.blinker is not None and self._blink_idx:
             b = self.blinker.value(t)
             if b > 0:

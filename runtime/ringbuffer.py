@@ -57,6 +57,7 @@ class RingBuffer:
         self._bytes = memoryview(self._data).cast("B")  # the same memory, for byte copies
         self._bytes_len = len(self._bytes)
         self._frame_bytes = 4 * self.channels
+        self._out = np.empty((0, self.channels), dtype=np.float32)  # reader-owned, see read()
         self._written = 0  # writer-owned: total samples ever written
         self._read = 0  # reader-owned: total samples consumed or skipped
         # Writer-owned ring of (end index, monotonic time) stamps, one per write (Python
@@ -173,8 +174,12 @@ class RingBuffer:
         self._data_ready.acquire(timeout=max(0.0, timeout))
         return self._written >= want
 
-    def read(self, max_samples: int | None = None) -> Block | None:
-        """Take up to ``max_samples`` (default: all) available samples, or ``None``."""
+    def read(self, max_samples: int | None = None, reuse: bool = False) -> Block | None:
+        """Take up to ``max_samples`` (default: all) available samples, or ``None``.
+
+        ``reuse``: the samples go into one buffer kept by the ring (no allocation per
+        read), so the block is only valid until the next ``reuse`` read: for a consumer
+        that copies what it keeps, such as the live loop."""
         # Consume the wake-up first, and stop writes from signalling until the next
         # wait() says how much it needs: a following wait() neither misses a write nor
         # wakes for data already taken.
@@ -192,7 +197,12 @@ class RingBuffer:
             n = min(n, int(max_samples))
         start = self._read % self.capacity
         first = min(n, self.capacity - start)
-        out = np.empty((n, self.channels), dtype=np.float32)
+        if reuse:
+            if len(self._out) < n:
+                self._out = np.empty((max(n, 2 * len(self._out)), self.channels), dtype=np.float32)
+            out = self._out[:n]
+        else:
+            out = np.empty((n, self.channels), dtype=np.float32)
         out[:first] = self._data[start:start + first]
         if first < n:
             out[first:] = self._data[: n - first]

@@ -149,6 +149,13 @@ _VRM_IDX = tuple(_K[n] for n in ("jawOpen", "mouthClose", "mouthFunnel", "mouthP
                                  "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight"))
 
 
+def clip_unit(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``np.clip(x, 0, 1, out=out)`` as two bare ufunc calls: ``np.clip`` passes through
+    several Python layers, which cost tens of µs on a thread that just woke up."""
+    np.maximum(x, 0.0, out=out)
+    return np.minimum(out, 1.0, out=out)
+
+
 def _clip01(v: float) -> float:
     return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
 
@@ -409,7 +416,7 @@ class VmcSink(_UdpSink):
         if self.use_vrm:
             v[:len(VRM0_PRESETS)] = vrm0_presets_list(w.tolist())
             k = len(VRM0_PRESETS)
-        np.clip(w[self._cols] if not (self.arkit and self.use_arkit) else w, 0.0, 1.0, out=v[k:])
+        clip_unit(w[self._cols] if not (self.arkit and self.use_arkit) else w, v[k:])
         return v
 
     def messages(self, frame: Frame) -> list[bytes]:
@@ -473,7 +480,7 @@ class OscSink(_UdpSink):
     def send(self, frame: Frame) -> None:
         if self.mode == "single" or (self.bundle and len(self._prefix) > 1):
             tmpl = self._single_tmpl if self.mode == "single" else self._bundle_tmpl
-            self.target.send(tmpl.fill(np.clip(frame.weights, 0.0, 1.0, out=self._values)))
+            self.target.send(tmpl.fill(clip_unit(frame.weights, self._values)))
         else:
             for m in self.messages(frame):
                 self.target.send(m)
@@ -546,7 +553,7 @@ class LiveLinkSink(_UdpSink):
         number = max(int(frame.index), self._last_number + 1)
         self._last_number = number
         struct.pack_into("!I", self._buf, self._num_at, number & 0xFFFFFFFF)
-        np.clip(frame.weights, 0.0, 1.0, out=self._values[:52])
+        clip_unit(frame.weights, self._values[:52])
         self._vals[:52] = self._values[:52]
 
     def packet(self, frame: Frame) -> bytes:
