@@ -19,6 +19,9 @@ block + resampler delay, + one engine frame for interpolated output frames), rep
 apart from the measured values. With held output frames
 (:class:`anytalk_rt.runtime.live.FrameResampler`) latency is measured from the sample
 whose pose a frame shows, not from the frame's nominal time.
+The paced WAV stands in for a microphone: it is planned with a microphone's block
+limit (:attr:`anytalk_rt.runtime.sources.MicSource.max_block_ms`, 10 ms), not with the
+longer blocks ``live --input-wav`` gets (``--file-blocks`` measures those).
 The settings are those ``anytalk-rt live`` would choose
 (:func:`anytalk_rt.runtime.live.plan_live`: least frames per call, output frame sampling,
 block length and resampler from the model card) unless given; they are reported as
@@ -55,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="input resampler design (default auto: as live plans it)")
     parser.add_argument("--frame-sampling", choices=("auto", "linear", "hold"), default="auto",
                         help="output frame sampling (default auto: as live plans it)")
+    parser.add_argument("--file-blocks", action="store_true",
+                        help="plan the paced WAV as 'live --input-wav' does (blocks up to 40 ms) "
+                             "instead of as the microphone it stands in for (blocks up to 10 ms)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -79,7 +85,7 @@ def _synthetic_wav(folder: Path) -> Path:
 def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
               simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int | None = None,
               block_ms: float | None = None, resampler: str | None = None,
-              sampling: str | None = None) -> dict:
+              sampling: str | None = None, file_blocks: bool = False) -> dict:
     """Run both measurements; returns the JSON-able result (see the module docstring)."""
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
@@ -92,8 +98,10 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         wav = Path(input_wav) if input_wav else _synthetic_wav(Path(tmp))
         engine = StreamingEngine(model)
         source = MicSource(device) if device else WavSource(wav, loop=True)
+        # The paced WAV stands in for a microphone unless told otherwise: same block limit.
+        max_block = source.max_block_ms if (device or file_blocks) else MicSource.max_block_ms
         plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler,
-                         sampling=sampling)
+                         sampling=sampling, max_block_ms=max_block)
         plan.apply(engine, source)
         live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
@@ -107,7 +115,7 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         result["lookahead_ms"] = float(engine.card.lookahead_ms)
         result.update(frames_per_call=plan.frames_per_call, block_ms=plan.block_ms,
                       resampler=plan.resampler, frame_sampling=plan.sampling, budget_ms=plan.budget_ms,
-                      sample_rate=source.sample_rate)
+                      sample_rate=source.sample_rate, max_block_ms=max_block)
         result["targets"] = {"cpu_percent": 5.0, "p99_ms": round(plan.algorithmic_ms + 20.0, 2),
                              "algorithmic_ms": plan.budget_ms}
         result["model"] = str(engine.model_path)
@@ -137,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
     res = run_bench(model, args.input, args.device, args.seconds, args.simulate_minutes, args.fps,
                     args.frames_per_call, args.block_ms, None if args.resampler == "auto" else args.resampler,
-                    None if args.frame_sampling == "auto" else args.frame_sampling)
+                    None if args.frame_sampling == "auto" else args.frame_sampling, args.file_blocks)
     if args.json:
         print(json.dumps(res))
         return 0

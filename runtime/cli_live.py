@@ -219,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
         source = _source(args)
         plan = plan_live(engine.card, source.sample_rate, args.frames_per_call, args.block_ms,
                          None if args.resampler == "auto" else args.resampler,
-                         sampling=None if args.frame_sampling == "auto" else args.frame_sampling)
+                         sampling=None if args.frame_sampling == "auto" else args.frame_sampling,
+                         max_block_ms=source.max_block_ms)
         plan.apply(engine, source)
     except BaseException:
         for s in sinks:

@@ -29,13 +29,16 @@ frames costs ~1.7 ms of CPU with cold caches and an audio block ~0.25 ms, whatev
 their length. The engine runs all the whole hops a block completes in one call, so
 one call per block is the floor, and the planner picks the settings that fit with the
 least :func:`plan_cost` (calls and blocks per second, weighted), then interpolated
-before held frames, then the standard resampler before the low-delay one. That is the
-longest block that fits, one hop per call at least: with 48 kHz input a 60 ms model gets
-38 ms blocks, held frames and the low-delay resampler (99.3 ms; 26 calls and 26 blocks
-a second where 4-hop calls on 8 ms blocks made 25 and 125: ~15% less live CPU measured
-side by side); a 20 ms model 18 ms blocks (39.3 ms). Held frames save the engine hop an
-interpolated frame waits for: a 10 ms longer block. Short blocks (``--block-ms 5``) get
-several hops per call again, as that saves calls there.
+before held frames, then the standard resampler before the low-delay one, with blocks up
+to the source's :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`. A file or a pipe
+may have long blocks: with 48 kHz input a 60 ms model gets 38 ms blocks, held frames and
+the low-delay resampler (99.3 ms; 26 calls and 26 blocks a second where 4-hop calls on
+8 ms blocks make 25 and 125: ~15% less live CPU measured side by side); a 20 ms model
+18 ms blocks (39.3 ms). A microphone keeps blocks of 10 ms at most (PortAudio's capture
+buffer is two blocks: long ones arrive late and unevenly), so there the planner batches
+hops instead: 4 per call on 8 ms blocks for the 60 ms model (99.3 ms), 2 for the 20 ms
+one (39.3 ms). Held frames save the engine hop an interpolated frame waits for, which
+buys one more hop per call or a 10 ms longer block.
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's
@@ -422,9 +425,11 @@ class LivePlan:
 
 def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_ms: float | None = None,
               resampler: str | None = None, budget_ms: float | None = None,
-              sampling: str | None = None) -> LivePlan:
+              sampling: str | None = None, max_block_ms: float = PLAN_MAX_BLOCK_MS) -> LivePlan:
     """Choose live settings for a model card and input rate (see the module docstring).
 
+    Blocks are whole ms up to ``max_block_ms`` (pass the source's
+    :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`: 10 ms for a microphone).
     Given values are kept as they are; the others are chosen to fit ``budget_ms``
     (default :func:`latency_budget_ms`) at the least :func:`plan_cost`, ties going to
     interpolated frames, then the standard resampler. When nothing fits, the
@@ -436,7 +441,8 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     if sampling is not None:
         _check_sampling(sampling)
     ks = [int(frames_per_call)] if frames_per_call is not None else list(range(1, card.frames_per_call + 1))
-    blocks = [float(block_ms)] if block_ms is not None else [float(b) for b in range(PLAN_MAX_BLOCK_MS, 0, -1)]
+    top = max(1, int(min(max_block_ms, PLAN_MAX_BLOCK_MS)))
+    blocks = [float(block_ms)] if block_ms is not None else [float(b) for b in range(top, 0, -1)]
     samplings = [sampling] if sampling is not None else list(SAMPLINGS)
     if int(sample_rate) == card.sample_rate:
         res_options = ["standard" if resampler is None else resampler]

@@ -78,6 +78,10 @@ class Source:
 
     #: Samples per block delivered into the ring.
     block: int = 0
+    #: Longest block the live planner may choose for this source, ms. Files and pipes
+    #: are cut as we like (a long block is one wake-up of the live loop per block);
+    #: :class:`MicSource` lowers it.
+    max_block_ms: float = 40.0
 
     def set_block_ms(self, block_ms: float) -> None:
         """Deliver blocks of ``block_ms`` ms (call before :meth:`start`)."""
@@ -195,6 +199,11 @@ class MicSource(Source):
     """
 
     can_reconnect = True
+    #: PortAudio gives a capture stream a host buffer of two blocks and delivers blocks
+    #: as the host fills them, so longer blocks mean later and more irregular callbacks:
+    #: through PulseAudio, 38 ms blocks measured p99 137 ms against 99 ms algorithmic
+    #: (8 ms blocks: 103 ms).
+    max_block_ms = 10.0
 
     def __init__(self, device: str | int | None = None, sample_rate: int | None = None,
                  channels: int | None = None, block_ms: float = BLOCK_MS,

@@ -57,6 +57,24 @@ def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
     assert plan.algorithmic_ms == pytest.approx(latency_ms_for(card, sr, k, block, res, sampling))
 
 
+# A microphone's blocks stay short (MicSource.max_block_ms): there the planner batches
+# hops into calls instead.
+@pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
+    (60, 48000, 4, 8.0, "low-delay", 99.29),  # the default model
+    (60, 44100, 4, 8.0, "low-delay", 99.28),
+    (60, 16000, 4, 10.0, "standard", 100.0),
+    (20, 48000, 2, 8.0, "low-delay", 39.29),  # low latency: every other hop
+])
+def test_plan_for_a_microphone(lookahead, sr, k, block, res, alg):
+    from anytalk_rt.runtime.sources import MicSource, WavSource
+
+    card = _card(lookahead)
+    assert MicSource.max_block_ms == 10.0 and WavSource.max_block_ms == 40.0
+    plan = plan_live(card, sr, max_block_ms=MicSource.max_block_ms)
+    assert (plan.frames_per_call, plan.sampling, plan.block_ms, plan.resampler) == (k, "hold", block, res)
+    assert plan.algorithmic_ms == pytest.approx(alg, abs=0.01) and plan.fits
+
+
 @pytest.mark.parametrize("lookahead,sr,k,block,res,alg", [
     (60, 48000, 1, 28.0, "low-delay", 99.29),
     (60, 16000, 1, 30.0, "standard", 100.0),

@@ -94,8 +94,8 @@ class StudentConfig:
     ~120k parameters, 2.5 s receptive field) is sized for rtf >= 2000 on one CPU thread."""
     lookahead_ms: int = 60
     """Audio after a frame's time that its output may use; a multiple of hop (10 ms).
-    60 ms keeps the live algorithmic latency (lookahead + 3 hops per model call + one
-    8 ms block + resampler, ~99 ms at 48 kHz) within 100 ms."""
+    60 ms keeps the live algorithmic latency (lookahead + 3 more hops per model call + one
+    8 ms block + resampler, ~99 ms from a 48 kHz microphone) within 100 ms."""
     feat2bs_hidden: int = 128
     """Hidden units of the Feat2BS MLP."""
     feat2bs_skip: bool = False
