@@ -9,7 +9,9 @@ Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
    (p50/p95/p99). ``cpu_percent`` is the process CPU time over the run's wall time
    (% of one core), receiver thread included; ``cpu_percent_probe`` is that receiving
    thread's share (it stands in for the receiving app) and ``cpu_percent_runtime`` the
-   rest (audio source thread, inference thread, sinks).
+   rest, split into ``cpu_percent_inference`` (the inference thread: engine,
+   post-processing, sinks) and ``cpu_percent_audio_other`` (the audio thread, an audio
+   server's client thread, the main thread).
 2. **Simulated** (``--simulate-minutes``): the file looped as fast as possible for that
    much audio; ``drift_frames`` = frames sent minus ``duration x fps`` frames on the
    audio clock.
@@ -105,7 +107,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         plan.apply(engine, source)
         live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
-                                       "cpu_percent_runtime", "cpu_percent_probe",
+                                       "cpu_percent_runtime", "cpu_percent_probe", "cpu_percent_inference",
+                                       "cpu_percent_audio_other",
                                        "send_p50_ms", "send_p95_ms", "send_p99_ms", "late", "dropped")}
         result["drift_frames"] = live["drift_frames"]
         result["realtime_frames"] = live["frames"]
@@ -156,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
           f"{res['resampler']} resampler, {res['frame_sampling']} output frames, "
           f"input {res['sample_rate']} Hz")
     print(f"CPU {res['cpu_percent']:.1f}% of one core ({res['cpu_percent_runtime']:.1f}% without the "
-          f"loopback receiver); late {res['late']}, dropped {res['dropped']}; "
+          f"loopback receiver: inference thread {res['cpu_percent_inference']:.1f}%, audio thread and "
+          f"the rest {res['cpu_percent_audio_other']:.1f}%); late {res['late']}, dropped {res['dropped']}; "
           f"drift {res['drift_frames']} frames"
           + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))
     print(f"source: {res['source']}; model: {res['model']}", file=sys.stderr)

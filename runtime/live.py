@@ -49,8 +49,9 @@ Cost is kept small (the live budget is a few % of one core): the consumer sleeps
 ring until the samples the engine's next graph call needs have arrived
 (:meth:`~anytalk_rt.runtime.engine.StreamingEngine.samples_needed`), so it wakes at most
 once per audio block; the audio thread copies raw bytes into the ring
-(:meth:`~anytalk_rt.runtime.ringbuffer.RingBuffer.write_frames`); the level meter is a dot product per 10 ms hop, the
-post-processing works in place and the sinks patch floats into precomputed datagrams.
+(:meth:`~anytalk_rt.runtime.ringbuffer.RingBuffer.write_frames`); the level meter is a
+dot product per 10 ms hop, the post-processing works in place and the sinks patch
+floats into precomputed datagrams.
 
 Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; with
 ``reconnect`` the pipeline warns once and retries every second (up to
@@ -206,6 +207,8 @@ class LiveStats:
     pending_s: float = 0.0
     first_block: tuple[int, float] | None = None
     last_block: tuple[int, float] | None = None
+    inference_cpu_s: float = 0.0
+    """CPU time of the inference thread (engine, post-processing, sinks) from the first audio."""
 
     @property
     def dropped(self) -> int:
@@ -225,6 +228,12 @@ class LiveStats:
         wall = self.wall_seconds()
         cpu = (self.ended_cpu or time.process_time()) - self.started_cpu
         return 100.0 * cpu / wall if wall > 0 else 0.0
+
+    def inference_cpu_percent(self) -> float:
+        """The inference thread's share of :meth:`cpu_percent` (the rest is the audio
+        thread, the status display and anything else in the process)."""
+        wall = self.wall_seconds()
+        return 100.0 * self.inference_cpu_s / wall if wall > 0 else 0.0
 
     def drift_frames(self) -> int:
         """Frames sent minus frames the processed audio spans on the audio clock.
@@ -267,7 +276,9 @@ class LiveStats:
                 "wall_seconds": round(self.wall_seconds(), 3), "fps": self.fps,
                 "algorithmic_ms": round(self.algorithmic_ms, 2), **p,
                 "late": self.late, "dropped": self.dropped, "reconnects": self.reconnects,
-                "cpu_percent": round(self.cpu_percent(), 2), "drift_frames": self.drift_frames(),
+                "cpu_percent": round(self.cpu_percent(), 2),
+                "cpu_percent_inference": round(self.inference_cpu_percent(), 2),
+                "drift_frames": self.drift_frames(),
                 "clock_drift_ms": (round(d, 2) if (d := self.clock_drift_ms()) is not None else None),
                 "sinks": self.sink_stats, "finished": self.finished_reason, "error": self.error}
 
@@ -501,6 +512,7 @@ class LivePipeline:
         self._gate_ahead = min(0.03, float(getattr(engine.card, "lookahead_ms", 0.0)) / 1000.0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._thread_cpu0: float | None = None  # inference thread CPU time at the first audio
 
     def _pending_s(self) -> float:
         """Audio at the end of the input that frames wait for (lookahead + resampler)."""
@@ -594,6 +606,7 @@ class LivePipeline:
                 # Rates (fps, CPU) count from the first audio, not device start-up.
                 self.stats.started_wall = time.monotonic()
                 self.stats.started_cpu = time.process_time()
+                self._thread_cpu0 = time.thread_time()
             self.stats.last_block = (blk.end, blk.wall_end)
             x = blk.samples
             mono = x[:, 0] if x.shape[1] == 1 else x.mean(axis=1, dtype=np.float32)
@@ -615,6 +628,8 @@ class LivePipeline:
         finally:
             self.stats.ended_wall = time.monotonic()
             self.stats.ended_cpu = time.process_time()
+            if self._thread_cpu0 is not None:  # this is the inference thread: its own CPU time
+                self.stats.inference_cpu_s = time.thread_time() - self._thread_cpu0
             self.stats.pending_s = self._pending_s() + float(getattr(self.engine, "buffered_s", 0.0))
 
     # -- control
@@ -784,5 +799,8 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
     probe_pct = 100.0 * probe.cpu_s / wall if wall > 0 else 0.0
     out["cpu_percent_probe"] = round(probe_pct, 2)
     out["cpu_percent_runtime"] = round(max(0.0, out["cpu_percent"] - probe_pct), 2)
+    # audio thread (file pacer or PortAudio callback), audio-server client, status display
+    rest = out["cpu_percent_runtime"] - out["cpu_percent_inference"]
+    out["cpu_percent_audio_other"] = round(max(0.0, rest), 2)
     out["input_latency_ms"] = round(1000.0 * float(getattr(source, "input_latency_s", 0.0)), 2)
     return out

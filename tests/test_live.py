@@ -333,6 +333,9 @@ def test_bench_live_reports_the_issue_keys(exported_model, tmp_path):
         assert res[key] is not None, key
     assert res["simulated_frames"] == 6 * 60 and res["drift_frames"] == 0
     assert res["p50_ms"] <= res["p99_ms"]
+    assert 0 < res["cpu_percent_inference"] <= res["cpu_percent_runtime"] <= res["cpu_percent"]
+    assert res["cpu_percent_audio_other"] == pytest.approx(
+        res["cpu_percent_runtime"] - res["cpu_percent_inference"], abs=0.02)
     # the paced WAV is planned as the microphone it stands in for, unless told otherwise
     assert res["max_block_ms"] == 10.0 and res["block_ms"] <= 10.0
     res = run_bench(exported_model, wav, seconds=0.5, simulate_minutes=0, file_blocks=True)
