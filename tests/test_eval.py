@@ -67,6 +67,23 @@ def test_splits_and_max_clips(tiny_teacher_set, exported_model):
     assert [c["clip_id"] for c in r["clips"]] == ts.ids("train")[:2]
 
 
+def test_student_figures_by_engine(tiny_teacher_set, exported_model):
+    """Per-engine figures: the clips of each TTS engine (or corpus) merged on their own."""
+    ts = TeacherSet(tiny_teacher_set)
+    r = evaluate_model(exported_model, tiny_teacher_set, split="all")
+    by = r["student_by_engine"]
+    engines = {e["clip_id"]: e.get("engine") or e.get("source") or "other" for e in ts.manifest}
+    assert sorted(by) == sorted(set(engines.values()))
+    assert sum(x["clips"] for x in by.values()) == r["n_clips"]
+    for x in by.values():
+        assert set(x) == {"clips", "closure", "opening", "silence", "jerk_vs_teacher"}
+    if len(by) == 1:  # one engine: its figures are the whole report's
+        (x,) = by.values()
+        assert x["closure"] == r["student"]["closure"]["fraction"]
+    lines = report_lines(r)
+    assert all(any(ln.strip().startswith(f"{e}: ") for ln in lines) for e in by)
+
+
 def test_runtime_frames_are_the_teacher_grid(tiny_teacher_set, exported_model):
     """convert(fps=100) is the model-rate output itself: frame i at i/100 s, teacher's frame count."""
     from anytalk_rt.runtime.engine import StreamingEngine

@@ -299,6 +299,8 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
     speech = _speech_columns(ts.shape_names)
     shared = np.array([j for j, _ in match.pairs], np.int64)
 
+    engine_of = {e.get("clip_id"): e.get("engine") or e.get("source") or "other" for e in ts.manifest}
+    by_engine: dict[str, list[dict]] = {}
     s_reps, t_reps, gaps_s, gaps_t, clips_out = [], [], [], [], []
     fe = fs = 0.0
     nf_feat = 0
@@ -341,6 +343,7 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
                 if t_rep is not None:
                     _jerk_in_jaw_gaps(s_rep, t_rep, jg_s, jg_t)
             s_reps.append(s_rep)
+            by_engine.setdefault(str(engine_of.get(cid, "other")), []).append(s_rep)
             if t_rep is not None:  # lip gaps in jaw gaps of each rig
                 gs = M.inner_lip_gap(srl, M.to_rig_weights(w_st, s_names, srl.rig)) / jg_s
                 gt = M.inner_lip_gap(rl, M.to_rig_weights(w_t, ts.shape_names, rl.rig)) / jg_t
@@ -391,6 +394,7 @@ def evaluate_model(model: str | os.PathLike | None, data: str | os.PathLike, spl
         report["teacher"] = M.merge_reports(t_reps)
     if s_reps:
         report["student"] = M.merge_reports(s_reps)
+        report["student_by_engine"] = {e: _engine_summary(reps) for e, reps in sorted(by_engine.items())}
     if gaps_s:
         gs, gt = np.concatenate(gaps_s), np.concatenate(gaps_t)
         lag, r_lag = best_lag(gaps_s, gaps_t)
@@ -443,8 +447,19 @@ def _pct(sec: dict | None) -> str:
     return f"{100 * sec['fraction']:.1f}% ({sec['pass']}/{sec['n']})"
 
 
+def _frac_txt(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
 def _num(x: float | None, fmt: str = "{:.3f}") -> str:
     return "n/a" if x is None else fmt.format(x)
+
+
+def _engine_summary(reps: list[dict]) -> dict[str, Any]:
+    """Clip count and the four phonetic figures of one engine's (TTS or corpus) clips."""
+    m = M.merge_reports(reps)
+    return {"clips": len(reps), **{k: m[k]["fraction"] for k in ("closure", "opening", "silence")},
+            "jerk_vs_teacher": m["jerk"].get("relative_to_reference")}
 
 
 def report_lines(r: dict[str, Any]) -> list[str]:
@@ -480,6 +495,12 @@ def report_lines(r: dict[str, Any]) -> list[str]:
     w1 = max(12, *(len(b) for _, b, _ in rows))
     lines.append(f"  {'':{w0}}  {'student':>{w1}}  teacher")
     lines += [f"  {a:{w0}}  {b:>{w1}}  {c}" for a, b, c in rows]
+    by = r.get("student_by_engine") or {}
+    if len(by) > 1 or (by and r["split"] != "val"):  # which voices pass and which do not
+        for eng, x in by.items():
+            lines.append(f"  {eng}: {x['clips']} clips, closure {_frac_txt(x['closure'])}, opening "
+                         f"{_frac_txt(x['opening'])}, silence {_frac_txt(x['silence'])}, jerk "
+                         + _num(x["jerk_vs_teacher"], "{:.2f}x"))
     if lg:
         lines.append(f"lip gap: mean error {100 * lg['mae_rel']:.1f}% of the jaw gap, best lag "
                      f"{lg['best_lag_frames']:+d} frames (r {lg['pearson_at_best_lag']:.3f})"
