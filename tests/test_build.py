@@ -49,6 +49,22 @@ def test_plan_is_deterministic_and_holds_out_whole_speakers():
         plan_phonetic(10, [], texts)
 
 
+def test_per_engine_val_speakers_span_the_engines():
+    """``--val-speakers per-engine``: one held-out speaker of every engine with several."""
+    texts = [f"sentence number {i} about a warm pool" for i in range(50)]
+    plans = plan_phonetic(60, _voices(), texts, seed=5, val_speakers="per-engine")
+    val = [p for p in plans if p.split == "val"]
+    train = [p for p in plans if p.split == "train"]
+    spk = {p.voice.speaker for p in val}
+    assert len(val) == 6 and len(spk) == 2
+    assert {p.voice.engine for p in val} == {"b", "c"}  # engine a has one speaker
+    assert {p.voice.gender for p in val} == {"male", "female"}  # alternating where possible
+    assert not spk & {p.voice.speaker for p in train}
+    assert {p.voice.engine for p in train} == {"a", "b", "c"}
+    with pytest.raises(BuildError, match="val-speakers"):
+        plan_phonetic(60, _voices(), texts, val_speakers="random")
+
+
 def test_text_file_bad_input(tmp_path):
     from anytalk_rt.errors import AnyTalkError
 

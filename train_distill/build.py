@@ -82,20 +82,36 @@ def voice_tag(voice) -> str:
     return "-".join(parts)
 
 
-def choose_val_speakers(voices: Sequence, rng: random.Random) -> set[str]:
-    """Speakers held out for validation: one female and one male when available.
+#: How :func:`choose_val_speakers` picks the held-out speakers.
+VAL_MODES = ("gender", "per-engine")
 
-    Only engines with several speakers give one away, so single-speaker engines (piper
-    joe) stay in training.
+
+def choose_val_speakers(voices: Sequence, rng: random.Random, mode: str = "gender") -> set[str]:
+    """Speakers held out for validation.
+
+    ``gender``: one female and one male speaker when available (any engines).
+    ``per-engine``: one speaker of every engine that has several, genders alternating,
+    so the held-out voices span engines (the gender pick can land on two espeak-ng
+    speakers). Either way, single-speaker engines (piper joe) stay in training.
     """
+    if mode not in VAL_MODES:
+        raise BuildError(f"unknown --val-speakers {mode!r}: use {' or '.join(VAL_MODES)}")
     by_engine: dict[str, set[str]] = defaultdict(set)
     gender: dict[str, str | None] = {}
     for v in voices:
         by_engine[v.engine].add(v.speaker)
         gender.setdefault(v.speaker, v.gender)
+    out: set[str] = set()
+    if mode == "per-engine":
+        wants = ("female", "male")
+        for i, eng in enumerate(e for e in sorted(by_engine) if len(by_engine[e]) >= 2):
+            spk = sorted(by_engine[eng])
+            rng.shuffle(spk)
+            pick = next((s for s in spk if gender.get(s) == wants[i % 2]), spk[0])
+            out.add(pick)
+        return out
     cands = sorted(s for e, sp in by_engine.items() if len(sp) >= 2 for s in sp)
     rng.shuffle(cands)
-    out: set[str] = set()
     for want in ("female", "male"):
         for s in cands:
             if gender.get(s) == want and s not in out:
@@ -135,16 +151,17 @@ def _spread(voices: Sequence, n: int, rng: random.Random) -> list:
     return out
 
 
-def plan_phonetic(n_clips: int, voices: Sequence, texts: Sequence[str], seed: int = 0
-                  ) -> list[ClipPlan]:
-    """Deterministic clip plan: ids, texts and voices, ~10 % of clips from held-out speakers."""
+def plan_phonetic(n_clips: int, voices: Sequence, texts: Sequence[str], seed: int = 0,
+                  val_speakers: str = "gender") -> list[ClipPlan]:
+    """Deterministic clip plan: ids, texts and voices, ~10 % of clips from held-out speakers
+    (chosen by :func:`choose_val_speakers` in mode ``val_speakers``)."""
     if not voices:
         raise BuildError("no TTS voices available: install piper-tts/espeak-ng/flite/festival "
                          "or pass fewer --engines/--voices filters")
     if not texts:
         raise BuildError("no sentences to speak (empty text file?)")
     rng = random.Random(seed)
-    val_spk = choose_val_speakers(voices, rng) if n_clips >= 5 else set()
+    val_spk = choose_val_speakers(voices, rng, val_speakers) if n_clips >= 5 else set()
     train_v = [v for v in voices if v.speaker not in val_spk]
     val_v = [v for v in voices if v.speaker in val_spk]
     if not train_v:  # every speaker held out (tiny voice filter): train on them instead
@@ -450,8 +467,10 @@ def select_voices(engines: Sequence[str] | None, voices: Sequence[str] | None, q
 def build_phonetic_set(out_dir: str | os.PathLike, clips: int = 1600,
                        engines: Sequence[str] | None = None, voices: Sequence[str] | None = None,
                        seed: int = 0, workers: int = 1, text_file: str | os.PathLike | None = None,
-                       progress: bool = True) -> BuildSummary:
+                       progress: bool = True, val_speakers: str = "gender") -> BuildSummary:
     """Build (or resume) a phonetic teacher set of ``clips`` clips in ``out_dir``.
+
+    ``val_speakers``: how the held-out speakers are chosen (:func:`choose_val_speakers`).
 
     Deterministic for a given seed, engines/voices and text file; already finished clips
     are skipped. Returns a :class:`BuildSummary` (printed when ``progress``).
@@ -466,6 +485,10 @@ def build_phonetic_set(out_dir: str | os.PathLike, clips: int = 1600,
                "engines": sorted(engines) if engines else None,
                "voices": sorted(voices) if voices else None,
                "text_file": str(Path(text_file).resolve()) if text_file is not None else None}
+    if val_speakers not in VAL_MODES:
+        raise BuildError(f"unknown --val-speakers {val_speakers!r}: use {' or '.join(VAL_MODES)}")
+    if val_speakers != "gender":  # recorded only when not the default: older plans still resume
+        request["val_speakers"] = val_speakers
     plan_path = Path(out_dir) / PLAN_FILE
     plans = load_plan(plan_path, request) if plan_path.exists() else None
     if plans is None:
@@ -477,7 +500,7 @@ def build_phonetic_set(out_dir: str | os.PathLike, clips: int = 1600,
                       f"{', '.join(trep['dropped_examples'])}", file=sys.stderr)
         else:
             texts = generate_texts(max(64, clips + 16), seed)
-        plans = plan_phonetic(clips, vs, texts, seed)
+        plans = plan_phonetic(clips, vs, texts, seed, val_speakers)
     writer = TeacherSetWriter(out_dir, RIG_ID, ARKIT_52, fps=FPS, seed=seed, source="phonetic")
     if not plan_path.exists():
         save_plan(plan_path, request, plans)

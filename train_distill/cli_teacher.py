@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                    help="worker processes (default: min(2, CPUs))")
     b.add_argument("--seed", type=int, default=0, help="plan seed (default 0)")
+    b.add_argument("--val-speakers", choices=("gender", "per-engine"), default="gender",
+                   help="held-out speakers (phonetic): one female and one male (default), or one "
+                        "of every engine with several speakers")
     b.add_argument("--text", default=None, help="text file, one sentence per line (phonetic)")
     b.add_argument("--corpus", default=None, help="folder of WAV+TXT (or LibriSpeech) files (align)")
     b.add_argument("--videos", default=None, help="folder of talking-head videos (video)")
@@ -98,7 +101,7 @@ def _build(args: argparse.Namespace) -> int:
     else:
         s = build_phonetic_set(args.out, clips=args.clips, engines=args.engines, voices=args.voices,
                                seed=args.seed, workers=args.workers, text_file=args.text,
-                               progress=not args.quiet)
+                               progress=not args.quiet, val_speakers=args.val_speakers)
     if s.clips == 0:
         print("error: no clip could be built (see the warnings above)", file=sys.stderr)
         return 2
