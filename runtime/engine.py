@@ -172,7 +172,7 @@ class _GraphStream:
         self.n_in = 0  # model-rate samples received
         self.n_body = 0  # body frames computed so far (output frame = body frame - delay)
         self._step = card.hop / card.sample_rate
-        self._bound: dict[int, tuple] = {}  # call size (hops) -> (pcm, feat, weights, bindings)
+        self._bound: dict[int, tuple] = {}  # call size (hops) -> see _binding
         self._state_values = self._wrap_states() if bind else None
 
     def _wrap_states(self):
@@ -215,7 +215,8 @@ class _GraphStream:
         except Exception:  # binding refused: plain run from now on
             self._state_values = None
             return None
-        rec = (pcm, f, w, [self._runner(b) for b in bindings], bindings, values)  # values: kept alive
+        # (pcm, feat, weights buffers, a runner per state set; the bindings and OrtValues kept alive)
+        rec = (pcm, f, w, [self._runner(b) for b in bindings], bindings, values)
         self._bound[n] = rec
         return rec
 
