@@ -80,6 +80,13 @@
 #     round 17a: SMOOTH_SIGMA 1 SMOOTH_HW 2, weight FIR, SEAL 12, OPEN 2.5, JERK 20 excess,
 #       STILL 15, EPOCHS 30:                                   95.1% / 92.2% / 98.2% / 1.03x
 #     round 17b: as 17a without the weight FIR:               94.1% / 92.2% / 98.8% / 1.24x
+#     round 18a: round 15b with seed 2, on a rebuilt set:     96.2% / 94.0% / 98.0% / 1.00x
+#       (15b's opening was 92.8%: seeds move these figures by ~1 point). Not shipped: on
+#       the first 300 training clips, silence is 82.5% on piper and 86.0% on flite (round 9:
+#       99.2% / 99.5%; `anytalk-rt eval --split train` prints the figures per engine); on
+#       the real ALSA voice silence 79.2% (round 9: 99.9%), lip-gap corr 0.805 (0.889), and
+#       2 s of digital silence moved the jaw to 0.12. The held-out espeak speakers flatter
+#       every recipe with the weight FIR.
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
