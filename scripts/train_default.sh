@@ -87,6 +87,10 @@
 #       the real ALSA voice silence 79.2% (round 9: 99.9%), lip-gap corr 0.805 (0.889), and
 #       2 s of digital silence moved the jaw to 0.12. The held-out espeak speakers flatter
 #       every recipe with the weight FIR.
+#   Round 9's recipe on a set built with `--val-speakers per-engine` (held out: espeak-ng
+#   steph3 and flite rms): 86.4% / 88.4% / 99.3% / 1.19x held out; espeak steph3 97.1% /
+#   90.7%, flite rms 75.4% / 85.8% (closure / opening). A held-out flite voice is far harder
+#   than the two held-out espeak voices of the default split (round 9 there: 94.9% / 94.3%).
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
