@@ -2,10 +2,10 @@
 
 The producer is an audio callback (PortAudio thread) or a file/stdin reader thread;
 it must never block or allocate much, so :meth:`RingBuffer.write_frames` only copies
-bytes into a preallocated array and advances a counter. The consumer (the inference thread) reads
-whatever is available. The two sides never write the same attribute: the writer owns
-``_written`` and the block stamps, the reader owns ``_read`` — under the GIL that is
-enough for a lock-free SPSC queue of Python ints.
+bytes into a preallocated array and advances a counter. The consumer (the inference
+thread) reads whatever is available. The two sides never write the same attribute: the
+writer owns ``_written`` and the block stamps, the reader owns ``_read`` — under the GIL
+that is enough for a lock-free SPSC queue of Python ints.
 
 When the consumer falls behind by more than ``capacity`` samples the oldest audio is
 overwritten; the reader notices, skips ahead and counts the lost samples in

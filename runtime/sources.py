@@ -329,6 +329,7 @@ class WavSource(Source):
 
     def _run(self) -> None:
         n_total = self.data.shape[0]
+        fb = 4 * self.channels  # bytes per frame of self._raw
         pos = 0  # position in the file
         sent = 0  # samples delivered (audio clock)
         t0 = time.monotonic()
@@ -354,7 +355,6 @@ class WavSource(Source):
             else:  # as fast as possible, but never overrun the reader (blocking wait)
                 while not self.ring.wait_space(n, 0.1) and not self._stop.is_set():
                     pass
-            fb = 4 * self.channels
             self.ring.write_frames(self._raw[pos * fb:(pos + n) * fb])
             pos += n
             sent += n
