@@ -155,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"capture->packet latency  p50 {res['p50_ms']:.1f}  p95 {res['p95_ms']:.1f}  "
           f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms of a "
           f"{res['budget_ms']:.0f} ms budget, lookahead {res['lookahead_ms']:.0f} ms)")
-    print(f"settings: {res['frames_per_call']} frame(s) per call, {res['block_ms']:g} ms blocks, "
+    print(f"settings: at least {res['frames_per_call']} frame(s) per call, "
+          f"{res['block_ms']:g} ms blocks, "
           f"{res['resampler']} resampler, {res['frame_sampling']} output frames, "
           f"input {res['sample_rate']} Hz")
     print(f"CPU {res['cpu_percent']:.1f}% of one core ({res['cpu_percent_runtime']:.1f}% without the "

@@ -403,7 +403,7 @@ class LivePlan:
     """Live settings chosen by :func:`plan_live` for a model card and input rate."""
 
     frames_per_call: int
-    """Hops per graph call."""
+    """Least hops per graph call (a call runs every whole hop pending by then)."""
     block_ms: float
     """Source block length, ms."""
     resampler: str
@@ -428,7 +428,7 @@ class LivePlan:
     def describe(self) -> str:
         """One line for the start-up message."""
         frames = "held" if self.sampling == "hold" else "interpolated"
-        return (f"{self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks, "
+        return (f"at least {self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks, "
                 f"{self.resampler} resampler, {frames} output frames: "
                 f"algorithmic latency {self.algorithmic_ms:.1f} ms "
                 f"(budget {self.budget_ms:.0f} ms)")
