@@ -91,6 +91,9 @@
 #   steph3 and flite rms): 86.4% / 88.4% / 99.3% / 1.19x held out; espeak steph3 97.1% /
 #   90.7%, flite rms 75.4% / 85.8% (closure / opening). A held-out flite voice is far harder
 #   than the two held-out espeak voices of the default split (round 9 there: 94.9% / 94.3%).
+#   More speed augmentation on that set does not help (--config augment overrides):
+#   p_speed 0.8, 0.75-1.35x: 86.1% / 88.0% / 99.7% / 1.19x (flite rms 75.4% / 85.5%);
+#   p_speed 1.0, 0.7-1.45x: 81.5% / 86.9% / 98.6% / 1.16x (flite rms 66.2% / 84.5%).
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
