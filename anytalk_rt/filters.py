@@ -5,6 +5,7 @@
 * :func:`blink_ramp` is the paper's triangular blink, ``w = (t-s)/d`` on the way up and
   ``(d-t+s)/d`` on the way down; :func:`random_blinks` scatters such blinks over a clip
   for naturalness (the student never sees eyes, so blinks are added afterwards).
+* :func:`clip_unit` clips weights to [0, 1] cheaply enough for the live path.
 
 The ramp peaks at 0.5 at the blink's midpoint ``s + d/2`` exactly as the formula in the
 paper says; pass ``peak`` to :func:`random_blinks` to scale it (1.0 = fully closed).
@@ -14,6 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import AnyTalkError
+
+
+def clip_unit(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``np.clip(x, 0, 1, out=out)`` as two bare ufunc calls: ``np.clip`` passes through
+    several Python layers, which cost tens of µs on a thread that just woke up."""
+    np.maximum(x, 0.0, out=out)
+    return np.minimum(out, 1.0, out=out)
 
 
 def gaussian_filter_time(weights: np.ndarray, sigma: float) -> np.ndarray:

@@ -385,10 +385,15 @@ def latency_ms_for(card, sample_rate: int, frames_per_call: int, block_ms: float
     resampler's look-ahead at ``sample_rate`` + one engine hop with ``linear`` frame
     sampling (an output frame waits for the engine frame after its time; ``hold``
     frames do not wait, see :class:`FrameResampler`)."""
+    return _latency_ms(card, frames_per_call, block_ms, _resampler_ms(card, sample_rate, resampler), sampling)
+
+
+def _latency_ms(card, frames_per_call: int, block_ms: float, resampler_ms: float, sampling: str) -> float:
+    """:func:`latency_ms_for` with the resampler's delay given (the planner computes it once)."""
     hop_ms = 1000.0 * card.hop / card.sample_rate
     wait_ms = hop_ms if sampling == "linear" else 0.0
-    return (float(card.lookahead_ms) + (int(frames_per_call) - 1) * hop_ms + float(block_ms) + wait_ms
-            + _resampler_ms(card, sample_rate, resampler))
+    batch_ms = (int(frames_per_call) - 1) * hop_ms
+    return float(card.lookahead_ms) + batch_ms + float(block_ms) + wait_ms + resampler_ms
 
 
 def algorithmic_latency_ms(engine, source: Source, sampling: str = "linear") -> float:
@@ -459,13 +464,10 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
         res_options = ["standard" if resampler is None else resampler]
     else:
         res_options = [resampler] if resampler is not None else list(PLAN_RESAMPLERS)
-    res_ms = {r: _resampler_ms(card, sample_rate, r) for r in res_options}
-    hop_ms = 1000.0 * card.hop / card.sample_rate
+    res_ms = {r: _resampler_ms(card, sample_rate, r) for r in res_options}  # one resampler each
 
     def plan(k: int, b: float, r: str, m: str) -> LivePlan:
-        alg = (float(card.lookahead_ms) + (k - 1) * hop_ms + b + (hop_ms if m == "linear" else 0.0)
-               + res_ms[r])  # latency_ms_for without building a resampler per candidate
-        return LivePlan(k, b, r, alg, budget, m)
+        return LivePlan(k, b, r, _latency_ms(card, k, b, res_ms[r], m), budget, m)
 
     candidates = [plan(k, b, r, m) for k in ks for m in samplings for b in blocks for r in res_options]
     fitting = [p for p in candidates if p.fits]

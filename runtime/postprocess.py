@@ -30,7 +30,7 @@ import numpy as np
 
 from ..arkit import arkit_name
 from ..errors import AnyTalkError
-from ..filters import blink_ramp
+from ..filters import blink_ramp, clip_unit
 
 
 def _group_of(name: str) -> str | None:
@@ -366,8 +366,7 @@ class PostProcessor:
             g = self.gate.step(level_db, dt)
             if g != 1.0:
                 w *= np.float32(g)
-        np.maximum(w, 0.0, out=w)  # clip to [0, 1] in two ufuncs (np.clip is slow to call)
-        np.minimum(w, 1.0, out=w)
+        clip_unit(w, w)
         if self.blinker is not None and self._blink_idx:
             b = self.blinker.value(t)
             if b > 0:

@@ -68,6 +68,7 @@ import numpy as np
 
 from ..arkit import ARKIT_52, LLF_VALUE_COUNT, pascal, reorder_to
 from ..errors import AnyTalkError
+from ..filters import clip_unit
 
 DEFAULT_PORTS = {"vmc": 39539, "osc": 9000, "livelink": 11111}
 PROTOCOLS = tuple(DEFAULT_PORTS)
@@ -147,13 +148,6 @@ _K = {n: i for i, n in enumerate(ARKIT_52)}
 _VRM_IDX = tuple(_K[n] for n in ("jawOpen", "mouthClose", "mouthFunnel", "mouthPucker",
                                  "mouthStretchLeft", "mouthStretchRight", "mouthSmileLeft",
                                  "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight"))
-
-
-def clip_unit(x: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``np.clip(x, 0, 1, out=out)`` as two bare ufunc calls: ``np.clip`` passes through
-    several Python layers, which cost tens of µs on a thread that just woke up."""
-    np.maximum(x, 0.0, out=out)
-    return np.minimum(out, 1.0, out=out)
 
 
 def _clip01(v: float) -> float:
