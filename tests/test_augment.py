@@ -168,3 +168,23 @@ def test_config_roundtrip_and_errors():
         AugmentConfig.from_dict({"p_noise": 1.5})
     with pytest.raises(AugmentConfigError, match="low <= high"):
         AugmentConfig.from_dict({"gain_range_db": [6, -20]})
+
+
+def test_vtlp_warp_positions_fix_the_ends_and_scale_below_the_knee():
+    np.testing.assert_array_equal(A.warp_positions(159, 1.0), np.arange(159.0))
+    for f in (0.8, 0.9, 1.1, 1.2):
+        pos = A.warp_positions(159, f)
+        assert pos[0] == 0.0 and pos[-1] == pytest.approx(158.0)
+        assert np.all(np.diff(pos) > 0)  # monotone: no bin read twice, none skipped backwards
+        assert pos[40] == pytest.approx(40.0 / f)  # low bins: content moves up by f
+    with pytest.raises(AugmentConfigError, match="vtlp_range"):
+        AugmentConfig(vtlp_range=(0.5, 1.1)).validate()
+
+
+def test_vtlp_factor_draws_nothing_when_off_and_stays_in_range():
+    rng = np.random.default_rng(3)
+    assert Augmenter(AugmentConfig()).vtlp_factor(rng) == 1.0
+    assert rng.random() == np.random.default_rng(3).random()  # the stream was not touched
+    aug = Augmenter(AugmentConfig(p_vtlp=1.0, vtlp_range=(0.9, 1.1)))
+    f = [aug.vtlp_factor(np.random.default_rng(s)) for s in range(50)]
+    assert min(f) >= 0.9 and max(f) <= 1.1 and len(set(f)) == 50

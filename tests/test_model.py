@@ -263,3 +263,23 @@ def test_version1_checkpoint_loads_without_smoothing(tmp_path):
     assert old.smooth is None and cfg.smooth_sigma_frames == 0.0
     new, cfg2, _ = load_checkpoint(tmp_path / "checkpoint.pt")
     assert new.smooth is not None and cfg2 == m.cfg
+
+
+def test_warped_filterbanks_move_a_tone_up_by_the_factor():
+    """Vocal-tract-length augmentation: a 1 kHz tone read through a 1.1x warp peaks in
+    the mel band of ~1.1 kHz; a factor of 1 is the plain filterbank, bit for bit."""
+    import librosa
+
+    m = Student(StudentConfig())
+    fe = m.frontend
+    centres = librosa.mel_frequencies(n_mels=m.cfg.n_mels + 2, fmin=m.cfg.fmin, fmax=m.cfg.fmax)[1:-1]
+    t = np.arange(16000) / 16000
+    x = torch.tensor(np.sin(2 * np.pi * 1000.0 * t)[None].astype(np.float32))
+    fr = m.frames(x, 50)
+    peaks = {}
+    for f in (1.0, 0.9, 1.1):
+        band = int(fe.log_mel(fr, fe.warped_filterbanks(np.full(1, f)))[0, 20:40].mean(0).argmax())
+        peaks[f] = centres[band]
+    assert peaks[1.1] / peaks[1.0] == pytest.approx(1.1, abs=0.04)
+    assert peaks[0.9] / peaks[1.0] == pytest.approx(0.9, abs=0.04)
+    assert torch.equal(fe.warped_filterbanks(np.ones(1))[0], fe.mel_t[fe.lo:fe.hi])

@@ -284,3 +284,31 @@ def test_excess_jerk_charges_only_jerk_beyond_the_teachers():
         float(jitter.diff(n=3, dim=1).abs().mean()), rel=1e-6)
     w = torch.zeros(2, 40, 3)
     assert float(T.excess_jerk(w + jitter[..., None], w, 5)) > 0.0  # (B, F, N) weights too
+
+
+def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
+    """Vocal-tract-length warping: off, the batch has no factors and the same crops as
+    before it existed; on, every crop gets a factor in range and the loss sees it."""
+    import dataclasses
+
+    from anytalk_rt.train_distill.augment import AugmentConfig, Augmenter
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    off = CropSampler(data.train, 50, 10, 6, Augmenter(AugmentConfig.off()))
+    plain = CropSampler(data.train, 50, 10, 6)
+    b_off, b_plain = off.batch(6, np.random.default_rng(1)), plain.batch(6, np.random.default_rng(1))
+    assert b_off.mel_warp is None
+    np.testing.assert_array_equal(b_off.audio, b_plain.audio)
+    on = CropSampler(data.train, 50, 10, 6, Augmenter(dataclasses.replace(AugmentConfig.off(), p_vtlp=1.0)))
+    b_on = on.batch(6, np.random.default_rng(1))
+    assert b_on.mel_warp.shape == (6,) and np.all((b_on.mel_warp >= 0.88) & (b_on.mel_warp <= 1.12))
+    assert np.all(b_on.mel_warp != 1.0)
+    cfg = T.TrainConfig(data="x", out="y")
+    torch.manual_seed(0)
+    model = Student(T.student_config(data, cfg)).eval()
+    with torch.no_grad():
+        warped = float(T._losses(model, b_on, cfg, None)[0])
+        b_on.mel_warp = None
+        unwarped = float(T._losses(model, b_on, cfg, None)[0])
+    assert warped != pytest.approx(unwarped, rel=1e-6)

@@ -26,6 +26,12 @@ What each does, with its range (defaults):
 * **eq** (``p_eq``): random RBJ biquads: high-pass 40-400 Hz, low-pass 3-7.5 kHz and a
   peaking filter (150-5000 Hz, -10..+10 dB, Q 0.5-2); with ``p_telephone`` instead a
   300-3400 Hz telephone band.
+* **vocal tract length** (``p_vtlp``, factor 0.88-1.12): the log-mel front end sees the
+  spectrum with its frequency axis scaled by the factor (piecewise linear, the top 20 %
+  of the band squeezed so Nyquist stays put), as a shorter or longer vocal tract moves
+  formants and harmonics, at the same tempo. It is applied inside the student's front
+  end during training (the factor rides on the batch, :func:`warp_positions`), so it
+  costs nothing. Off by default; the shipped recipes before it set no factor.
 * **gain** (``p_gain``, -20..+6 dB).
 * **clipping** (``p_clip``): hard clipping at 30-90 % of the crop's peak. Every crop is
   finally clipped to [-1, 1] like a real ADC.
@@ -88,6 +94,10 @@ class AugmentConfig:
     """Probability of hard clipping below the crop's peak."""
     clip_range: tuple[float, float] = (0.3, 0.9)
     """Clipping threshold as a fraction of the crop's peak."""
+    p_vtlp: float = 0.0
+    """Probability of a vocal-tract-length (frequency-axis) warp of the crop's log-mel."""
+    vtlp_range: tuple[float, float] = (0.88, 1.12)
+    """Warp factor range (log-uniform); > 1 raises formants."""
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict."""
@@ -118,6 +128,8 @@ class AugmentConfig:
                     raise AugmentConfigError(f"augmentation {f.name}={v!r} must be (low, high) with low <= high")
         if self.speed_range[0] <= 0.3 or self.speed_range[1] > 3.0:
             raise AugmentConfigError(f"augmentation speed_range={self.speed_range} must lie in (0.3, 3]")
+        if self.vtlp_range[0] < 0.7 or self.vtlp_range[1] > 1.4:
+            raise AugmentConfigError(f"augmentation vtlp_range={self.vtlp_range} must lie in [0.7, 1.4]")
 
 
 # ----------------------------------------------------------------------------- basics
@@ -245,6 +257,21 @@ def energy_decay_time(x: np.ndarray, after: int, drop_db: float = 30.0, sr: int 
 
 
 # ---------------------------------------------------------------------------- speed
+def warp_positions(n_bins: int, factor: float, knee: float = 0.8) -> np.ndarray:
+    """Fractional DFT-bin positions at which a warped spectrum's bins ``0..n_bins-1`` read
+    the original one, for a vocal-tract-length factor ``factor``.
+
+    Below the knee, bin ``k`` reads ``k / factor`` (so content moves up by ``factor``);
+    above it a straight line meets the last bin, so nothing falls off the top and no
+    band goes empty. ``factor == 1`` gives the identity.
+    """
+    top = float(n_bins - 1)
+    k = np.arange(n_bins, dtype=np.float64)
+    k0 = knee * top * min(1.0, factor)  # warped-domain knee: its source bin stays inside
+    src0 = k0 / factor
+    return np.where(k <= k0, k / factor, src0 + (k - k0) * (top - src0) / max(top - k0, 1e-9))
+
+
 def speed_crop(audio: np.ndarray, targets: Sequence[np.ndarray], start_frame: int, n_frames: int,
                factor: float) -> tuple[np.ndarray, list[np.ndarray]]:
     """Cut ``n_frames`` frames of output played ``factor`` times faster, from ``start_frame``.
@@ -364,6 +391,14 @@ class Augmenter:
         if c.p_speed > 0 and rng.random() < c.p_speed:
             lo, hi = c.speed_range
             return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))  # log-uniform: symmetric
+        return 1.0
+
+    def vtlp_factor(self, rng: np.random.Generator) -> float:
+        """1.0, or a random frequency-warp factor with probability ``p_vtlp`` (no draw when off)."""
+        c = self.cfg
+        if c.p_vtlp > 0 and rng.random() < c.p_vtlp:
+            lo, hi = c.vtlp_range
+            return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
         return 1.0
 
     def __call__(self, audio: np.ndarray, feat: np.ndarray, weights: np.ndarray, rng: np.random.Generator,

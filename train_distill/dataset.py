@@ -131,6 +131,8 @@ class Batch:
     """(B, n) bool: target frame inside a bilabial phone."""
     context: int
     """Output frames before the first target frame."""
+    mel_warp: np.ndarray | None = None
+    """(B,) vocal-tract-length warp factors for the front end (None = no warping)."""
 
 
 class CropSampler:
@@ -166,6 +168,9 @@ class CropSampler:
         weights = np.zeros((size, self.n, n_shapes), np.float32)
         bil = np.zeros((size, self.n), bool)
         idx = rng.choice(len(self.clips), size=size, p=self._p)
+        # drawn only when enabled, so recipes without it keep their random stream
+        vtlp = self.augmenter is not None and self.augmenter.cfg.p_vtlp > 0
+        warp = np.ones(size, np.float64) if vtlp else None
         for b, ci in enumerate(idx):
             c = self.clips[ci]
             # any target start in the clip; crops may run past its end (zero-padded, neutral)
@@ -175,8 +180,10 @@ class CropSampler:
             f, w, m = f[self.ctx:self.ctx + self.n], w[self.ctx:self.ctx + self.n], m[self.ctx:self.ctx + self.n]
             if self.augmenter is not None:
                 x, f, w = self.augmenter(x, f, w, rng, offset=self.ctx)
+            if warp is not None:
+                warp[b] = self.augmenter.vtlp_factor(rng)
             audio[b], feat[b], weights[b], bil[b] = x, f, w, m > 0.5
-        return Batch(audio=audio, feat=feat, weights=weights, bilabial=bil, context=self.ctx)
+        return Batch(audio=audio, feat=feat, weights=weights, bilabial=bil, context=self.ctx, mel_warp=warp)
 
     @staticmethod
     def _cut(c: ClipData, start: int, n_frames: int, factor: float

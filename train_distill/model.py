@@ -315,12 +315,17 @@ class FrontEnd(nn.Module):
         self.register_buffer("mel_mean", torch.from_numpy(mean.copy()).view(1, -1, 1), persistent=False)
         self.register_buffer("mel_inv_std", torch.from_numpy((1.0 / std).copy()).view(1, -1, 1), persistent=False)
 
-    def log_mel(self, frames: torch.Tensor) -> torch.Tensor:
-        """Frames (B, T, n_fft) -> un-normalised log-mel (B, T, n_mels)."""
-        h = self.half
-        return self.log_mel_folded(frames[..., 1:h], frames[..., h + 1:], frames[..., h:h + 1])
+    def log_mel(self, frames: torch.Tensor, filterbanks: torch.Tensor | None = None) -> torch.Tensor:
+        """Frames (B, T, n_fft) -> un-normalised log-mel (B, T, n_mels).
 
-    def log_mel_folded(self, a: torch.Tensor, c: torch.Tensor, mid: torch.Tensor) -> torch.Tensor:
+        ``filterbanks`` (B, K, n_mels), training only, replaces the mel filterbank per
+        item (see :meth:`warped_filterbanks`).
+        """
+        h = self.half
+        return self.log_mel_folded(frames[..., 1:h], frames[..., h + 1:], frames[..., h:h + 1], filterbanks)
+
+    def log_mel_folded(self, a: torch.Tensor, c: torch.Tensor, mid: torch.Tensor,
+                       filterbanks: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`log_mel` from a frame's pieces: samples ``1..N/2-1`` (``a``), ``N/2+1..N-1``
         (``c``) and ``N/2`` (``mid``), each (B, T, .).
 
@@ -332,7 +337,36 @@ class FrontEnd(nn.Module):
         re = s @ self.cos_t
         im = (a - b) @ self.sin_t
         # the slice of the saved filterbank is constant-folded on export
-        return torch.log((re * re + im * im) @ self.mel_t[self.lo:self.hi] + self.log_eps)
+        fb = self.mel_t[self.lo:self.hi] if filterbanks is None else filterbanks
+        return torch.log((re * re + im * im) @ fb + self.log_eps)
+
+    def warped_filterbanks(self, factors: np.ndarray) -> torch.Tensor:
+        """Per-item mel filterbanks (B, K, n_mels) that read a spectrum whose frequency
+        axis is warped by ``factors`` (B,) (vocal-tract-length augmentation, training only).
+
+        The warped spectrum at bin ``k`` is the original linearly interpolated at
+        :func:`~.augment.warp_positions`; that interpolation is folded into the filterbank,
+        so a warped log-mel costs the same as a plain one. A factor of 1 gives the
+        unwarped filterbank exactly.
+        """
+        from .augment import warp_positions
+
+        base = self.mel_t[self.lo:self.hi].detach().cpu().numpy().astype(np.float64)
+        k = base.shape[0]
+        out = np.empty((len(factors),) + base.shape, np.float32)
+        rows = np.arange(k)
+        for i, f in enumerate(np.asarray(factors, np.float64)):
+            if f == 1.0:
+                out[i] = base
+                continue
+            pos = np.clip(warp_positions(k, float(f)), 0.0, k - 1.0)
+            i0 = np.minimum(np.floor(pos).astype(np.int64), k - 2)
+            w = pos - i0
+            interp = np.zeros((k, k))
+            interp[rows, i0] = 1.0 - w
+            interp[rows, i0 + 1] += w
+            out[i] = interp.T @ base
+        return torch.from_numpy(out).to(self.mel_t.device)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """Frames (B, T, n_fft) -> normalised log-mel (B, n_mels, T)."""
@@ -548,16 +582,18 @@ class Student(nn.Module):
             return feat, weights, (gate_logit[:, 0] if gate_logit is not None else None)
         return feat, weights
 
-    def forward(self, pcm: torch.Tensor, n_frames: int | None = None, return_gate: bool = False):
+    def forward(self, pcm: torch.Tensor, n_frames: int | None = None, return_gate: bool = False,
+                filterbanks: torch.Tensor | None = None):
         """PCM (B, T) at ``cfg.sample_rate`` -> (feat (B,F,14,2), weights (B,F,N)).
 
         ``F = T // hop`` unless ``n_frames`` is given (e.g. ``ceil(T / hop)`` to match a
         teacher track); audio past the clip end is taken as zeros. Output frame ``i`` is
         the frame at time ``i * hop / sample_rate``. ``return_gate`` adds the speech
-        gate's logits (B, F) (``None`` without a gate), for training.
+        gate's logits (B, F) (``None`` without a gate), for training. ``filterbanks``
+        (training only) are per-item mel filterbanks (:meth:`FrontEnd.warped_filterbanks`).
         """
         fr = self.frames(pcm, n_frames)
-        h = self.trunk(self.project_in(self.frontend.log_mel(fr)))
+        h = self.trunk(self.project_in(self.frontend.log_mel(fr, filterbanks)))
         return self.heads(h, return_gate=return_gate, skip=self.cfg.output_delay)
 
 

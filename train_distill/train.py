@@ -501,7 +501,8 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
 
     x = torch.from_numpy(batch.audio)
     ctx, n = batch.context, batch.feat.shape[1]
-    pf, pw, gl = model(x, ctx + n, return_gate=True)
+    fbs = model.frontend.warped_filterbanks(batch.mel_warp) if batch.mel_warp is not None else None
+    pf, pw, gl = model(x, ctx + n, return_gate=True, filterbanks=fbs)
     pf, pw = pf[:, ctx:], pw[:, ctx:]
     tf = torch.from_numpy(batch.feat)
     tw = torch.from_numpy(batch.weights)
