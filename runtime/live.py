@@ -339,6 +339,10 @@ def frame_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray | No
 LATENCY_BUDGET_MS = 100.0
 #: Source blocks the planner tries, whole ms, up to this (a 40 ms PortAudio period is routine).
 PLAN_MAX_BLOCK_MS = 40
+#: Most hops per graph call the planner tries (the graph takes any count; the card's
+#: ``frames_per_call`` is only the export's default). A model with less lookahead than
+#: 60 ms can then spend the spare budget on batching: 5 hops per call for 50 ms.
+PLAN_MAX_FRAMES_PER_CALL = 8
 #: Input resampler designs the planner tries, best audio first.
 PLAN_RESAMPLERS = ("standard", "low-delay")
 #: Relative CPU cost of one wake-up of the inference thread (a graph call with the
@@ -456,7 +460,8 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
         raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
     if sampling is not None:
         _check_sampling(sampling)
-    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(1, card.frames_per_call + 1))
+    most = max(int(card.frames_per_call), PLAN_MAX_FRAMES_PER_CALL)
+    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(1, most + 1))
     top = max(1, int(min(max_block_ms, PLAN_MAX_BLOCK_MS)))
     blocks = [float(block_ms)] if block_ms is not None else [float(b) for b in range(top, 0, -1)]
     samplings = [sampling] if sampling is not None else list(SAMPLINGS)

@@ -110,7 +110,11 @@ def test_plan_keeps_given_values_and_reports_misses():
     assert p.frames_per_call == 4 and not p.fits and p.block_ms == 1.0 and p.resampler == "low-delay"
     p = plan_live(card, 48000, block_ms=5.0, resampler="standard")  # short blocks: batch hops
     assert p.block_ms == 5.0 and p.resampler == "standard" and p.frames_per_call == 4  # 98 ms held
-    assert plan_live(_card(60, frames_per_call=2), 48000, block_ms=5.0).frames_per_call == 2  # card's max
+    # the card's frames_per_call is the export's default, not a cap: a 50 ms model spends
+    # its spare 10 ms on a fifth hop per call (20 calls a second from a microphone)
+    p = plan_live(_card(50, frames_per_call=2), 48000, max_block_ms=10)
+    assert (p.frames_per_call, p.block_ms) == (5, 8.0) and p.algorithmic_ms == pytest.approx(99.29, abs=0.01)
+    assert plan_live(_card(60, frames_per_call=2), 48000, block_ms=5.0).frames_per_call == 4
     assert "99.3 ms" in plan_live(card, 48000).describe()
     assert "held output frames" in plan_live(card, 48000).describe()
     # fewer wake-ups beat interpolation, which beats the standard resampler
