@@ -11,7 +11,8 @@
 # teacher set (`anytalk-rt teacher build --source align`, WAV + TXT pairs), and every
 # model is measured on all 8 clips with `anytalk-rt eval --split all`. Tiny and without
 # bilabials (closure is n/a), but real speech, unseen in training. Noise.wav (1.4 s of
-# noise) and 2 s of digital silence check that the mouth stays closed and still.
+# noise), 2 s of digital silence and seeded white / pink / brown noise at -30 and -40 dBFS
+# check that the mouth stays closed and still.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ALSA=/usr/share/sounds/alsa
@@ -77,13 +78,26 @@ import soundfile as sf
 
 from anytalk_rt.train_distill.evaluate import stillness
 
+from anytalk_rt.train_distill.augment import colored_noise
+
 noise, sr = sf.read(sys.argv[1], dtype="float32")
 inputs = {"Noise.wav": (noise, sr), "silence 2 s": (np.zeros(32000, np.float32), 16000)}
+# Seeded room/fan-like noises at the level of Noise.wav (-30 dBFS, ~11 dB under the voice)
+# and 10 dB quieter: one recording is a single sample of what a microphone hears.
+rng = np.random.default_rng(0)
+for kind in ("white", "pink", "brown"):
+    base = colored_noise(32000, kind, rng).astype(np.float64)
+    base /= np.sqrt(np.mean(base ** 2))
+    for db in (-30, -40):
+        inputs[f"{kind} {db} dB"] = ((base * 10 ** (db / 20)).astype(np.float32), 16000)
 print(f"{'model':12s} {'input':12s} {'max gap':>8s} {'max speed':>10s} {'still':>7s}  busiest shape")
 for m in sys.argv[2:]:
+    still = 0
     for what, (x, rate) in inputs.items():
         r = stillness(m, x, rate)
+        still += r["still_fraction"] >= 0.999
         print(f"{m[-12:]:12s} {what:12s} {r['max_gap_rel']:8.3f} {r['max_speed']:10.2f} "
               f"{100 * r['still_fraction']:6.1f}%  {r['busiest_shape']} (max weight {r['max_weight']:.2f})")
+    print(f"{m[-12:]:12s} still on every frame of {still} of {len(inputs)} inputs without speech")
 EOF
 if [ $# -ge 1 ]; then echo; echo "reports: $WORK/report_*.json"; fi

@@ -94,6 +94,23 @@
 #   More speed augmentation on that set does not help (--config augment overrides):
 #   p_speed 0.8, 0.75-1.35x: 86.1% / 88.0% / 99.7% / 1.19x (flite rms 75.4% / 85.5%);
 #   p_speed 1.0, 0.7-1.45x: 81.5% / 86.9% / 98.6% / 1.16x (flite rms 66.2% / 84.5%).
+#   More rounds on that per-engine set (22 epochs, seed 0 unless noted; closure / opening /
+#   silence / jerk held out, then espeak steph3 and flite rms closure / opening, then the
+#   real ALSA voice's silence and lip-gap corr and how still Noise.wav leaves the mouth):
+#     round 9 (as above):                86.4 / 88.4 / 99.3 / 1.19x; 97.1/90.7, 75.4/85.8; 99.8%, 0.887; 100%
+#     vocal-tract-length warp (augment p_vtlp 0.8, vtlp_range 0.88-1.12, via --config):
+#                                         89.0 / 88.0 / 99.2 / 1.19x; 97.7/89.9, 80.2/85.8; opening 2/3,
+#                                         corr 0.858; Noise.wav moved the jaw to 0.12 (85% still)
+#     p_vtlp 0.9, 0.8-1.2:               87.3 / 86.6 / 99.7 / 1.23x
+#     p_vtlp 0.5, 0.92-1.08:             87.8 / 87.5 / 98.6 / 1.17x; 98.0/88.9, 77.4/85.8; 99.9%, 0.879; 100%
+#     LOOKAHEAD 50 (a microphone plan of 5 hops per call, 20 calls/s instead of 25):
+#                                         86.3 / 89.1 / 98.6 / 1.35x; 95.9/90.5, 76.4/87.5; 99.0%, 0.874;
+#                                         Noise.wav moved the jaw to 0.14 (75% still)
+#     lowlatency (20 ms, seed 1), round 9: 89.0 / 85.2 / 96.1 / 1.66x; 93.7/83.2, 84.2/87.5; 98.7%, 0.861;
+#                                         Noise.wav 47% still (the shipped lowlatency: 100%)
+#     lowlatency with p_vtlp 0.8:         86.6 / 84.1 / 95.9 / 1.60x; 92.4/81.6, 80.8/87.0; 97.5%, 0.853; 89%
+#   (the warp helps the held-out flite voice's closure at 60 ms and hurts it at 20 ms: no
+#   consistent gain; whether Noise.wav leaves the mouth still changes from run to run)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
