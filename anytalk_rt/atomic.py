@@ -6,10 +6,29 @@ never a half-written file; on any error the temp file is removed.
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+
+_UMASK_LOCK = threading.Lock()
+
+
+def _new_file_mode(path: Path) -> int:
+    """Permission bits the finished file should get: those of the file it replaces, else
+    what ``open()`` would give a new file (0666 less the umask). ``mkstemp`` makes 0600
+    files, which other users (an engine's process, a shared machine) could not read."""
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        pass
+    with _UMASK_LOCK:  # os.umask can only be read by setting it
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
 
 
 @contextmanager
@@ -23,6 +42,7 @@ def atomic_target(path: str | os.PathLike, fsync: bool = False) -> Iterator[Path
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or Path("."))
     os.close(fd)
     try:
+        os.chmod(tmp, _new_file_mode(path))  # before the caller writes: its own chmod wins
         yield Path(tmp)
         if fsync:
             with open(tmp, "rb+") as fh:
