@@ -49,11 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "latency plan", "By default chosen from the model card: the cheapest settings whose "
         "algorithmic latency fits min(100 ms, 2 x lookahead); printed at start-up.")
     lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
-                     help="least model frames per inference call (default: planned, e.g. 4 from a "
-                          "microphone, 1 from a file); adds (K-1) x 10 ms, saves calls with short blocks")
+                     help="least model frames per inference call (default: planned, e.g. 5 from a "
+                          "microphone, 3 from a file); adds (K-1) x 10 ms, saves calls with short blocks")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
                      help="audio block length in ms (default: planned, e.g. 8 ms from a microphone, "
-                          "38 ms from a file; shorter = lower latency, more wake-ups)")
+                          "25 ms from a file; shorter = lower latency, more wake-ups)")
     lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                      help="input resampler when the input rate is not the model's: standard "
                           "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")

@@ -33,12 +33,13 @@ before held frames, then the standard resampler before the low-delay one, with b
 to the source's :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`. A file or a pipe
 may have long blocks: with 48 kHz input a 60 ms model gets 38 ms blocks, held frames and
 the low-delay resampler (99.3 ms; 26 calls and 26 blocks a second where 4-hop calls on
-8 ms blocks make 25 and 125: ~15% less live CPU measured side by side); a 20 ms model
-18 ms blocks (39.3 ms). A microphone keeps blocks of 10 ms at most (PortAudio's capture
-buffer is two blocks: long ones arrive late and unevenly), so there the planner batches
-hops instead: 4 per call on 8 ms blocks for the 60 ms model (99.3 ms), 2 for the 20 ms
-one (39.3 ms). Held frames save the engine hop an interpolated frame waits for, which
-buys one more hop per call or a 10 ms longer block.
+8 ms blocks make 25 and 125: ~15% less live CPU measured side by side), the 50 ms default
+model 3 hops per call on 25 ms blocks (98.2 ms), a 20 ms model 18 ms blocks (39.3 ms). A
+microphone keeps blocks of 10 ms at most (PortAudio's capture buffer is two blocks: long
+ones arrive late and unevenly), so there the planner batches hops instead: 5 per call on
+8 ms blocks for the 50 ms model and 4 for a 60 ms one (99.3 ms), 2 for the 20 ms one
+(39.3 ms). Held frames save the engine hop an interpolated frame waits for, which buys one
+more hop per call or a 10 ms longer block.
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's

@@ -1,7 +1,7 @@
 """Finding student models: the built-in ones shipped in the package, or a user's path.
 
 The package ships ``anytalk_rt/models/default.onnx`` (lookahead <= 100 ms) and
-``anytalk_rt/models/lowlatency.onnx`` (20 ms lookahead; default.onnx has 60 ms), each with its ``.json`` card.
+``anytalk_rt/models/lowlatency.onnx`` (20 ms lookahead; default.onnx has 50 ms), each with its ``.json`` card.
 """
 from __future__ import annotations
 

@@ -1,24 +1,29 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 60 ms, seed 0)
-#   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed 1)
+#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1)
+#   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed LOW_SEED)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
-#   TEACHER_SET  the 1,600-clip phonetic set ('anytalk-rt teacher build --out DIR --clips 1600')
+#   TEACHER_SET  the 1,600-clip phonetic set, one speaker of every engine held out:
+#                'anytalk-rt teacher build --source phonetic --clips 1600 --seed 0
+#                 --val-speakers per-engine --out DIR'
 #   RUNS_DIR     where the two run directories go (default: runs/)
 # Environment: EPOCHS (default 22), MINUTES (wall-clock budget per run, default 28),
 #   SEAL (lip-sealing cue weight, default 6: on a 20-minute set 4 raised P/B/M closure
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
+#   SEED / LOW_SEED (the two variants' seeds), ONLY (default|lowlatency: train one variant),
 #   JERK_MODE (absolute|excess: all of the student's jerk, or only its excess over the teacher's),
 #   SMOOTH_W_SIGMA / SMOOTH_W_HW (a second fixed causal Gaussian, on the output weights; 0 = off),
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW the same for the low-latency variant. The defaults
-#   reproduce the shipped models (both round 9). DRY_RUN=1 prints
-#   the two training commands instead of running them.
+#   reproduce the shipped models (both round 9's recipe): the default one (round 19, 50 ms,
+#   seed 1) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
+#   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
 #   jerk x teacher); rounds 1-4 had a 70 ms lookahead and smoothing on the hidden sequence:
 #     round 1 (shipped until 2026-12-16): sigma 1/hw 2, seal 4:  97.7% / 93.3% / 94.8% / 4.18x
@@ -43,7 +48,8 @@
 #     round 8c: round 8 with EPOCHS 30 (23 min):                96.6% / 94.8% / 93.7% / 1.47x
 #       (better on these voices, but on the real ALSA voice silence 78.6% and Noise.wav moved
 #       the jaw to 0.13: not shipped)
-#     round 9 (shipped, the defaults below): round 8 plus STILL 10 (stillness cue where the
+#     round 9 (shipped until 2026-12-17; its recipe is the defaults below, and its lowlatency
+#       variant is still shipped): round 8 plus STILL 10 (stillness cue where the
 #       teacher rests):                                        94.9% / 94.3% / 98.7% / 1.71x
 #       lowlatency:                                            82.4% / 92.6% / 96.6% / 2.12x
 #       real ALSA voice (scripts/eval_real_voice.sh): silence 99.9%, lip-gap corr 0.889;
@@ -106,6 +112,16 @@
 #     LOOKAHEAD 50 (a microphone plan of 5 hops per call, 20 calls/s instead of 25):
 #                                         86.3 / 89.1 / 98.6 / 1.35x; 95.9/90.5, 76.4/87.5; 99.0%, 0.874;
 #                                         Noise.wav moved the jaw to 0.14 (75% still)
+#     round 19 (shipped default from 2026-12-17): LOOKAHEAD 50, seed 1 (the better of two seeds):
+#                                         91.1 / 91.0 / 99.5 / 1.32x; 97.8/92.1, 84.2/89.6; 100%, 0.871;
+#                                         still on 8 of 8 noise/silence inputs (round 9: 0.889, 8 of 8);
+#                                         first 300 training clips: piper 91.2/83.7, flite 88.6/93.9
+#                                         (round 9: 92.3/81.6, 88.9/90.6)
+#     round 15b's recipe (weight FIR, SEAL 12, JERK 12 excess, STILL 15, 36 epochs):
+#                                         92.1 / 85.9 / 97.4 / 0.74x; 98.8/88.3, 85.2/83.1; 94.7%, 0.830;
+#                                         2 s of digital silence moved the jaw (6 of 8 still)
+#     lowlatency seed 2, round 9:         88.2 / 86.4 / 96.1 / 1.49x; 91.2/85.1, 85.2/88.0; 98.0%, 0.848;
+#                                         7 of 8 still (the shipped lowlatency, on the gender split: 8)
 #     lowlatency (20 ms, seed 1), round 9: 89.0 / 85.2 / 96.1 / 1.66x; 93.7/83.2, 84.2/87.5; 98.7%, 0.861;
 #                                         Noise.wav 47% still (the shipped lowlatency: 100%)
 #     lowlatency with p_vtlp 0.8:         86.6 / 84.1 / 95.9 / 1.60x; 92.4/81.6, 80.8/87.0; 97.5%, 0.853; 89%
@@ -136,7 +152,8 @@ VEL=${VEL:-0}
 SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
 OPEN=${OPEN:-2}
-LOOKAHEAD=${LOOKAHEAD:-60}
+LOOKAHEAD=${LOOKAHEAD:-50}
+SEED=${SEED:-1}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
 SMOOTH_HW=${SMOOTH_HW:-3}
 # The default variant's recipe (round 9) ...
@@ -155,6 +172,7 @@ LOW_JERK_MODE=${LOW_JERK_MODE:-absolute}
 LOW_STILL=${LOW_STILL:-10}
 LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
 LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
+LOW_SEED=${LOW_SEED:-1}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
 
@@ -175,23 +193,34 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
 
-if [[ -n "${DRY_RUN:-}" ]]; then  # print the two training commands and stop
-    train_variant default "$LOOKAHEAD" 0 "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW"
-    train_variant lowlatency 20 1 "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" "$LOW_SMOOTH_W_SIGMA" \
-        "$LOW_SMOOTH_W_HW"
+ONLY=${ONLY:-}
+case "$ONLY" in ""|default|lowlatency) ;; *) echo "ONLY must be default or lowlatency, got '$ONLY'" >&2; exit 2 ;; esac
+variants=(default lowlatency)
+[[ -z "$ONLY" ]] || variants=("$ONLY")
+
+run_variant() {  # name: its recipe
+    if [[ $1 == default ]]; then
+        train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW"
+    else
+        train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
+            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW"
+    fi
+}
+
+if [[ -n "${DRY_RUN:-}" ]]; then  # print the training commands and stop
+    for name in "${variants[@]}"; do run_variant "$name"; done
     exit 0
 fi
-echo "training default ($LOOKAHEAD ms) and lowlatency (20 ms) in parallel; logs in $RUNS/*.log"
-train_variant default "$LOOKAHEAD" 0 "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW" &
-pid_default=$!
-train_variant lowlatency 20 1 "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" "$LOW_SMOOTH_W_SIGMA" \
-    "$LOW_SMOOTH_W_HW" & pid_low=$!
+echo "training ${variants[*]} (default: $LOOKAHEAD ms, lowlatency: 20 ms) in parallel; logs in $RUNS/*.log"
+pids=()
+for name in "${variants[@]}"; do run_variant "$name" & pids+=($!); done
 rc=0
-wait "$pid_default" || { echo "default run failed: see $RUNS/default.log" >&2; rc=1; }
-wait "$pid_low" || { echo "lowlatency run failed: see $RUNS/lowlatency.log" >&2; rc=1; }
+for k in "${!variants[@]}"; do
+    wait "${pids[$k]}" || { echo "${variants[$k]} run failed: see $RUNS/${variants[$k]}.log" >&2; rc=1; }
+done
 [[ $rc -eq 0 ]] || exit $rc
 
-for name in default lowlatency; do
+for name in "${variants[@]}"; do
     anytalk-rt export "$RUNS/$name" -o "$MODELS/$name.onnx"
     # the validation report (held-out voices) that goes with the shipped model
     cp "$RUNS/$name/metrics.json" "$MODELS/$name.metrics.json"
