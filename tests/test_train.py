@@ -161,6 +161,12 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert rc == 2 and "not a teacher set" in err
     rc = cli_main(["train", "--out", str(tmp_path / "r")])
     assert rc == 2 and "--data" in capsys.readouterr().err
+    rc = cli_main(["train", "--data", str(tmp_path / "notaset")])  # no --out and no config giving one
+    assert rc == 2 and "--out" in capsys.readouterr().err
+    with_out = tmp_path / "with_out.json"
+    with_out.write_text(json.dumps({"data": str(tmp_path / "notaset"), "out": str(tmp_path / "r")}))
+    rc = cli_main(["train", "--config", str(with_out)])  # the JSON's out is used: the set is the error
+    assert rc == 2 and "not a teacher set" in capsys.readouterr().err
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"epochz": 3}))
     rc = cli_main(["train", "--config", str(bad), "--data", "x", "--out", str(tmp_path / "r")])

@@ -27,7 +27,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``anytalk-rt train``."""
     parser.add_argument("--data", metavar="DIR", help="teacher set directory (anytalk-rt teacher build)")
-    parser.add_argument("--out", metavar="RUN", required=True, help="run directory to create (or resume)")
+    parser.add_argument("--out", metavar="RUN",
+                        help="run directory to create (or resume); default: the --config JSON's 'out'")
     parser.add_argument("--epochs", type=int, help="passes over the training audio (default 360, the paper's)")
     parser.add_argument("--max-minutes", type=float, metavar="M",
                         help="wall-clock budget; the one-cycle schedule is compressed to fit")
@@ -82,8 +83,8 @@ def resolve_config(args: argparse.Namespace):
     """TrainConfig from ``--config`` (or the run's own config with ``--resume``) plus CLI options."""
     from .train import CONFIG_FILE, TrainConfig, TrainError
 
-    run_cfg = Path(args.out) / CONFIG_FILE
-    if args.resume and run_cfg.is_file():
+    run_cfg = Path(args.out) / CONFIG_FILE if args.out else None
+    if args.resume and run_cfg is not None and run_cfg.is_file():
         base = TrainConfig.load(run_cfg).to_dict()
     elif args.config:
         base = TrainConfig.load(args.config).to_dict()
@@ -106,6 +107,8 @@ def resolve_config(args: argparse.Namespace):
     cfg = TrainConfig.from_dict(base)
     if not cfg.data:
         raise TrainError("no teacher set given: pass --data DIR (a directory made by 'anytalk-rt teacher build')")
+    if not cfg.out:
+        raise TrainError("no run directory given: pass --out RUN (or put \"out\" in the --config JSON)")
     return cfg
 
 
