@@ -116,7 +116,7 @@
 #     LOOKAHEAD 50, seed 3:                86.2 / 92.1 / 98.6 / 1.31x; 97.5/91.5, 74.6/92.7; 99.9%, 0.853; 7 of 8
 #       (4 seeds at 50 ms: closure 86.2-91.3, opening 87.2-92.1, mean 88.7 / 89.9 / 98.7 / 1.32x:
 #       a seed moves closure or opening by up to 5 points, so one run decides little)
-#     round 19 (shipped default from 2026-12-17): LOOKAHEAD 50, seed 1 (the best of four seeds):
+#     round 19 (shipped default from 2026-12-17): LOOKAHEAD 50, seed 1 (chosen from seeds 0 and 1; the best of the four):
 #                                         91.1 / 91.0 / 99.5 / 1.32x; 97.8/92.1, 84.2/89.6; 100%, 0.871;
 #                                         still on 8 of 8 noise/silence inputs (round 9: 0.889, 8 of 8);
 #                                         first 300 training clips: piper 91.2/83.7, flite 88.6/93.9
