@@ -35,6 +35,9 @@ from .ringbuffer import RingBuffer
 RING_SECONDS = 4.0
 #: A running microphone that delivers nothing for this long is considered lost.
 STALL_SECONDS = 2.0
+#: How long stopping a PortAudio stream may take before it is left behind: on a dead audio
+#: server abort/close can block, and a lost device must end in a message, not a hang.
+CLOSE_TIMEOUT_S = 2.0
 #: Default audio block, ms.
 BLOCK_MS = 10.0
 
@@ -263,19 +266,37 @@ class MicSource(Source):
         """Stop and close the stream; errors while closing a dead device are ignored."""
         stream, self._stream = self._stream, None
         self._closing = True
-        if stream is not None:
+        if stream is None:
+            return
+        done = threading.Event()
+
+        def close() -> None:
             try:
                 stream.abort(ignore_errors=True)
                 stream.close(ignore_errors=True)
             except Exception:
                 pass
+            finally:
+                done.set()
+
+        threading.Thread(target=close, name="portaudio-close", daemon=True).start()
+        if not done.wait(CLOSE_TIMEOUT_S):
+            # PortAudio is stuck on the dead server: leave the stream behind, and keep
+            # sounddevice's exit handler (Pa_Terminate) from waiting on it at exit.
+            import atexit
+
+            import sounddevice as sd
+
+            atexit.unregister(getattr(sd, "_exit_handler", lambda: None))
 
     def check(self) -> None:
         """Raise :class:`DeviceLost` when the stream died or stalled."""
         if self._stream is None:
             raise DeviceLost(f"{self.name} is not open")
         stalled = time.monotonic() - self._last_callback > STALL_SECONDS
-        if self._stopped_by_error or not self._stream.active or stalled:
+        # No PortAudio call here (it can block on a dead server): the finished callback
+        # and the callback clock tell a stopped or stalled stream.
+        if self._stopped_by_error or stalled:
             why = "stopped delivering audio" if stalled else "stopped"
             raise DeviceLost(f"input {self.name} {why} (unplugged or audio server gone)")
 
