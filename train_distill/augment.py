@@ -372,6 +372,15 @@ def _event(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------ augmenter
+def _maybe_factor(p: float, bounds: tuple[float, float], rng: np.random.Generator) -> float:
+    """With probability ``p`` a log-uniform factor in ``bounds`` (symmetric about 1 in
+    ratio), else 1.0; draws nothing from ``rng`` when ``p`` is 0."""
+    if p > 0 and rng.random() < p:
+        lo, hi = bounds
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    return 1.0
+
+
 class Augmenter:
     """Applies :class:`AugmentConfig` to one crop at a time.
 
@@ -387,19 +396,11 @@ class Augmenter:
 
     def speed_factor(self, rng: np.random.Generator) -> float:
         """1.0, or a random speed factor with probability ``p_speed``."""
-        c = self.cfg
-        if c.p_speed > 0 and rng.random() < c.p_speed:
-            lo, hi = c.speed_range
-            return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))  # log-uniform: symmetric
-        return 1.0
+        return _maybe_factor(self.cfg.p_speed, self.cfg.speed_range, rng)
 
     def vtlp_factor(self, rng: np.random.Generator) -> float:
         """1.0, or a random frequency-warp factor with probability ``p_vtlp`` (no draw when off)."""
-        c = self.cfg
-        if c.p_vtlp > 0 and rng.random() < c.p_vtlp:
-            lo, hi = c.vtlp_range
-            return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-        return 1.0
+        return _maybe_factor(self.cfg.p_vtlp, self.cfg.vtlp_range, rng)
 
     def __call__(self, audio: np.ndarray, feat: np.ndarray, weights: np.ndarray, rng: np.random.Generator,
                  offset: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
