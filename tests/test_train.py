@@ -10,7 +10,9 @@ torch = pytest.importorskip("torch")
 
 from anytalk_rt.cli import main as cli_main  # noqa: E402
 from anytalk_rt.train_distill import train as T  # noqa: E402
-from anytalk_rt.train_distill.dataset import CropSampler, load_teacher_data  # noqa: E402
+from anytalk_rt.train_distill.augment import AugmentConfig, Augmenter  # noqa: E402
+from anytalk_rt.train_distill.dataset import (PHONE_CLASSES, CropSampler, load_teacher_data,  # noqa: E402
+                                              phone_onehot)
 from anytalk_rt.train_distill.model import load_checkpoint  # noqa: E402
 from anytalk_rt.train_distill.store import DatasetError  # noqa: E402
 
@@ -65,9 +67,29 @@ def test_split_by_voice_and_crops_align_targets(train_teacher_set):
     assert b.weights.shape == (8, 50, 52) and b.bilabial.shape == (8, 50)
     # without augmentation, a crop's targets are the clip's frames at the audio's times
     c = data.train[0]
-    x, (f, w, _) = CropSampler._cut(c, 30, 40, 1.0)
+    x, (f, w, _, ph) = CropSampler._cut(c, 30, 40, 1.0)
     np.testing.assert_array_equal(x, c.audio[30 * 160:70 * 160])
     np.testing.assert_array_equal(w, c.weights[30:70])
+    np.testing.assert_array_equal(ph, c.phone_hot[30:70])
+    # every target frame has one phone (silence included), in the batch too
+    assert b.phones.shape == (8, 50, len(PHONE_CLASSES))
+    np.testing.assert_allclose(b.phones.sum(-1), 1.0, atol=1e-6)
+
+
+def test_phone_tracks_follow_the_phone_segments():
+    phones = [("sil", 0.0, 0.1), ("M", 0.1, 0.18), ("AA1", 0.18, 0.3), ("??", 0.3, 0.35)]
+    hot = phone_onehot(phones, 40)
+    labels = [PHONE_CLASSES[i] for i in hot.argmax(1)]
+    assert labels[:10] == ["sil"] * 10 and labels[10:18] == ["M"] * 8 and labels[18:30] == ["AA"] * 12
+    assert labels[30:] == ["sil"] * 10  # unknown labels and frames after the last phone
+    assert hot.sum(1).tolist() == [1.0] * 40
+
+
+def test_augmented_neutral_frames_are_silence_in_the_phone_targets(train_teacher_set):
+    data = load_teacher_data(train_teacher_set)
+    aug = Augmenter(AugmentConfig.from_dict({"p_nonspeech": 1.0}), [c.audio for c in data.train])
+    b = CropSampler(data.train, 50, 10, 8, aug).batch(4, np.random.default_rng(1))
+    assert not b.weights.any() and (b.phones[..., 0] == 1.0).all()
 
 
 def test_bad_sets_raise_clear_errors(tmp_path):
@@ -107,8 +129,9 @@ def test_run_directory_contents(tiny_run, train_teacher_set):
         assert m["headline"]["jerk_vs_teacher"] is not None
 
 
-def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path):
-    kw = dict(epochs=4)
+@pytest.mark.parametrize("phone_weight", [0.0, 0.5])
+def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_weight):
+    kw = dict(epochs=4, phone_weight=phone_weight)
     straight = T.train(_cfg(train_teacher_set, tmp_path / "a", **kw))
 
     class Stop(Exception):
@@ -134,6 +157,28 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path):
     sb = torch.load(resumed / T.CHECKPOINT, weights_only=True)["state_dict"]
     for k in sa:
         assert torch.equal(sa[k], sb[k]), k
+    # the training-only phone head is in the resumable state, never in the checkpoint
+    state = torch.load(resumed / T.STATE_FILE, weights_only=True)
+    assert ("phone_head" in state) == (phone_weight > 0)
+    assert not any(k.startswith("phone") for k in sb)
+
+
+def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    cfg = _cfg(train_teacher_set, "unused", phone_weight=1.0)
+    model = Student(T.student_config(data, cfg))
+    head = torch.nn.Conv1d(model.cfg.channels, len(PHONE_CLASSES), 1)
+    b = CropSampler(data.train, 40, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    torch.manual_seed(0)
+    without = T._losses(model, b, cfg, None)[0]
+    torch.manual_seed(0)
+    with_head = T._losses(model, b, cfg, None, head)[0]
+    assert float(with_head.detach()) > float(without.detach()) + 1.0  # ~ln(40): untrained cross-entropy
+    model.zero_grad()
+    (with_head - without).backward()
+    assert head.weight.grad.abs().sum() > 0 and model.in_proj.weight.grad.abs().sum() > 0
 
 
 def test_seal_cue_matches_rig_gap():

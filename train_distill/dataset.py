@@ -25,6 +25,12 @@ from .store import Clip, DatasetError, Phone, TeacherSet
 
 #: Phones whose frames get the closure (sealing) cue.
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
+#: Frame classes of the auxiliary phone targets: silence first, then the 39 ARPABET phones
+#: (stress removed). Labels outside the list count as silence.
+PHONE_CLASSES = ("sil", "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY",
+                 "F", "G", "HH", "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R",
+                 "S", "SH", "T", "TH", "UH", "UW", "V", "W", "Y", "Z", "ZH")
+_PHONE_INDEX = {p: i for i, p in enumerate(PHONE_CLASSES)}
 
 
 @dataclass
@@ -43,6 +49,8 @@ class ClipData:
     phones: list[Phone]
     voice: str
     speaker: str
+    phone_hot: np.ndarray | None = None
+    """(F, len(PHONE_CLASSES)) float32 one-hot phone of each frame (:func:`phone_onehot`)."""
 
     @property
     def n_frames(self) -> int:
@@ -82,6 +90,21 @@ def bilabial_mask(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) ->
     return out
 
 
+def phone_onehot(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) -> np.ndarray:
+    """(F, len(PHONE_CLASSES)) float32: row ``i`` one-hot for the phone at ``t = i / fps``
+    (stress digits dropped; silence, unknown labels and frames outside every phone: ``sil``)."""
+    out = np.zeros((n_frames, len(PHONE_CLASSES)), np.float32)
+    out[:, 0] = 1.0
+    t = np.arange(n_frames) / fps
+    for label, a, b in phones:
+        k = _PHONE_INDEX.get(label.upper().rstrip("012"), 0)
+        if k:
+            m = (t >= a) & (t < b)
+            out[m] = 0.0
+            out[m, k] = 1.0
+    return out
+
+
 def _clip_data(c: Clip, audio_dtype: str) -> ClipData:
     if c.sample_rate != SR or abs(c.fps - 100.0) > 1e-9:
         raise DatasetError(f"clip {c.clip_id}: {c.sample_rate} Hz / {c.fps} fps; training needs "
@@ -89,7 +112,8 @@ def _clip_data(c: Clip, audio_dtype: str) -> ClipData:
     return ClipData(clip_id=c.clip_id, audio=c.audio.astype(audio_dtype), feat=c.feat.astype(np.float32),
                     weights=c.weights.astype(np.float32), bilabial=bilabial_mask(c.phones, c.n_frames, c.fps),
                     phones=list(c.phones), voice=str(c.meta.get("voice", "")),
-                    speaker=str(c.meta.get("speaker", "")))
+                    speaker=str(c.meta.get("speaker", "")),
+                    phone_hot=phone_onehot(c.phones, c.n_frames, c.fps))
 
 
 def load_teacher_data(path: str | os.PathLike, audio_dtype: str = "float32", progress: bool = False,
@@ -133,6 +157,10 @@ class Batch:
     """Output frames before the first target frame."""
     mel_warp: np.ndarray | None = None
     """(B,) vocal-tract-length warp factors for the front end (None = no warping)."""
+    phones: np.ndarray | None = None
+    """(B, n, len(PHONE_CLASSES)) float32 phone of each target frame (soft at phone edges of
+    speed-changed crops; silence where augmentation made the frame neutral), or None when
+    the clips carry no phone tracks."""
 
 
 class CropSampler:
@@ -167,6 +195,8 @@ class CropSampler:
         n_shapes = self.clips[0].weights.shape[1]
         weights = np.zeros((size, self.n, n_shapes), np.float32)
         bil = np.zeros((size, self.n), bool)
+        with_phones = all(c.phone_hot is not None for c in self.clips)
+        phones = np.zeros((size, self.n, len(PHONE_CLASSES)), np.float32) if with_phones else None
         idx = rng.choice(len(self.clips), size=size, p=self._p)
         # drawn only when enabled, so recipes without it keep their random stream
         vtlp = self.augmenter is not None and self.augmenter.cfg.p_vtlp > 0
@@ -176,27 +206,36 @@ class CropSampler:
             # any target start in the clip; crops may run past its end (zero-padded, neutral)
             k = int(rng.integers(0, max(1, c.n_frames - self.n // 2)))
             factor = self.augmenter.speed_factor(rng) if self.augmenter else 1.0
-            x, (f, w, m) = self._cut(c, k - self.ctx, total, factor)
-            f, w, m = f[self.ctx:self.ctx + self.n], w[self.ctx:self.ctx + self.n], m[self.ctx:self.ctx + self.n]
+            x, tracks = self._cut(c, k - self.ctx, total, factor)
+            f, w, m, *ph = (t[self.ctx:self.ctx + self.n] for t in tracks)
             if self.augmenter is not None:
                 x, f, w = self.augmenter(x, f, w, rng, offset=self.ctx)
             if warp is not None:
                 warp[b] = self.augmenter.vtlp_factor(rng)
             audio[b], feat[b], weights[b], bil[b] = x, f, w, m > 0.5
-        return Batch(audio=audio, feat=feat, weights=weights, bilabial=bil, context=self.ctx, mel_warp=warp)
+            if phones is not None:
+                p = ph[0]
+                # frames augmentation made neutral (noise bursts, non-speech crops) are silence
+                p[~(w.any(axis=1) | f.reshape(len(f), -1).any(axis=1))] = 0.0
+                p[:, 0] += np.clip(1.0 - p.sum(axis=1), 0.0, 1.0)  # and so is padding past the clip
+                phones[b] = p
+        return Batch(audio=audio, feat=feat, weights=weights, bilabial=bil, context=self.ctx, mel_warp=warp,
+                     phones=phones)
 
     @staticmethod
     def _cut(c: ClipData, start: int, n_frames: int, factor: float
              ) -> tuple[np.ndarray, list[np.ndarray]]:
+        tracks = [c.feat, c.weights, c.bilabial.astype(np.float32)]
+        if c.phone_hot is not None:
+            tracks.append(c.phone_hot)
         if factor != 1.0:
-            return speed_crop(c.audio, [c.feat, c.weights, c.bilabial.astype(np.float32)],
-                              start, n_frames, factor)
+            return speed_crop(c.audio, tracks, start, n_frames, factor)
         x = np.zeros(n_frames * HOP, np.float32)
         a, b = max(start * HOP, 0), min((start + n_frames) * HOP, c.audio.size)
         if b > a:
             x[a - start * HOP:b - start * HOP] = c.audio[a:b]
         outs = []
-        for t in (c.feat, c.weights, c.bilabial.astype(np.float32)):
+        for t in tracks:
             o = np.zeros((n_frames,) + t.shape[1:], np.float32)
             fa, fb = max(start, 0), min(start + n_frames, t.shape[0])
             if fb > fa:

@@ -583,7 +583,7 @@ class Student(nn.Module):
         return feat, weights
 
     def forward(self, pcm: torch.Tensor, n_frames: int | None = None, return_gate: bool = False,
-                filterbanks: torch.Tensor | None = None):
+                filterbanks: torch.Tensor | None = None, return_hidden: bool = False):
         """PCM (B, T) at ``cfg.sample_rate`` -> (feat (B,F,14,2), weights (B,F,N)).
 
         ``F = T // hop`` unless ``n_frames`` is given (e.g. ``ceil(T / hop)`` to match a
@@ -591,10 +591,13 @@ class Student(nn.Module):
         the frame at time ``i * hop / sample_rate``. ``return_gate`` adds the speech
         gate's logits (B, F) (``None`` without a gate), for training. ``filterbanks``
         (training only) are per-item mel filterbanks (:meth:`FrontEnd.warped_filterbanks`).
+        ``return_hidden`` (training only) appends the body's hidden sequence aligned to the
+        output frames, (B, C, F), for auxiliary heads.
         """
         fr = self.frames(pcm, n_frames)
         h = self.trunk(self.project_in(self.frontend.log_mel(fr, filterbanks)))
-        return self.heads(h, return_gate=return_gate, skip=self.cfg.output_delay)
+        out = self.heads(h, return_gate=return_gate, skip=self.cfg.output_delay)
+        return (*out, h[:, :, self.cfg.output_delay:]) if return_hidden else out
 
 
 # --------------------------------------------------------------------------- streaming

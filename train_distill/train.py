@@ -137,6 +137,18 @@ class TrainConfig:
     """Largest talk-landmark displacement (mouth widths) still counted as "at rest"."""
     gate_dilate: int = 3
     """Frames the gate's "active" target is widened by on each side (onsets start early)."""
+    phone_weight: float = 0.0
+    """Weight of an auxiliary phone-classification loss (0 = off): a training-only 1x1 head on
+    the body's hidden state predicts each output frame's phone (silence + 39 ARPABET
+    classes, :data:`dataset.PHONE_CLASSES`) with cross-entropy. It gives the body a sharp,
+    categorical signal of which sound it hears where the blendshape MSE is soft, and it is
+    not exported: the ONNX graph and its cost do not change."""
+    soft_targets: str | None = None
+    """A soft-target file (``anytalk-rt soft-targets``: the mean output of trained students on
+    this set's training clips); the training targets become ``(1 - soft_mix) * teacher +
+    soft_mix * soft``. Validation keeps the teacher's targets. None = the teacher alone."""
+    soft_mix: float = 0.5
+    """Share of the soft targets in the training targets (0..1; used with ``soft_targets``)."""
     seed: int = 0
     """Seed for torch, numpy and python; batch b of the run uses the stream (seed, b)."""
     threads: int = 1
@@ -221,6 +233,10 @@ class TrainConfig:
             bad("open_weight must be >= 0 and open_min in (0, 1)")
         if self.gate_weight < 0 or self.gate_rest_eps < 0 or self.gate_dilate < 0:
             bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
+        if self.phone_weight < 0:
+            bad(f"phone_weight must be >= 0, got {self.phone_weight}")
+        if not 0.0 <= self.soft_mix <= 1.0:
+            bad(f"soft_mix must be in [0, 1], got {self.soft_mix}")
         if self.gate_weight > 0 and not self.model.get("speech_gate", False):
             bad("gate_weight > 0 trains the speech gate: also set model.speech_gate (--speech-gate)")
 
@@ -496,13 +512,15 @@ def excess_jerk(student, teacher, window: int):
     return torch.relu(js - jt).mean()
 
 
-def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
+def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=None):
     import torch
 
     x = torch.from_numpy(batch.audio)
     ctx, n = batch.context, batch.feat.shape[1]
     fbs = model.frontend.warped_filterbanks(batch.mel_warp) if batch.mel_warp is not None else None
-    pf, pw, gl = model(x, ctx + n, return_gate=True, filterbanks=fbs)
+    use_phones = phone_head is not None and cfg.phone_weight > 0 and batch.phones is not None
+    out = model(x, ctx + n, return_gate=True, filterbanks=fbs, return_hidden=use_phones)
+    pf, pw, gl = out[:3]
     pf, pw = pf[:, ctx:], pw[:, ctx:]
     tf = torch.from_numpy(batch.feat)
     tw = torch.from_numpy(batch.weights)
@@ -544,6 +562,10 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None):
     if seal is not None and cfg.seal_weight > 0:
         ls = seal(pw, torch.from_numpy(batch.bilabial))
         total = total + cfg.seal_weight * ls
+    if use_phones:
+        logp = torch.log_softmax(phone_head(out[3][:, :, ctx:]), dim=1)  # (B, P, n)
+        target = torch.from_numpy(batch.phones).transpose(1, 2)
+        total = total + cfg.phone_weight * -(target * logp).sum(1).mean()
     return total, lf, lr, ls
 
 
@@ -588,6 +610,13 @@ def train(config: TrainConfig, resume: bool = False,
                              max_clips=config.max_clips)
     if not data.val:
         print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
+    if config.soft_targets:
+        from .soft_targets import SoftTargetError, apply_soft_targets
+
+        try:
+            apply_soft_targets(data.train, config.soft_targets, config.soft_mix, data.shape_names)
+        except SoftTargetError as exc:
+            raise TrainError(str(exc)) from None
     val_clips = data.val or data.train
     scfg = student_config(data, config)
     model = Student(scfg)
@@ -607,7 +636,15 @@ def train(config: TrainConfig, resume: bool = False,
     val_batches = fixed_val_batches(val_clips, crop, ctx, la, config.val_crops, config.batch, config.seed)
     steps_per_epoch = max(1, math.ceil(sampler.epoch_crops() / config.batch))
     total_steps = steps_per_epoch * config.epochs
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr_max / config.div_factor,
+    # The phone head is training-only: optimised with the student, kept in the resumable
+    # state, never in the checkpoint or the export.
+    phone_head = None
+    if config.phone_weight > 0:
+        from .dataset import PHONE_CLASSES
+
+        phone_head = torch.nn.Conv1d(scfg.channels, len(PHONE_CLASSES), 1)
+    params = list(model.parameters()) + (list(phone_head.parameters()) if phone_head is not None else [])
+    opt = torch.optim.AdamW(params, lr=config.lr_max / config.div_factor,
                             weight_decay=config.weight_decay, betas=(0.95, 0.999))
     commit = git_commit()
 
@@ -621,6 +658,8 @@ def train(config: TrainConfig, resume: bool = False,
                              "start a new run") from None
         model.set_normalisation(mel_mean=saved["mel_mean"], mel_std=saved["mel_std"], feat_std=saved["feat_std"])
         model.load_state_dict(saved["model"])
+        if phone_head is not None:
+            phone_head.load_state_dict(saved["phone_head"])
         opt.load_state_dict(saved["optimizer"])
         state = saved["state"]
         norm_stats = {k: saved[k] for k in ("mel_mean", "mel_std", "feat_std")}
@@ -634,8 +673,9 @@ def train(config: TrainConfig, resume: bool = False,
         _atomic_json(run_dir / CONFIG_FILE, _resolved(config, model.cfg, aug_cfg, commit))
 
     def save_state() -> None:
+        extra_heads = {"phone_head": phone_head.state_dict()} if phone_head is not None else {}
         _atomic_torch(state_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                                   "state": state, **norm_stats})
+                                   "state": state, **norm_stats, **extra_heads})
 
     def extra() -> dict:
         return {"train_config": config.to_dict(), "epoch": state["step"] // steps_per_epoch,
@@ -661,11 +701,11 @@ def train(config: TrainConfig, resume: bool = False,
         torch.manual_seed(config.seed * 1_000_003 + state["step"])
         batch = sampler.batch(config.batch, rng)
         model.train()
-        total, lf, lrc, _ = _losses(model, batch, config, seal)
+        total, lf, lrc, _ = _losses(model, batch, config, seal, phone_head)
         opt.zero_grad(set_to_none=True)
         total.backward()
         if config.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         total, lf, lrc = float(total.detach()), float(lf.detach()), float(lrc.detach())
         if not all(math.isfinite(v) for v in (total, lf, lrc)):
@@ -688,7 +728,7 @@ def train(config: TrainConfig, resume: bool = False,
             ep = {"epoch": math.ceil(state["step"] / steps_per_epoch), "step": state["step"],
                   "elapsed_s": round(state["elapsed_s"], 2), "lr": lr,
                   "train": {"loss": a[0] / a[3], "feat": a[1] / a[3], "recon": a[2] / a[3]}}
-            ep["val"] = _val_losses(model, val_batches, config, seal)
+            ep["val"] = _val_losses(model, val_batches, config, seal, phone_head)
             state["history"].append(ep)
             state["acc"] = [0.0, 0.0, 0.0, 0]
             state["samples_per_s"] = state["step"] * config.batch / max(state["elapsed_s"], 1e-9)
@@ -739,7 +779,7 @@ def _log_epoch(ep: dict, steps_per_epoch: int, total_steps: int, progress: bool)
         print(line, file=sys.stderr, flush=True)
 
 
-def _val_losses(model, batches, cfg: TrainConfig, seal) -> dict[str, float] | None:
+def _val_losses(model, batches, cfg: TrainConfig, seal, phone_head=None) -> dict[str, float] | None:
     import torch
 
     if not batches:
@@ -749,7 +789,7 @@ def _val_losses(model, batches, cfg: TrainConfig, seal) -> dict[str, float] | No
     n = 0
     with torch.no_grad():
         for b in batches:
-            t, lf, lr, _ = _losses(model, b, cfg, seal)
+            t, lf, lr, _ = _losses(model, b, cfg, seal, phone_head)
             k = b.audio.shape[0]
             tot[0] += float(t) * k
             tot[1] += float(lf) * k
