@@ -49,9 +49,12 @@ def test_blend_shares(soft_file, train_teacher_set):
         data = load_teacher_data(train_teacher_set)
         assert apply_soft_targets(data.train, soft_file, mix, data.shape_names) == len(data.train)
         for c, b in zip(data.train, base.train):
-            soft = z[f"{c.clip_id}/weights"]
-            np.testing.assert_allclose(c.weights, (1 - mix) * b.weights + mix * soft, atol=1e-6)
-            np.testing.assert_allclose(c.feat, (1 - mix) * b.feat + mix * z[f"{c.clip_id}/feat"], atol=1e-6)
+            act = np.abs(b.feat).reshape(len(b.feat), -1).max(1) > 0.004  # the teacher moves here
+            soft_w, soft_f = z[f"{c.clip_id}/weights"], z[f"{c.clip_id}/feat"]
+            np.testing.assert_allclose(c.weights[act], (1 - mix) * b.weights[act] + mix * soft_w[act], atol=1e-6)
+            np.testing.assert_allclose(c.feat[act], (1 - mix) * b.feat[act] + mix * soft_f[act], atol=1e-6)
+            np.testing.assert_array_equal(c.weights[~act], b.weights[~act])  # rest stays the teacher's
+            assert 0 < act.sum() < len(act)
         assert [c.weights.tolist() for c in data.val] == [c.weights.tolist() for c in base.val]
 
 

@@ -85,9 +85,13 @@ def _fit_length(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def apply_soft_targets(clips: Sequence, path: str | os.PathLike, mix: float,
-                       shape_names: Sequence[str]) -> int:
+                       shape_names: Sequence[str], rest_eps: float = 0.004) -> int:
     """Blend each clip's targets in place: ``(1 - mix) * teacher + mix * soft``; returns the count.
 
+    Frames where the teacher is at rest (no talk-landmark displacement above ``rest_eps``,
+    the speech gate's bound) keep the teacher's exact neutral targets: the students' small
+    motion in silence would otherwise teach the gate and the stillness cue that silence
+    moves (a first try without this lost 4 points of silence stillness).
     ``clips`` are :class:`~.dataset.ClipData`. Every clip must be in the file, with the
     clip's frame count and the set's shape names, else :class:`SoftTargetError`.
     """
@@ -112,6 +116,8 @@ def apply_soft_targets(clips: Sequence, path: str | os.PathLike, mix: float,
             if w.shape != c.weights.shape or f.shape != c.feat.shape:
                 raise SoftTargetError(f"{p}: clip {c.clip_id} has {w.shape[0]} soft frames, the set "
                                       f"{c.weights.shape[0]}; remake the file on this set")
-            c.weights = ((1.0 - mix) * c.weights + mix * w).astype(np.float32)
-            c.feat = ((1.0 - mix) * c.feat + mix * f).astype(np.float32)
+            active = np.abs(c.feat).reshape(len(c.feat), -1).max(axis=1) > rest_eps
+            m = (mix * active).astype(np.float32)
+            c.weights = ((1.0 - m[:, None]) * c.weights + m[:, None] * w).astype(np.float32)
+            c.feat = ((1.0 - m[:, None, None]) * c.feat + m[:, None, None] * f).astype(np.float32)
     return len(clips)

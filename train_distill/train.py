@@ -614,7 +614,8 @@ def train(config: TrainConfig, resume: bool = False,
         from .soft_targets import SoftTargetError, apply_soft_targets
 
         try:
-            apply_soft_targets(data.train, config.soft_targets, config.soft_mix, data.shape_names)
+            apply_soft_targets(data.train, config.soft_targets, config.soft_mix, data.shape_names,
+                               rest_eps=config.gate_rest_eps)
         except SoftTargetError as exc:
             raise TrainError(str(exc)) from None
     val_clips = data.val or data.train
