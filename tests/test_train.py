@@ -318,6 +318,9 @@ def test_cli_smoothing_options_reach_the_student_config(tmp_path):
         ("features", 1.0, 2)
     defaults = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r")])).model
     assert "smooth_weights_sigma" not in defaults  # off unless asked for: the student's default (0)
+    cfg = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r"), "--phone-weight",
+                                            "0.3", "--soft-targets", "s.npz", "--soft-mix", "0.25"]))
+    assert (cfg.phone_weight, cfg.soft_targets, cfg.soft_mix) == (0.3, "s.npz", 0.25)
 
 
 def test_excess_jerk_charges_only_jerk_beyond_the_teachers():

@@ -21,7 +21,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
-            "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix"}
+            "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
+            "phone_weight": "phone_weight"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gate-weight", type=float,
                         help="weight of the gate's cross-entropy target (default 0; with --speech-gate)")
     parser.add_argument("--vel-weight", type=float, help="weight of the velocity-matching term (default 0)")
+    parser.add_argument("--phone-weight", type=float,
+                        help="weight of the auxiliary phone-classification loss (a training-only head "
+                             "on the body; default 0 = off)")
     parser.add_argument("--soft-targets", metavar="FILE.npz",
                         help="train towards a blend of the teacher and these soft targets (the mean "
                              "output of trained students: 'anytalk-rt soft-targets')")
