@@ -19,7 +19,8 @@
 #   GAP / GAP_ASYM (inner-lip-gap term on every frame; 0 = off), VEL (velocity-matching
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
-#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW the same for the low-latency variant. The defaults
+#   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
+#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_PHONE the same for the low-latency variant. The defaults
 #   reproduce the shipped models (both round 9's recipe): the default one (round 19, 50 ms,
 #   seed 1) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
@@ -167,6 +168,7 @@ JERK_MODE=${JERK_MODE:-absolute}
 STILL=${STILL:-10}
 SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
 SMOOTH_W_HW=${SMOOTH_W_HW:-0}
+PHONE=${PHONE:-0}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -176,6 +178,7 @@ LOW_JERK_MODE=${LOW_JERK_MODE:-absolute}
 LOW_STILL=${LOW_STILL:-10}
 LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
 LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
+LOW_PHONE=${LOW_PHONE:-0}
 LOW_SEED=${LOW_SEED:-1}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
@@ -183,8 +186,8 @@ MODELS="$ROOT/anytalk_rt/models"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS"
 
-train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width
-    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 resume=()
+train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone
+    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -192,7 +195,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --smooth-sigma "$SMOOTH_SIGMA" --smooth-half-width "$SMOOTH_HW" --smooth-on "$SMOOTH_ON"
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
-        --no-progress "${resume[@]}")
+        --phone-weight "$phone" --no-progress "${resume[@]}")
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
@@ -204,10 +207,11 @@ variants=(default lowlatency)
 
 run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
-        train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" "$SMOOTH_W_HW"
+        train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
+            "$SMOOTH_W_HW" "$PHONE"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
-            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW"
+            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE"
     fi
 }
 
