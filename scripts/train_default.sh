@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1)
+#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1, phone head 0.3)
 #   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed LOW_SEED)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
@@ -21,8 +21,8 @@
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
 #   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_PHONE the same for the low-latency variant. The defaults
-#   reproduce the shipped models (both round 9's recipe): the default one (round 19, 50 ms,
-#   seed 1) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   reproduce the shipped models (round 9's recipe; the default one with the phone head): the
+#   default one (round 20, 50 ms, seed 1, PHONE 0.3) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
 #   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
@@ -117,7 +117,7 @@
 #     LOOKAHEAD 50, seed 3:                86.2 / 92.1 / 98.6 / 1.31x; 97.5/91.5, 74.6/92.7; 99.9%, 0.853; 7 of 8
 #       (4 seeds at 50 ms: closure 86.2-91.3, opening 87.2-92.1, mean 88.7 / 89.9 / 98.7 / 1.32x:
 #       a seed moves closure or opening by up to 5 points, so one run decides little)
-#     round 19 (shipped default from 2026-12-17): LOOKAHEAD 50, seed 1 (chosen from seeds 0 and 1; the best of the four):
+#     round 19 (shipped default 2026-12-17, morning): LOOKAHEAD 50, seed 1 (chosen from seeds 0 and 1; the best of the four):
 #                                         91.1 / 91.0 / 99.5 / 1.32x; 97.8/92.1, 84.2/89.6; 100%, 0.871;
 #                                         still on 8 of 8 noise/silence inputs (round 9: 0.889, 8 of 8);
 #                                         first 300 training clips: piper 91.2/83.7, flite 88.6/93.9
@@ -132,6 +132,33 @@
 #     lowlatency with p_vtlp 0.8:         86.6 / 84.1 / 95.9 / 1.60x; 92.4/81.6, 80.8/87.0; 97.5%, 0.853; 89%
 #   (the warp helps the held-out flite voice's closure at 60 ms and hurts it at 20 ms: no
 #   consistent gain; whether Noise.wav leaves the mouth still changes from run to run)
+#   From round 20 (per-engine set, 50 ms, 22 epochs, seed 1 unless noted): an auxiliary
+#   phone-classification head (PHONE: cross-entropy of a training-only 1x1 head on the body,
+#   40 classes; not exported, so the graph and its cost are unchanged) and soft targets
+#   (`anytalk-rt soft-targets`: the mean output of trained students, blended into the
+#   targets; not used here, since they need the four earlier runs: past the 30-minute budget):
+#     round 20 (shipped default from 2026-12-17): PHONE 0.3:
+#                                         91.8 / 91.8 / 99.4 / 1.23x; 97.7/93.9, 85.8/89.5; 99.8%, 0.859;
+#                                         still on 8 of 8; first 300 training clips: piper 89.4/83.4,
+#                                         flite 86.1/93.3 (round 19: 91.2/83.7, 88.6/93.9)
+#     PHONE 0.3, seed 0:                 88.0 / 90.7 / 98.9 / 1.22x; 95.9/92.4, 80.0/88.6; 0.875; 4 of 8 still
+#                                         (Noise.wav moved the jaw to 0.06: seed 0 without the head, 0.14)
+#     PHONE 0.3, seed 2:                 87.5 / 86.7 / 99.4 / 1.21x; 97.5/87.7, 77.4/85.5; 0.867; 8 of 8
+#       (paired with the same seeds without the head: mean 89.1 / 89.7 / 99.2 / 1.22x against
+#       89.6 / 89.1 / 98.8 / 1.32x; the jerk is lower on every seed, the rest within seed noise)
+#     PHONE 1.0:                         85.1 / 90.9 / 99.1 / 1.20x; 93.7/92.3, 76.2/89.3
+#     PHONE 0.3 + weight FIR (SMOOTH_W_SIGMA 0.7, SMOOTH_W_HW 1):
+#                                         88.6 / 90.0 / 98.5 / 1.05x; 93.7/92.0, 83.4/87.8; 99.7%, 0.867; 8 of 8
+#       (the jerk target met, for 3 points of closure and 2 of opening: not shipped)
+#     the mean of the four 50 ms seeds' outputs (an ensemble, not one model): 89.9 / 90.5 / 98.2 / 1.02x;
+#       on 288 training clips 91.7 / 89.4 (the teacher: 100 / 99.5): the students underfit the
+#       training voices as much as they miss the held-out ones; averaging removes their jitter only
+#     soft targets (that mean, on the training clips), mix 0.5: 94.0 / 88.1 / 95.2 / 1.20x; mix 1.0:
+#       94.3 / 86.6 / 95.3 / 1.15x (silence lost to the students' motion in pauses); mix 0.5 with the
+#       teacher's rest frames kept: 92.4 / 89.5 / 99.2 / 1.18x; with PHONE 0.3 too: 93.4 / 87.9 / 99.1 /
+#       1.10x; and OPEN 3: 93.0 / 87.8 / 99.3 / 1.14x (soft targets trade opening for closure and jerk)
+#   (flite rms fails P far more than B or M: 24% of its P midpoints stay open, 8-9% of B/M;
+#   flite's P segments are long, median 95 ms against espeak-ng's 35)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
@@ -168,7 +195,7 @@ JERK_MODE=${JERK_MODE:-absolute}
 STILL=${STILL:-10}
 SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
 SMOOTH_W_HW=${SMOOTH_W_HW:-0}
-PHONE=${PHONE:-0}
+PHONE=${PHONE:-0.3}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
