@@ -144,8 +144,12 @@
 #     PHONE 0.3, seed 0:                 88.0 / 90.7 / 98.9 / 1.22x; 95.9/92.4, 80.0/88.6; 0.875; 4 of 8 still
 #                                         (Noise.wav moved the jaw to 0.06: seed 0 without the head, 0.14)
 #     PHONE 0.3, seed 2:                 87.5 / 86.7 / 99.4 / 1.21x; 97.5/87.7, 77.4/85.5; 0.867; 8 of 8
-#       (paired with the same seeds without the head: mean 89.1 / 89.7 / 99.2 / 1.22x against
-#       89.6 / 89.1 / 98.8 / 1.32x; the jerk is lower on every seed, the rest within seed noise)
+#     PHONE 0.3, seed 3:                 81.2 / 91.2 / 99.4 / 1.26x (seed 3 without the head: 86.2 / 92.1)
+#       (paired with the same four seeds without the head: mean 87.1 / 90.1 / 99.3 / 1.23x against
+#       88.7 / 89.9 / 98.7 / 1.32x; the jerk is lower on every seed, closure 1.6 points lower on
+#       average, within seed noise but not a gain)
+#     lowlatency (20 ms, gender set) with PHONE 0.3: 82.0 / 91.9 / 96.4 / 1.98x (the shipped one,
+#       without: 82.4 / 92.6 / 96.6 / 2.12x): not shipped
 #     PHONE 1.0:                         85.1 / 90.9 / 99.1 / 1.20x; 93.7/92.3, 76.2/89.3
 #     PHONE 0.3 + weight FIR (SMOOTH_W_SIGMA 0.7, SMOOTH_W_HW 1):
 #                                         88.6 / 90.0 / 98.5 / 1.05x; 93.7/92.0, 83.4/87.8; 99.7%, 0.867; 8 of 8
