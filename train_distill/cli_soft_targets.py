@@ -33,11 +33,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise SoftTargetError(f"--threads must be >= 1, got {args.threads}")
-    out = args.out if str(args.out).endswith(".npz") else None
-    if out is None:
+    if not str(args.out).endswith(".npz"):
         raise SoftTargetError(f"{args.out}: the soft-target file must end in .npz")
-    meta = make_soft_targets(args.model, args.data, out, split=args.split, threads=args.threads,
+    meta = make_soft_targets(args.model, args.data, args.out, split=args.split, threads=args.threads,
                              progress=not args.quiet)
-    print(f"wrote {out}: the mean of {len(meta['models'])} model(s) on {meta['n_clips']} "
+    print(f"wrote {args.out}: the mean of {len(meta['models'])} model(s) on {meta['n_clips']} "
           f"{args.split} clips")
     return 0

@@ -5,7 +5,10 @@ their own frame-to-frame jitter, so the mean of their outputs is a smoother targ
 than any one of them (four seeds of the default recipe: lip-gap jerk 1.32x the
 teacher's each, 1.02x for their mean, closure and opening unchanged). A new student
 trained towards a blend of the teacher and that mean (``TrainConfig.soft_targets`` /
-``soft_mix``) can learn the ensemble's smoothness in one network, at one network's cost.
+``soft_mix``) learns part of that smoothness in one network, at one network's cost.
+Measured (``scripts/train_default.sh`` records the runs): at mix 0.5 the held-out jerk
+fell from 1.32x to 1.18x and closure rose ~1 point, but opening fell ~1.5 points, and the
+recipe needs several trained students first, so the shipped models do not use it.
 
 The file is one ``.npz``: ``<clip_id>/feat`` (F,14,2) and ``<clip_id>/weights`` (F,N)
 float32 at the set's 100 fps for every clip of the chosen split, plus ``meta`` (JSON:

@@ -142,7 +142,10 @@ class TrainConfig:
     the body's hidden state predicts each output frame's phone (silence + 39 ARPABET
     classes, :data:`dataset.PHONE_CLASSES`) with cross-entropy. It gives the body a sharp,
     categorical signal of which sound it hears where the blendshape MSE is soft, and it is
-    not exported: the ONNX graph and its cost do not change."""
+    not exported: the ONNX graph and its cost do not change. Measured at 0.3 on four seeds
+    (``scripts/train_default.sh``): held-out lip-gap jerk lower on every seed (mean 1.32x ->
+    1.23x the teacher's), silence stillness +0.6 points, closure and opening within seed
+    noise; 1.0 cost closure."""
     soft_targets: str | None = None
     """A soft-target file (``anytalk-rt soft-targets``: the mean output of trained students on
     this set's training clips); the training targets become ``(1 - soft_mix) * teacher +
