@@ -58,7 +58,7 @@ def test_one_cycle_shape():
 
 
 def test_split_by_voice_and_crops_align_targets(train_teacher_set):
-    data = load_teacher_data(train_teacher_set)
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
     assert {c.voice for c in data.val} == {"v_val"}
     assert "v_val" not in {c.voice for c in data.train}
     s = CropSampler(data.train, crop_frames=50, context_frames=10, lookahead_frames=8)
@@ -86,7 +86,7 @@ def test_phone_tracks_follow_the_phone_segments():
 
 
 def test_augmented_neutral_frames_are_silence_in_the_phone_targets(train_teacher_set):
-    data = load_teacher_data(train_teacher_set)
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
     aug = Augmenter(AugmentConfig.from_dict({"p_nonspeech": 1.0}), [c.audio for c in data.train])
     b = CropSampler(data.train, 50, 10, 8, aug).batch(4, np.random.default_rng(1))
     assert not b.weights.any() and (b.phones[..., 0] == 1.0).all()
@@ -166,7 +166,7 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
 def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
     from anytalk_rt.train_distill.model import Student
 
-    data = load_teacher_data(train_teacher_set)
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
     cfg = _cfg(train_teacher_set, "unused", phone_weight=1.0)
     model = Student(T.student_config(data, cfg))
     head = torch.nn.Conv1d(model.cfg.channels, len(PHONE_CLASSES), 1)

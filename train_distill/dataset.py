@@ -105,7 +105,7 @@ def phone_onehot(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) -> 
     return out
 
 
-def _clip_data(c: Clip, audio_dtype: str) -> ClipData:
+def _clip_data(c: Clip, audio_dtype: str, phone_tracks: bool = False) -> ClipData:
     if c.sample_rate != SR or abs(c.fps - 100.0) > 1e-9:
         raise DatasetError(f"clip {c.clip_id}: {c.sample_rate} Hz / {c.fps} fps; training needs "
                            f"{SR} Hz audio and 100 fps targets (rebuild the set)")
@@ -113,12 +113,15 @@ def _clip_data(c: Clip, audio_dtype: str) -> ClipData:
                     weights=c.weights.astype(np.float32), bilabial=bilabial_mask(c.phones, c.n_frames, c.fps),
                     phones=list(c.phones), voice=str(c.meta.get("voice", "")),
                     speaker=str(c.meta.get("speaker", "")),
-                    phone_hot=phone_onehot(c.phones, c.n_frames, c.fps))
+                    phone_hot=phone_onehot(c.phones, c.n_frames, c.fps) if phone_tracks else None)
 
 
 def load_teacher_data(path: str | os.PathLike, audio_dtype: str = "float32", progress: bool = False,
-                      max_clips: int | None = None) -> TeacherData:
+                      max_clips: int | None = None, phone_tracks: bool = False) -> TeacherData:
     """Load a teacher set into memory, split by its manifest (train / val = held-out voices).
+
+    ``phone_tracks`` also builds each clip's one-hot phone track (:func:`phone_onehot`; ~140 MB
+    for 1,600 clips), which crops then carry as :attr:`Batch.phones`: only the phone head needs it.
 
     Raises :class:`DatasetError` for a missing or invalid set, one with no training
     clips, or one whose rate is not 16 kHz / 100 fps. With no ``val`` clips, validation
@@ -133,7 +136,7 @@ def load_teacher_data(path: str | os.PathLike, audio_dtype: str = "float32", pro
 
     train, val = [], []
     for cid in tqdm(ids, desc="loading teacher set", unit="clip", disable=not progress, leave=False):
-        c = _clip_data(ts.clip(cid), audio_dtype)
+        c = _clip_data(ts.clip(cid), audio_dtype, phone_tracks)
         (val if ts.entry(cid).get("split") == "val" else train).append(c)
     if not train:
         raise DatasetError(f"{path}: no clips with split 'train' in manifest.jsonl; "

@@ -610,7 +610,7 @@ def train(config: TrainConfig, resume: bool = False,
     _seed_all(config.seed)
     aug_cfg = AugmentConfig.from_dict(config.augment)
     data = load_teacher_data(config.data, audio_dtype=config.audio_dtype, progress=config.progress,
-                             max_clips=config.max_clips)
+                             max_clips=config.max_clips, phone_tracks=config.phone_weight > 0)
     if not data.val:
         print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
     if config.soft_targets:
