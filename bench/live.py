@@ -4,14 +4,16 @@ Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
 
 1. **Real time** (``--seconds``): a WAV file paced in real time (or ``--device``, e.g.
    ``pulse`` with a PulseAudio null sink) streams through the engine into a Live Link
-   sink aimed at a loopback receiving socket. Per frame, latency = arrival of the
-   packet at the socket minus the capture time of the audio sample at the frame's time
-   (p50/p95/p99). ``cpu_percent`` is the process CPU time over the run's wall time
-   (% of one core), receiver thread included; ``cpu_percent_probe`` is that receiving
-   thread's share (it stands in for the receiving app) and ``cpu_percent_runtime`` the
-   rest, split into ``cpu_percent_inference`` (the inference thread: engine,
-   post-processing, sinks) and ``cpu_percent_audio_other`` (the audio thread, an audio
-   server's client thread, the main thread).
+   sink aimed at a loopback receiving socket in a child process
+   (:class:`anytalk_rt.runtime.latency_probe.LatencyProbe`: the receiving app is never
+   part of the live process). Per frame, latency = arrival of the packet at the socket
+   minus the capture time of the audio sample at the frame's time (p50/p95/p99; both
+   processes stamp with the machine's monotonic clock). ``cpu_percent`` is the live
+   process's CPU time over the run's wall time (% of one core), split into
+   ``cpu_percent_inference`` (the inference thread: engine, post-processing, sinks) and
+   ``cpu_percent_audio_other`` (the audio thread, an audio server's client thread, the
+   main thread); ``cpu_percent_probe`` is the receiver's, reported apart
+   (``cpu_percent_runtime`` equals ``cpu_percent`` and is kept for older readers).
 2. **Simulated** (``--simulate-minutes``): the file looped as fast as possible for that
    much audio; ``drift_frames`` = frames sent minus ``duration x fps`` frames on the
    audio clock.
@@ -159,9 +161,9 @@ def run(args: argparse.Namespace) -> int:
           f"{res['block_ms']:g} ms blocks, "
           f"{res['resampler']} resampler, {res['frame_sampling']} output frames, "
           f"input {res['sample_rate']} Hz")
-    print(f"CPU {res['cpu_percent']:.1f}% of one core ({res['cpu_percent_runtime']:.1f}% without the "
-          f"loopback receiver: inference thread {res['cpu_percent_inference']:.1f}%, audio thread and "
-          f"the rest {res['cpu_percent_audio_other']:.1f}%); late {res['late']}, dropped {res['dropped']}; "
+    print(f"CPU {res['cpu_percent']:.1f}% of one core (inference thread {res['cpu_percent_inference']:.1f}%, "
+          f"audio thread and the rest {res['cpu_percent_audio_other']:.1f}%; the loopback receiver, "
+          f"a separate process, {res['cpu_percent_probe']:.1f}%); late {res['late']}, dropped {res['dropped']}; "
           f"drift {res['drift_frames']} frames"
           + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))
     print(f"source: {res['source']}; model: {res['model']}", file=sys.stderr)

@@ -61,8 +61,6 @@ Device loss: the source raises :class:`~anytalk_rt.runtime.sources.DeviceLost`; 
 from __future__ import annotations
 
 import math
-import socket
-import struct
 import sys
 import threading
 import time
@@ -74,6 +72,7 @@ import numpy as np
 
 from ..arkit import ARKIT_52, reorder_to
 from ..errors import AnyTalkError, ModelError
+from .latency_probe import LatencyProbe, llf_frame_number  # noqa: F401 (re-exported)
 from .postprocess import LevelMeter, PostConfig, PostProcessor
 from .sinks import Frame, Sink
 from .sources import DeviceLost, Source
@@ -697,83 +696,7 @@ class LivePipeline:
         return self.stats
 
 
-# ---------------------------------------------------------------- latency probe
-def llf_frame_number(packet: bytes) -> int | None:
-    """Frame number of a Live Link Face packet (None if it is not one)."""
-    if len(packet) < 45 or packet[4:5] != b"$":
-        return None
-    (name_len,) = struct.unpack_from("!i", packet, 41)
-    off = 45 + name_len
-    if name_len < 0 or len(packet) < off + 8:
-        return None
-    return struct.unpack_from("!I", packet, off)[0]
-
-
-class LatencyProbe:
-    """A loopback UDP receiver that timestamps Live Link packets on arrival.
-
-    Add ``LiveLinkSink('127.0.0.1', probe.port)`` to the pipeline and pass
-    ``probe.on_frame`` as ``on_frame``; :meth:`latencies_ms` then gives capture-to-arrival
-    latency per frame (the time a packet reflecting a sample reaches a receiving socket).
-    """
-
-    def __init__(self):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        # Blocking receive: one syscall per packet (a timeout adds a poll() each);
-        # close() unblocks it with an empty datagram.
-        self.port = self.sock.getsockname()[1]
-        self.cpu_s = 0.0  # CPU time of the receiving thread (a stand-in for the receiving app)
-        self.arrivals: dict[int, float] = {}
-        self.captured: dict[int, float] = {}
-        self._clock: CaptureClock | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._recv, name="latency-probe", daemon=True)
-        self._thread.start()
-
-    def _recv(self) -> None:
-        t0 = time.thread_time()
-        try:
-            while not self._stop.is_set():
-                try:
-                    data = self.sock.recv(4096)
-                except OSError:
-                    break
-                now = time.monotonic()
-                n = llf_frame_number(data)
-                if n is not None:
-                    self.arrivals.setdefault(n, now)
-        finally:
-            self.cpu_s = time.thread_time() - t0
-
-    def attach(self, pipeline: LivePipeline) -> None:
-        """Record capture times of the pipeline's frames."""
-        self._clock = pipeline.clock
-
-    def on_frame(self, frame: Frame, sent: float) -> None:
-        """``on_frame`` hook: remember the capture time of the frame's sample."""
-        if self._clock is not None:
-            c = self._clock.wall_of(frame.pose_time)
-            if c is not None:
-                self.captured[frame.index] = c
-
-    def latencies_ms(self) -> list[float]:
-        """Arrival minus capture, ms, for every frame seen on both sides."""
-        return [1000.0 * (self.arrivals[k] - c) for k, c in sorted(self.captured.items())
-                if k in self.arrivals]
-
-    def close(self) -> None:
-        """Stop the receiver."""
-        self._stop.set()
-        try:  # wake the blocking recv
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                s.sendto(b"", ("127.0.0.1", self.port))
-        except OSError:
-            pass
-        self._thread.join(timeout=1.0)
-        self.sock.close()
-
-
+# ---------------------------------------------------------------- latency measurement
 def measure_latency(source: Source, engine, fps: float = 60.0, duration: float | None = None,
                     post: PostConfig | None = None, extra_sinks: Sequence[Sink] = (),
                     sampling: str = "linear") -> dict:
@@ -781,8 +704,9 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
 
     Returns the run summary plus ``p50_ms``/``p95_ms``/``p99_ms`` of capture-to-arrival
     latency measured at the receiving socket, ``send_p50_ms``... of capture-to-send,
-    ``algorithmic_ms``, ``cpu_percent`` (whole process, % of one core) and
-    ``drift_frames``.
+    ``algorithmic_ms``, ``cpu_percent`` (this process, % of one core: the receiver runs
+    in a child process, as a receiving app would, and its own CPU is
+    ``cpu_percent_probe``) and ``drift_frames``.
     """
     from .sinks import LiveLinkSink
 
@@ -804,9 +728,8 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
         out[f"p{q}_ms"] = round(float(np.percentile(arrived, q)), 2) if arrived else None
     out["measured_frames"] = len(arrived)
     wall = out["wall_seconds"]
-    probe_pct = 100.0 * probe.cpu_s / wall if wall > 0 else 0.0
-    out["cpu_percent_probe"] = round(probe_pct, 2)
-    out["cpu_percent_runtime"] = round(max(0.0, out["cpu_percent"] - probe_pct), 2)
+    out["cpu_percent_probe"] = round(100.0 * probe.cpu_s / wall, 2) if wall > 0 else 0.0
+    out["cpu_percent_runtime"] = out["cpu_percent"]  # the receiver is not in this process
     # audio thread (file pacer or PortAudio callback), audio-server client, status display
     rest = out["cpu_percent_runtime"] - out["cpu_percent_inference"]
     out["cpu_percent_audio_other"] = round(max(0.0, rest), 2)

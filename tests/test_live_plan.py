@@ -234,7 +234,8 @@ def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
     assert out["measured_frames"] == out["frames"] == 90
     assert out["p50_ms"] <= out["algorithmic_ms"] + 5
     assert out["p99_ms"] < out["algorithmic_ms"] + 100
-    assert 0 <= out["cpu_percent_probe"] <= out["cpu_percent"]
+    # The receiver is a child process: its CPU is reported apart, never in cpu_percent.
+    assert out["cpu_percent_probe"] >= 0 and out["cpu_percent_runtime"] == out["cpu_percent"]
 
 
 def test_held_frames_latency_counts_from_the_pose_shown(exported_model, tmp_path):
