@@ -49,6 +49,8 @@ PROFILES = {"standard": PASSBAND_FRACTION, "low-delay": LOW_DELAY_PASSBAND}
 #: Above this ``up`` factor the polyphase table is not stored; taps are computed per output.
 _MAX_TABLE_PHASES = 4096
 _BLOCK = 8192  # outputs per vectorised block (bounds temporary memory)
+#: Largest block matrix (:attr:`_Design.block`) kept for the streaming path, bytes.
+_MAX_BLOCK_MATRIX_BYTES = 2 << 20
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,11 @@ class _Design:
     # poly[p] = table[0][p::down] (up == 1: the taps meeting inputs p, p+down, ... of a window).
     by_n: np.ndarray | None = None
     poly: tuple[np.ndarray, ...] | None = None
+    # block (up > 1): (L, up) matrix whose column j holds by_n[j] at the rows of its
+    # window, so the ``up`` outputs of period m (outputs m*up .. m*up+up-1) are
+    # x[m*down + block_start : ... + L] @ block; block_start is relative to m*down.
+    block: np.ndarray | None = None
+    block_start: int = 0
 
     def kernel(self, k: np.ndarray) -> np.ndarray:
         """Filter value (times ``up``) at upsampled offsets ``k``; zero outside ``[-K, K]``."""
@@ -129,8 +136,30 @@ def _design(sr_in: int, sr_out: int, passband: float = PASSBAND_FRACTION) -> _De
             by_n = np.ascontiguousarray(table[(r * down + half) % up])
             by_n.setflags(write=False)
         table.setflags(write=False)
-        d = _Design(up, down, half, d.cutoff, beta, ntaps, table, by_n, poly)
+        block, start = _block_matrix(up, down, half, ntaps, by_n) if by_n is not None else (None, 0)
+        d = _Design(up, down, half, d.cutoff, beta, ntaps, table, by_n, poly, block, start)
     return d
+
+
+def _block_matrix(up: int, down: int, half: int, ntaps: int, by_n: np.ndarray):
+    """(block matrix, its first row's input offset) for :attr:`_Design.block`, or
+    (None, 0) when it would exceed :data:`_MAX_BLOCK_MATRIX_BYTES`.
+
+    Output ``n = m*up + j`` reads inputs ``m*down + hi_j - Q + 1 .. m*down + hi_j``
+    with ``hi_j = (j*down + K) // up``: the same offsets in every period ``m``.
+    """
+    j = np.arange(up, dtype=np.int64)
+    first = (j * down + half) // up - (ntaps - 1)
+    start = int(first.min())
+    rows = int(first.max()) - start + ntaps
+    if rows * up * 8 > _MAX_BLOCK_MATRIX_BYTES:
+        return None, 0
+    m = np.zeros((rows, up), dtype=np.float64)
+    for jj in range(up):
+        o = int(first[jj]) - start
+        m[o:o + ntaps, jj] = by_n[jj]
+    m.setflags(write=False)
+    return m, start
 
 
 def _check_rate(sr: int, what: str) -> int:
@@ -154,7 +183,8 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
     The mono streaming paths avoid materialising a (outputs x taps) window matrix (10 ms
     at 48 kHz would copy ~390 KB per call, which is what made them slow between sleeps
     in live capture): ``up == 1`` is a sum of ``down`` polyphase correlations, other
-    ratios take each output's taps as slices of :attr:`_Design.by_n`.
+    ratios one matrix product per call (:func:`_period_outputs`), or, where that matrix
+    would be too large, each output's taps as slices of :attr:`_Design.by_n`.
     """
     if n1 <= n0:
         return np.zeros((0,) + x.shape[1:], dtype=np.float64)
@@ -168,6 +198,8 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
             c = np.correlate(seg, taps, "valid")
             y = c if y is None else np.add(y, c, out=y)
         return y
+    if d.block is not None and x.ndim == 1:
+        return _period_outputs(d, x, x_start, n0, n1)
     n = np.arange(n0, n1, dtype=np.int64)
     t = n * d.down + d.half
     hi = t // d.up
@@ -193,6 +225,31 @@ def _block_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) ->
     if x.ndim == 1:
         return np.einsum("bq,bq->b", windows, rows)
     return np.einsum("bcq,bq->bc", windows, rows)
+
+
+def _period_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) -> np.ndarray:
+    """Outputs ``n0..n1-1`` (mono, ``up > 1``) as one matrix product over whole periods.
+
+    Every period ``m`` of ``up`` outputs is one row of overlapping input windows times
+    :attr:`_Design.block`; the periods' edges past the requested outputs read zeros
+    (their outputs are dropped). Touches ~0.7 MB (44.1 kHz -> 16 kHz, low-delay) instead
+    of gathering a (outputs x taps) window copy, ~40% less time between sleeps.
+    """
+    up, down, rows = d.up, d.down, d.block.shape[0]
+    m0, m1 = n0 // up, -(-n1 // up)
+    lo = m0 * down + d.block_start - x_start  # first input the periods read, relative to x
+    hi = (m1 - 1) * down + d.block_start + rows - x_start  # one past the last
+    if lo < 0 or hi > len(x):  # pad with zeros: only the dropped outputs read them
+        xp = np.zeros(hi - min(lo, 0), dtype=np.float64)
+        a, b = max(lo, 0), min(hi, len(x))
+        xp[a - min(lo, 0):b - min(lo, 0)] = x[a:b]
+        x, lo = xp, lo - min(lo, 0)
+    else:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+    step = x.strides[0]
+    windows = np.lib.stride_tricks.as_strided(x[lo:], (m1 - m0, rows), (down * step, step), writeable=False)
+    y = (windows @ d.block).reshape(-1)
+    return y[n0 - m0 * up:n1 - m0 * up]
 
 
 def resample(x: np.ndarray, sr_in: int, sr_out: int,
