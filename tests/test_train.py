@@ -129,9 +129,9 @@ def test_run_directory_contents(tiny_run, train_teacher_set):
         assert m["headline"]["jerk_vs_teacher"] is not None
 
 
-@pytest.mark.parametrize("phone_weight", [0.0, 0.5])
-def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_weight):
-    kw = dict(epochs=4, phone_weight=phone_weight)
+@pytest.mark.parametrize("phone_weight,ema_decay", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.99)])
+def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_weight, ema_decay):
+    kw = dict(epochs=4, phone_weight=phone_weight, ema_decay=ema_decay)
     straight = T.train(_cfg(train_teacher_set, tmp_path / "a", **kw))
 
     class Stop(Exception):
@@ -161,6 +161,11 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
     state = torch.load(resumed / T.STATE_FILE, weights_only=True)
     assert ("phone_head" in state) == (phone_weight > 0)
     assert not any(k.startswith("phone") for k in sb)
+    assert ("ema" in state) == (ema_decay > 0)
+    if ema_decay > 0:  # the checkpoint is the average, not the raw weights it follows
+        assert any(not torch.equal(state["model"][k], sb[k]) for k in sb if k in state["model"])
+        for k in sb:
+            assert torch.equal(state["ema"][k], sb[k]), k
 
 
 def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
@@ -321,6 +326,9 @@ def test_cli_smoothing_options_reach_the_student_config(tmp_path):
     cfg = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r"), "--phone-weight",
                                             "0.3", "--soft-targets", "s.npz", "--soft-mix", "0.25"]))
     assert (cfg.phone_weight, cfg.soft_targets, cfg.soft_mix) == (0.3, "s.npz", 0.25)
+    assert resolve_config(parser.parse_args(["--data", "x", "--out", "r", "--ema-decay", "0.999"])).ema_decay == 0.999
+    with pytest.raises(T.TrainError, match="ema_decay"):
+        T.TrainConfig(data="x", out="r", ema_decay=1.0).validate()
 
 
 def test_excess_jerk_charges_only_jerk_beyond_the_teachers():

@@ -22,7 +22,7 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
-            "phone_weight": "phone_weight"}
+            "phone_weight": "phone_weight", "ema_decay": "ema_decay"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phone-weight", type=float,
                         help="weight of the auxiliary phone-classification loss (a training-only head "
                              "on the body; default 0 = off)")
+    parser.add_argument("--ema-decay", type=float, metavar="D",
+                        help="ship an exponential moving average of the parameters with this decay "
+                             "(e.g. 0.999; default 0 = off)")
     parser.add_argument("--soft-targets", metavar="FILE.npz",
                         help="train towards a blend of the teacher and these soft targets (the mean "
                              "output of trained students: 'anytalk-rt soft-targets')")

@@ -146,6 +146,13 @@ class TrainConfig:
     (``scripts/train_default.sh``): held-out lip-gap jerk lower on every seed (mean 1.32x ->
     1.23x the teacher's), silence stillness +0.6 points, closure and opening within seed
     noise; 1.0 cost closure."""
+    ema_decay: float = 0.0
+    """Decay of an exponential moving average of the student's parameters (0 = off; e.g.
+    0.999). With it on, the checkpoint, the per-epoch validation and the final report are
+    the averaged student (what export ships); the raw one keeps training, and both are in
+    the resumable state. The average tracks ``min(ema_decay, (1 + step) / (10 + step))``
+    so the early, far-off weights fade quickly. Averaging weights along the trajectory
+    aims at what the mean of several seeds gave (lower jitter) in one network."""
     soft_targets: str | None = None
     """A soft-target file (``anytalk-rt soft-targets``: the mean output of trained students on
     this set's training clips); the training targets become ``(1 - soft_mix) * teacher +
@@ -238,6 +245,8 @@ class TrainConfig:
             bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
         if self.phone_weight < 0:
             bad(f"phone_weight must be >= 0, got {self.phone_weight}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            bad(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.soft_mix <= 1.0:
             bad(f"soft_mix must be in [0, 1], got {self.soft_mix}")
         if self.gate_weight > 0 and not self.model.get("speech_gate", False):
@@ -652,6 +661,7 @@ def train(config: TrainConfig, resume: bool = False,
                             weight_decay=config.weight_decay, betas=(0.95, 0.999))
     commit = git_commit()
 
+    ema = None  # the parameter average (ema_decay > 0), made once the normalisation is set
     state: dict[str, Any] = {"step": 0, "elapsed_s": 0.0, "history": [], "done": False,
                              "acc": [0.0, 0.0, 0.0, 0], "samples_per_s": None}
     if resume:
@@ -664,6 +674,12 @@ def train(config: TrainConfig, resume: bool = False,
         model.load_state_dict(saved["model"])
         if phone_head is not None:
             phone_head.load_state_dict(saved["phone_head"])
+        if config.ema_decay > 0:
+            if "ema" not in saved:
+                raise TrainError(f"{state_path}: this run was trained without ema_decay; resume it "
+                                 "with the same settings or start a new run")
+            ema = _ema_copy(model)
+            ema.load_state_dict(saved["ema"])
         opt.load_state_dict(saved["optimizer"])
         state = saved["state"]
         norm_stats = {k: saved[k] for k in ("mel_mean", "mel_std", "feat_std")}
@@ -675,9 +691,14 @@ def train(config: TrainConfig, resume: bool = False,
         norm_stats = {"mel_mean": list(model.cfg.mel_mean), "mel_std": list(model.cfg.mel_std),
                       "feat_std": list(model.cfg.feat_std)}
         _atomic_json(run_dir / CONFIG_FILE, _resolved(config, model.cfg, aug_cfg, commit))
+        if config.ema_decay > 0:
+            ema = _ema_copy(model)
+    shipped = ema if ema is not None else model  # what the checkpoint, validation and report use
 
     def save_state() -> None:
         extra_heads = {"phone_head": phone_head.state_dict()} if phone_head is not None else {}
+        if ema is not None:
+            extra_heads["ema"] = ema.state_dict()
         _atomic_torch(state_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
                                    "state": state, **norm_stats, **extra_heads})
 
@@ -711,6 +732,8 @@ def train(config: TrainConfig, resume: bool = False,
         if config.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
+        if ema is not None:
+            _ema_update(ema, model, min(config.ema_decay, (1 + state["step"]) / (10 + state["step"])))
         total, lf, lrc = float(total.detach()), float(lf.detach()), float(lrc.detach())
         if not all(math.isfinite(v) for v in (total, lf, lrc)):
             raise TrainError(f"{run_dir}: loss became NaN/inf at step {state['step']}; lower lr_max "
@@ -732,11 +755,11 @@ def train(config: TrainConfig, resume: bool = False,
             ep = {"epoch": math.ceil(state["step"] / steps_per_epoch), "step": state["step"],
                   "elapsed_s": round(state["elapsed_s"], 2), "lr": lr,
                   "train": {"loss": a[0] / a[3], "feat": a[1] / a[3], "recon": a[2] / a[3]}}
-            ep["val"] = _val_losses(model, val_batches, config, seal, phone_head)
+            ep["val"] = _val_losses(shipped, val_batches, config, seal, phone_head)
             state["history"].append(ep)
             state["acc"] = [0.0, 0.0, 0.0, 0]
             state["samples_per_s"] = state["step"] * config.batch / max(state["elapsed_s"], 1e-9)
-            save_checkpoint(run_dir / CHECKPOINT, model, extra())
+            save_checkpoint(run_dir / CHECKPOINT, shipped, extra())
             save_state()
             _atomic_json(run_dir / HISTORY_FILE, state["history"])
             _log_epoch(ep, steps_per_epoch, total_steps, config.progress)
@@ -749,12 +772,12 @@ def train(config: TrainConfig, resume: bool = False,
             last_save = time.monotonic()
             t_step = time.monotonic()
     bar.close()
-    save_checkpoint(run_dir / CHECKPOINT, model, extra())
+    save_checkpoint(run_dir / CHECKPOINT, shipped, extra())
     save_state()
     if state["history"]:
         plot_history(state["history"], run_dir / LOSS_PNG)
         _atomic_json(run_dir / HISTORY_FILE, state["history"])
-    report = evaluate(model, val_clips, data.shape_names, rig, progress=config.progress)
+    report = evaluate(shipped, val_clips, data.shape_names, rig, progress=config.progress)
     report["split"] = "val" if data.val else "train (set has no val clips)"
     report["headline"] = headline(report)
     report["training"] = {"steps": state["step"], "epochs": state["step"] / steps_per_epoch,
@@ -765,6 +788,26 @@ def train(config: TrainConfig, resume: bool = False,
                           "n_parameters": model.n_parameters(), "commit": commit}
     _atomic_json(run_dir / METRICS_FILE, report)
     return run_dir
+
+
+def _ema_copy(model):
+    """A frozen copy of ``model`` to hold the parameter average (buffers copied as they are)."""
+    import copy
+
+    ema = copy.deepcopy(model)
+    ema.eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    return ema
+
+
+def _ema_update(ema, model, decay: float) -> None:
+    """``ema <- decay * ema + (1 - decay) * model``, parameter by parameter."""
+    import torch
+
+    with torch.no_grad():
+        for pe, p in zip(ema.parameters(), model.parameters()):
+            pe.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
 
 
 def _log_epoch(ep: dict, steps_per_epoch: int, total_steps: int, progress: bool) -> None:
