@@ -168,6 +168,24 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
             assert torch.equal(state["ema"][k], sb[k]), k
 
 
+def test_ema_follows_parameters_and_batchnorm_statistics():
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    ema = T._ema_copy(net)
+    net.train()
+    net(torch.randn(16, 3) + 5.0)  # moves the running statistics
+    with torch.no_grad():
+        net[0].weight.add_(1.0)
+    T._ema_update(ema, net, 0.5)
+    bn, bn_e = net[1], ema[1]
+    assert torch.allclose(bn_e.running_mean, 0.5 * bn.running_mean)  # initial mean is 0
+    assert torch.allclose(bn_e.running_var, 0.5 * 1.0 + 0.5 * bn.running_var)
+    assert int(bn_e.num_batches_tracked) == int(bn.num_batches_tracked) == 1
+    assert not any(p.requires_grad for p in ema.parameters())
+    T._ema_update(ema, net, 0.0)
+    for a, b in zip(ema.state_dict().values(), net.state_dict().values()):
+        assert torch.equal(a, b)
+
+
 def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
     from anytalk_rt.train_distill.model import Student
 

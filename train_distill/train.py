@@ -802,12 +802,20 @@ def _ema_copy(model):
 
 
 def _ema_update(ema, model, decay: float) -> None:
-    """``ema <- decay * ema + (1 - decay) * model``, parameter by parameter."""
+    """``ema <- decay * ema + (1 - decay) * model``, parameter by parameter, and the same for
+    floating-point buffers: the body's BatchNorm running statistics must follow the
+    averaged weights (left at their initial values they wreck the averaged model).
+    Integer buffers (batch counters) are copied."""
     import torch
 
     with torch.no_grad():
         for pe, p in zip(ema.parameters(), model.parameters()):
             pe.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
+        for be, b in zip(ema.buffers(), model.buffers()):
+            if be.dtype.is_floating_point:
+                be.mul_(decay).add_(b, alpha=1.0 - decay)
+            else:
+                be.copy_(b)
 
 
 def _log_epoch(ep: dict, steps_per_epoch: int, total_steps: int, progress: bool) -> None:
