@@ -168,6 +168,18 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
             assert torch.equal(state["ema"][k], sb[k]), k
 
 
+def test_ema_schedule_is_the_running_mean_then_the_fixed_decay():
+    net = torch.nn.Linear(1, 1, bias=False)
+    ema = T._ema_copy(net)
+    snaps = [3.0, -1.0, 4.0, 2.0]
+    for t, v in enumerate(snaps):
+        with torch.no_grad():
+            net.weight.fill_(v)
+        T._ema_update(ema, net, T.ema_decay_at(t, 0.9))
+    assert abs(float(ema.weight) - sum(snaps) / len(snaps)) < 1e-6  # t/(t+1) < 0.9: the mean
+    assert T.ema_decay_at(0, 0.9) == 0.0 and T.ema_decay_at(50, 0.9) == 0.9
+
+
 def test_ema_follows_parameters_and_batchnorm_statistics():
     net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
     ema = T._ema_copy(net)

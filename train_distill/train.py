@@ -150,9 +150,12 @@ class TrainConfig:
     """Decay of an exponential moving average of the student's parameters (0 = off; e.g.
     0.999). With it on, the checkpoint, the per-epoch validation and the final report are
     the averaged student (what export ships); the raw one keeps training, and both are in
-    the resumable state. The average tracks ``min(ema_decay, (1 + step) / (10 + step))``
-    so the early, far-off weights fade quickly. Averaging weights along the trajectory
-    aims at what the mean of several seeds gave (lower jitter) in one network."""
+    the resumable state. Step ``t`` (from 0) is averaged in with ``min(ema_decay, t / (t + 1))``:
+    the plain mean of all steps so far until the decay's horizon (``1 / (1 - ema_decay)``
+    steps) is reached, so a short run is not held back by its first weights (TensorFlow's
+    ``(1 + t) / (10 + t)`` stays below 0.995 for 1,800 steps: longer than a 22-epoch run).
+    Averaging weights along the trajectory aims at what the mean of several seeds gave
+    (lower jitter) in one network."""
     soft_targets: str | None = None
     """A soft-target file (``anytalk-rt soft-targets``: the mean output of trained students on
     this set's training clips); the training targets become ``(1 - soft_mix) * teacher +
@@ -733,7 +736,7 @@ def train(config: TrainConfig, resume: bool = False,
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         if ema is not None:
-            _ema_update(ema, model, min(config.ema_decay, (1 + state["step"]) / (10 + state["step"])))
+            _ema_update(ema, model, ema_decay_at(state["step"], config.ema_decay))
         total, lf, lrc = float(total.detach()), float(lf.detach()), float(lrc.detach())
         if not all(math.isfinite(v) for v in (total, lf, lrc)):
             raise TrainError(f"{run_dir}: loss became NaN/inf at step {state['step']}; lower lr_max "
@@ -788,6 +791,12 @@ def train(config: TrainConfig, resume: bool = False,
                           "n_parameters": model.n_parameters(), "commit": commit}
     _atomic_json(run_dir / METRICS_FILE, report)
     return run_dir
+
+
+def ema_decay_at(step: int, decay: float) -> float:
+    """Decay for averaging in step ``step`` (from 0): the exact mean of every step so far,
+    until that would look back further than the decay's horizon; then ``decay``."""
+    return min(float(decay), step / (step + 1.0))
 
 
 def _ema_copy(model):
