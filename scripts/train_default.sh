@@ -163,6 +163,18 @@
 #       1.10x; and OPEN 3: 93.0 / 87.8 / 99.3 / 1.14x (soft targets trade opening for closure and jerk)
 #   (flite rms fails P far more than B or M: 24% of its P midpoints stay open, 8-9% of B/M;
 #   flite's P segments are long, median 95 ms against espeak-ng's 35)
+#   Round 20's recipe with one change each (session 9):
+#     --norm l1, recon weight 50:        84.0 / 91.9 / 98.5 / 1.13x (espeak steph3 closure 86.7)
+#     --norm l1, recon weight 25:        86.4 / 91.1 / 99.2 / 1.07x; flite rms 86.8/86.3
+#     milder augmentation (p_noise 0.4, snr 15-40 dB, p_reverb 0.3, rt60 0.1-0.5 s, drr 0-12 dB):
+#                                         89.8 / 91.5 / 99.3 / 1.20x
+#     no augmentation (non-speech crops kept): 93.1 / 79.5 / 97.4 / 1.24x (opening needs the voices
+#       augmentation makes; augmentation is not what keeps the training voices underfit)
+#     --ema-decay 0.995 (parameter average: running mean, then the fixed decay):
+#                                         89.0 / 90.2 / 99.2 / 1.01x (the jerk target, for 3 points of
+#                                         closure, as the weight FIR); 0.998: 71.3 / 85.7 / 98.8 / 0.81x
+#   (in flite rms's P segments the quietest 5 ms is mid-segment and the burst at 0.63 of it, so the
+#   midpoint is in the closure; the lips close anywhere in the segment on only 83.4% of its P's)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
 #   training clips round 9 reaches only 91.6% / 87.3% and round 14 95.4% / 84.7%: the
 #   student underfits the training voices (piper at 0.85x length: opening 80-84%), so more
