@@ -232,8 +232,10 @@ def _period_outputs(d: _Design, x: np.ndarray, x_start: int, n0: int, n1: int) -
 
     Every period ``m`` of ``up`` outputs is one row of overlapping input windows times
     :attr:`_Design.block`; the periods' edges past the requested outputs read zeros
-    (their outputs are dropped). Touches ~0.7 MB (44.1 kHz -> 16 kHz, low-delay) instead
-    of gathering a (outputs x taps) window copy, ~40% less time between sleeps.
+    (their outputs are dropped). Instead of gathering a (outputs x taps) copy of the input
+    windows it reads one fixed ~0.7 MB matrix (44.1 kHz -> 16 kHz, low-delay): a 50 ms
+    call after a 50 ms sleep took 30% less time (low-delay) and 46% less (standard),
+    measured side by side.
     """
     up, down, rows = d.up, d.down, d.block.shape[0]
     m0, m1 = n0 // up, -(-n1 // up)

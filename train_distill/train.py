@@ -148,14 +148,16 @@ class TrainConfig:
     noise; 1.0 cost closure."""
     ema_decay: float = 0.0
     """Decay of an exponential moving average of the student's parameters (0 = off; e.g.
-    0.999). With it on, the checkpoint, the per-epoch validation and the final report are
+    0.995). With it on, the checkpoint, the per-epoch validation and the final report are
     the averaged student (what export ships); the raw one keeps training, and both are in
     the resumable state. Step ``t`` (from 0) is averaged in with ``min(ema_decay, t / (t + 1))``:
     the plain mean of all steps so far until the decay's horizon (``1 / (1 - ema_decay)``
     steps) is reached, so a short run is not held back by its first weights (TensorFlow's
     ``(1 + t) / (10 + t)`` stays below 0.995 for 1,800 steps: longer than a 22-epoch run).
     Averaging weights along the trajectory aims at what the mean of several seeds gave
-    (lower jitter) in one network."""
+    (lower jitter) in one network. Measured on round 20's recipe (22 epochs, 792 steps):
+    0.995 reached the jerk target (1.01x the teacher's) for 3 points of closure and 1.6 of
+    opening, as the weight FIR does; 0.998 over-smoothed (closure 71%)."""
     soft_targets: str | None = None
     """A soft-target file (``anytalk-rt soft-targets``: the mean output of trained students on
     this set's training clips); the training targets become ``(1 - soft_mix) * teacher +
@@ -812,18 +814,18 @@ def _ema_copy(model):
 
 def _ema_update(ema, model, decay: float) -> None:
     """``ema <- decay * ema + (1 - decay) * model``, parameter by parameter, and the same for
-    floating-point buffers: the body's BatchNorm running statistics must follow the
-    averaged weights (left at their initial values they wreck the averaged model).
-    Integer buffers (batch counters) are copied."""
+    the BatchNorm running statistics, which must follow the averaged weights (left at their
+    initial values they wreck the averaged model). Batch counters are copied; the other
+    buffers (front-end bases, FIR taps, normalisation) never change and are left alone."""
     import torch
 
     with torch.no_grad():
         for pe, p in zip(ema.parameters(), model.parameters()):
             pe.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
-        for be, b in zip(ema.buffers(), model.buffers()):
-            if be.dtype.is_floating_point:
+        for (name, be), b in zip(ema.named_buffers(), model.buffers()):
+            if name.endswith(("running_mean", "running_var")):
                 be.mul_(decay).add_(b, alpha=1.0 - decay)
-            else:
+            elif name.endswith("num_batches_tracked"):
                 be.copy_(b)
 
 
