@@ -73,7 +73,7 @@ class LatencyProbe:
             self._proc.kill()
             self._proc.wait()
             raise AnyTalkError("the latency probe's receiver process did not start "
-                               f"(it printed {text!r}); run with --measure-latency off")
+                               f"(it printed {text!r}); latency cannot be measured on this machine")
         return int(text.split()[1])
 
     def attach(self, pipeline) -> None:
