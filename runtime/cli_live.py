@@ -186,7 +186,8 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
 def run(args: argparse.Namespace) -> int:
     """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
     from .engine import StreamingEngine
-    from .live import LatencyProbe, LivePipeline, plan_live
+    from .latency_probe import LatencyProbe
+    from .live import LivePipeline, plan_live
     from .sinks import CsvRecorder, LiveLinkSink, make_network_sink
 
     if not (0 < args.fps <= 1000):

@@ -72,7 +72,7 @@ import numpy as np
 
 from ..arkit import ARKIT_52, reorder_to
 from ..errors import AnyTalkError, ModelError
-from .latency_probe import LatencyProbe, llf_frame_number  # noqa: F401 (re-exported)
+from .latency_probe import LatencyProbe
 from .postprocess import LevelMeter, PostConfig, PostProcessor
 from .sinks import Frame, Sink
 from .sources import DeviceLost, Source
