@@ -168,6 +168,16 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
             assert torch.equal(state["ema"][k], sb[k]), k
 
 
+def test_batches_made_in_children_train_the_same_model(train_teacher_set, tmp_path):
+    """Prefetching batches in forked children (the default) changes nothing but the speed."""
+    runs = [T.train(_cfg(train_teacher_set, tmp_path / f"w{k}", epochs=2, batch_workers=k)) for k in (0, 2)]
+    sa, sb = (torch.load(r / T.CHECKPOINT, weights_only=True)["state_dict"] for r in runs)
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    ha, hb = (json.loads((r / T.HISTORY_FILE).read_text()) for r in runs)
+    assert [h["train"] for h in ha] == [h["train"] for h in hb]
+
+
 def test_ema_schedule_is_the_running_mean_then_the_fixed_decay():
     net = torch.nn.Linear(1, 1, bias=False)
     ema = T._ema_copy(net)

@@ -17,7 +17,7 @@ from ..errors import AnyTalkError
 
 #: CLI option -> TrainConfig field, for options that map one to one.
 _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "max_minutes",
-            "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch": "batch",
+            "lookahead_ms": "lookahead_ms", "seed": "seed", "threads": "threads", "batch_workers": "batch_workers", "batch": "batch",
             "norm": "norm", "seal_weight": "seal_weight", "vel_weight": "vel_weight", "max_clips": "max_clips",
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="student lookahead in ms, a multiple of 10 (default 60; 20 = low latency)")
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, help="torch threads (default 1)")
+    parser.add_argument("--batch-workers", type=int, metavar="K",
+                        help="child processes making the next batches while the trainer steps "
+                             "(default 1; 0 = in-process; the run is the same either way)")
     parser.add_argument("--batch", type=int, help="crops per step (default 128)")
     parser.add_argument("--norm", choices=("mse", "l1"), help="loss distance (default mse)")
     parser.add_argument("--seal-weight", type=float, help="weight of the lip-sealing cue on P/B/M (default 0)")
