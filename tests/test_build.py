@@ -65,6 +65,16 @@ def test_per_engine_val_speakers_span_the_engines():
         plan_phonetic(60, _voices(), texts, val_speakers="random")
 
 
+def test_named_val_speakers_are_held_out_exactly():
+    """``--val-speakers b:s1,c:k0``: those speakers and no others, whatever else the set holds."""
+    texts = [f"sentence number {i} about a warm pool" for i in range(50)]
+    plans = plan_phonetic(60, _voices(), texts, seed=5, val_speakers="b:s1, c:k0")
+    assert {p.voice.speaker for p in plans if p.split == "val"} == {"b:s1", "c:k0"}
+    assert not {"b:s1", "c:k0"} & {p.voice.speaker for p in plans if p.split == "train"}
+    with pytest.raises(BuildError, match="no voice of speaker 'b:s9' here"):
+        plan_phonetic(60, _voices(), texts, val_speakers="b:s1,b:s9")
+
+
 def test_text_file_bad_input(tmp_path):
     from anytalk_rt.errors import AnyTalkError
 

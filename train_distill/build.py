@@ -86,6 +86,17 @@ def voice_tag(voice) -> str:
 VAL_MODES = ("gender", "per-engine")
 
 
+def check_val_speakers(spec: str) -> None:
+    """BuildError unless ``spec`` is a :data:`VAL_MODES` mode or a list of speaker ids."""
+    if spec not in VAL_MODES and not all(":" in s for s in _speaker_list(spec)):
+        raise BuildError(f"unknown --val-speakers {spec!r}: use {' or '.join(VAL_MODES)}, or "
+                         "speaker ids separated by commas (e.g. flite:rms,espeak:en-us+steph)")
+
+
+def _speaker_list(spec: str) -> list[str]:
+    return [s.strip() for s in spec.split(",") if s.strip()]
+
+
 def choose_val_speakers(voices: Sequence, rng: random.Random, mode: str = "gender") -> set[str]:
     """Speakers held out for validation.
 
@@ -93,9 +104,19 @@ def choose_val_speakers(voices: Sequence, rng: random.Random, mode: str = "gende
     ``per-engine``: one speaker of every engine that has several, genders alternating,
     so the held-out voices span engines (the gender pick can land on two espeak-ng
     speakers). Either way, single-speaker engines (piper joe) stay in training.
+    Otherwise ``mode`` names the speakers, comma-separated (``engine:voice`` as in a
+    set's manifest): the same held-out voices whatever else a set holds, so sets with
+    other training voices can be compared on them.
     """
+    check_val_speakers(mode)
     if mode not in VAL_MODES:
-        raise BuildError(f"unknown --val-speakers {mode!r}: use {' or '.join(VAL_MODES)}")
+        named = set(_speaker_list(mode))
+        known = {v.speaker for v in voices}
+        missing = sorted(named - known)
+        if missing:
+            raise BuildError(f"--val-speakers: no voice of speaker {missing[0]!r} here (known: "
+                             f"{', '.join(sorted(known)[:8])}{' ...' if len(known) > 8 else ''})")
+        return named
     by_engine: dict[str, set[str]] = defaultdict(set)
     gender: dict[str, str | None] = {}
     for v in voices:
@@ -485,8 +506,7 @@ def build_phonetic_set(out_dir: str | os.PathLike, clips: int = 1600,
                "engines": sorted(engines) if engines else None,
                "voices": sorted(voices) if voices else None,
                "text_file": str(Path(text_file).resolve()) if text_file is not None else None}
-    if val_speakers not in VAL_MODES:
-        raise BuildError(f"unknown --val-speakers {val_speakers!r}: use {' or '.join(VAL_MODES)}")
+    check_val_speakers(val_speakers)
     if val_speakers != "gender":  # recorded only when not the default: older plans still resume
         request["val_speakers"] = val_speakers
     plan_path = Path(out_dir) / PLAN_FILE

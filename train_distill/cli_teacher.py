@@ -38,9 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                    help="worker processes (default: min(2, CPUs))")
     b.add_argument("--seed", type=int, default=0, help="plan seed (default 0)")
-    b.add_argument("--val-speakers", choices=("gender", "per-engine"), default="gender",
-                   help="held-out speakers (phonetic): one female and one male (default), or one "
-                        "of every engine with several speakers")
+    b.add_argument("--val-speakers", default="gender", metavar="MODE|SPEAKERS",
+                   help="held-out speakers (phonetic): 'gender', one female and one male (default); "
+                        "'per-engine', one of every engine with several speakers; or speaker ids "
+                        "separated by commas, e.g. flite:rms,espeak:en-gb-scotland+steph3")
     b.add_argument("--text", default=None, help="text file, one sentence per line (phonetic)")
     b.add_argument("--corpus", default=None, help="folder of WAV+TXT (or LibriSpeech) files (align)")
     b.add_argument("--videos", default=None, help="folder of talking-head videos (video)")
