@@ -49,7 +49,6 @@ def test_a_failing_batch_is_reported_with_its_step():
 def test_a_dead_child_is_reported_not_waited_for():
     def make(step):
         if step == 1:
-            time.sleep(0.5)  # let the queue's feeder thread hand over step 0 first
             os._exit(7)  # the child dies without a word (as when the OOM killer takes it)
         return step
 
@@ -61,9 +60,9 @@ def test_a_dead_child_is_reported_not_waited_for():
         assert time.monotonic() - t0 < 10
 
 
-def test_close_stops_children_blocked_on_a_full_queue():
+def test_close_stops_children_blocked_on_a_full_pipe():
     pf = BatchPrefetcher(_make, start=0, workers=2)
-    time.sleep(0.3)  # both children fill their queues and block
+    time.sleep(0.3)  # both children make a batch and block sending it
     procs = list(pf._procs)
     pf.close()
     assert all(not p.is_alive() for p in procs)

@@ -7,20 +7,19 @@ augmentation (numpy, reverb, resampling) were ~27% of a step on one thread.
 
 Children are forked, so they share the clips in memory with the parent (copy-on-write)
 and start in milliseconds. They only run numpy; torch stays in the parent. Each one
-exits when the parent closes its queue, dies, or asks it to stop.
+sends its batches down its own pipe, one ahead of the parent (it makes the next batch,
+then waits in ``send`` until the parent takes it); it ends when the parent closes the
+prefetcher or dies (its pipe breaks). A child that dies mid-batch is reported at once:
+the parent holds no write end of the pipe, so its read ends in EOF instead of waiting.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import queue
-import time
 from typing import Any, Callable
 
-#: Batches each child may have made ahead (each holds a few tens of MB).
-DEPTH = 2
-#: How often (s) an idle child looks whether its parent is still there.
-PARENT_POLL_S = 1.0
+#: How often (s) the parent, waiting for a batch, looks whether its child is still alive.
+POLL_S = 1.0
 
 
 def prefetch_supported() -> bool:
@@ -28,28 +27,21 @@ def prefetch_supported() -> bool:
     return "fork" in mp.get_all_start_methods()
 
 
-def _child(make: Callable[[int], Any], first: int, stride: int, out: Any, stop: Any, parent: int) -> None:
+def _child(make: Callable[[int], Any], first: int, stride: int, conn: Any) -> None:
     step = first
-    while not stop.is_set():
-        try:
-            item = ("ok", step, make(step))
-        except BaseException as exc:  # report in the parent, with what went wrong
-            item = ("error", step, f"{type(exc).__name__}: {exc}")
-        while not stop.is_set():
-            if os.getppid() != parent:
-                out.cancel_join_thread()
-                return  # orphaned: the trainer is gone
+    try:
+        while True:
             try:
-                out.put(item, timeout=PARENT_POLL_S)
-                break
-            except queue.Full:
-                continue
-        if item[0] == "error":
-            out.close()
-            out.join_thread()  # the report must reach the parent before this process ends
-            return
-        step += stride
-    out.cancel_join_thread()  # stopped: do not wait for the parent to read what is left
+                item = ("ok", step, make(step))
+            except Exception as exc:  # reported in the parent, with what went wrong
+                conn.send(("error", step, f"{type(exc).__name__}: {exc}"))
+                return
+            conn.send(item)
+            step += stride
+    except (BrokenPipeError, ConnectionResetError, EOFError):
+        return  # the parent closed the prefetcher or is gone
+    finally:
+        conn.close()
 
 
 class BatchPrefetcher:
@@ -60,55 +52,54 @@ class BatchPrefetcher:
     Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, make: Callable[[int], Any], start: int, workers: int = 1, depth: int = DEPTH):
+    def __init__(self, make: Callable[[int], Any], start: int, workers: int = 1):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         ctx = mp.get_context("fork")
         self._start, self._workers, self._next = int(start), int(workers), int(start)
-        self._stop = ctx.Event()
-        self._queues = [ctx.Queue(maxsize=depth) for _ in range(workers)]
-        self._procs = [ctx.Process(target=_child, name=f"anytalk-batches-{i}", daemon=True,
-                                   args=(make, self._start + i, workers, q, self._stop, os.getpid()))
-                       for i, q in enumerate(self._queues)]
-        for p in self._procs:
+        self._conns, self._procs = [], []
+        for i in range(workers):
+            recv, send = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_child, name=f"anytalk-batches-{i}", daemon=True,
+                            args=(make, self._start + i, workers, send))
             p.start()
+            send.close()  # only the child writes: its death ends the parent's reads (EOF)
+            self._conns.append(recv)
+            self._procs.append(p)
 
     def get(self, step: int) -> Any:
-        """The batch of ``step`` (the next consecutive one); re-raises a child's error as RuntimeError."""
+        """The batch of ``step`` (the next consecutive one); a child's error or death is
+        raised as RuntimeError."""
         if step != self._next:
             raise ValueError(f"batches are made in order: expected step {self._next}, got {step}")
         i = (step - self._start) % self._workers
-        while True:
-            try:
-                kind, got, payload = self._queues[i].get(timeout=PARENT_POLL_S)
-                break
-            except queue.Empty:
-                if not self._procs[i].is_alive():
-                    raise RuntimeError(f"batch worker {i} died (exit code {self._procs[i].exitcode}) "
-                                       f"before step {step}") from None
+        conn, proc = self._conns[i], self._procs[i]
+        try:
+            while not conn.poll(POLL_S):
+                if not proc.is_alive():
+                    raise EOFError
+            kind, got, payload = conn.recv()
+        except (EOFError, OSError):
+            proc.join(timeout=1.0)
+            raise RuntimeError(f"batch worker {i} died (exit code {proc.exitcode}) before step {step}") from None
         if kind == "error":
             raise RuntimeError(f"making batch {got} failed: {payload}")
-        if got != step:  # cannot happen with one queue per child; a guard for the order
+        if got != step:  # cannot happen with one pipe per child; a guard for the order
             raise RuntimeError(f"batch worker {i} returned step {got} for step {step}")
         self._next += 1
         return payload
 
     def close(self) -> None:
-        """Stop the children and wait for them (idempotent)."""
-        self._stop.set()
-        for p, q in zip(self._procs, self._queues):
-            deadline = time.monotonic() + 5.0
-            while p.is_alive() and time.monotonic() < deadline:
-                try:  # drain, so a child blocked in put() sees the stop flag
-                    q.get(timeout=0.05)
-                except (queue.Empty, OSError, ValueError, EOFError):
-                    pass
+        """Stop the children and wait for them (idempotent). A child holds nothing worth
+        keeping (a batch it may be making or sending), so it is terminated."""
+        for p in self._procs:
             if p.is_alive():
                 p.terminate()
+        for p in self._procs:
             p.join(timeout=5.0)
-        for q in self._queues:
-            q.close()
-        self._procs, self._queues = [], []
+        for c in self._conns:
+            c.close()
+        self._procs, self._conns = [], []
 
     def __enter__(self) -> "BatchPrefetcher":
         return self
