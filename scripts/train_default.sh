@@ -173,6 +173,24 @@
 #     --ema-decay 0.995 (parameter average: running mean, then the fixed decay):
 #                                         89.0 / 90.2 / 99.2 / 1.01x (the jerk target, for 3 points of
 #                                         closure, as the weight FIR); 0.998: 71.3 / 85.7 / 98.8 / 0.81x
+#   Session 10, on a rebuilt per-engine set (the shipped round 20 measures 92.1 / 91.4 / 99.4 /
+#   1.23x there; espeak steph3 98.2/93.1, flite rms 85.8/89.5; held-out lip-gap corr 0.770):
+#     LOOKAHEAD 100:                     89.8 / 89.4 / 99.0 / 0.90x; 96.5/92.3, 83.0/86.1; corr 0.819
+#     LOOKAHEAD 80:                      91.0 / 85.6 / 98.8 / 0.98x; 99.2/86.9, 82.6/84.1; corr 0.802
+#       (more lookahead smooths the motion and tracks the lip gap better, but does not close or
+#       open more: the phonetic misses are not for want of future audio)
+#     two more festival voices in training (festvox-kdlpc16k's ked_diphone, festvox-us-slt-hts's
+#       HTS slt; the same held-out voices via --val-speakers flite:rms,espeak:en-gb-scotland+steph3),
+#       measured on the same held-out clips: seed 1 88.0 / 90.3 / 99.3 / 1.26x, seed 2 86.8 / 88.2 /
+#       99.4 / 1.24x; flite rms closure 79.2 both (round 20: 85.8): more voices of another engine
+#       do not carry over to the unseen flite voice
+#     Feat2BS fed the teacher's own features (round 20's, a diagnostic): closure 100%, opening 94.0%,
+#       jerk 1.07x, so 5.5 points of opening are lost in Feat2BS even with perfect features. A
+#       second L_recon term on that path (Feat2BS trained on the teacher's features too), weight 1:
+#       82.5 / 90.1 / 95.6 / 0.89x; weight 3: 86.9 / 93.1 / 95.9 / 1.19x. With weight 1, Feat2BS
+#       given the teacher's features seals only 13.6% of the bilabials (why is not known: the seal
+#       cue acts on the end-to-end path only). Opening is gained only by losing closure and
+#       silence, so the code was not kept
 #   (in flite rms's P segments the quietest 5 ms is mid-segment and the burst at 0.63 of it, so the
 #   midpoint is in the closure; the lips close anywhere in the segment on only 83.4% of its P's)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240

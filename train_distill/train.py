@@ -171,7 +171,8 @@ class TrainConfig:
     batch_workers: int = 1
     """Child processes that make the next batches (crops, augmentation) while the trainer
     steps; 0 = make them in the training process. The run is bit-identical either way.
-    One worker made one-thread training ~1.3x faster on a 2-core machine."""
+    On the 2-core machine, one worker made a one-thread epoch of the 1,600-clip set (36
+    steps) 1.2x faster: 49.7 / 45.6 s -> 41.7 / 37.7 s, two interleaved pairs."""
     lookahead_ms: int = 60
     """Student lookahead in ms (multiple of 10): 60 default, 20 low-latency."""
     model: dict = field(default_factory=dict)
