@@ -191,6 +191,8 @@
 #       given the teacher's features seals only 13.6% of the bilabials (why is not known: the seal
 #       cue acts on the end-to-end path only). Opening is gained only by losing closure and
 #       silence, so the code was not kept
+#     a wider Feat2BS (model.feat2bs_hidden 256 via --config): 89.0 / 89.5 / 98.3 / 1.19x; 97.3/93.4,
+#       80.6/85.0; fed the teacher's features it opens 93.2% (round 20's: 94.0%): width is not it
 #   (in flite rms's P segments the quietest 5 ms is mid-segment and the burst at 0.63 of it, so the
 #   midpoint is in the closure; the lips close anywhere in the segment on only 83.4% of its P's)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
