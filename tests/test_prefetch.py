@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.prefetch import BatchPrefetcher, prefetch_supported
+from anytalk_rt.train_distill.prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
 
 pytestmark = pytest.mark.skipif(not prefetch_supported(), reason="needs fork()")
 
@@ -42,7 +42,7 @@ def test_a_failing_batch_is_reported_with_its_step():
 
     with BatchPrefetcher(make, start=0) as pf:
         assert [pf.get(0), pf.get(1)] == [0, 1]
-        with pytest.raises(RuntimeError, match="making batch 2 failed: OSError: disk gone"):
+        with pytest.raises(BatchWorkerError, match="making batch 2 failed: OSError: disk gone"):
             pf.get(2)
 
 
@@ -55,7 +55,7 @@ def test_a_dead_child_is_reported_not_waited_for():
     with BatchPrefetcher(make, start=0) as pf:
         assert pf.get(0) == 0
         t0 = time.monotonic()
-        with pytest.raises(RuntimeError, match="batch worker 0 died .exit code 7. before step 1"):
+        with pytest.raises(BatchWorkerError, match="batch worker 0 died .exit code 7. before step 1"):
             pf.get(1)
         assert time.monotonic() - t0 < 10
 

@@ -178,6 +178,24 @@ def test_batches_made_in_children_train_the_same_model(train_teacher_set, tmp_pa
     assert [h["train"] for h in ha] == [h["train"] for h in hb]
 
 
+def test_a_killed_batch_worker_stops_the_run_with_a_clear_error_and_it_resumes(train_teacher_set, tmp_path):
+    import multiprocessing
+    import os
+    import signal
+
+    def kill_the_worker(ep):
+        if ep["epoch"] == 1:  # as the OOM killer would
+            for p in multiprocessing.active_children():
+                if p.name.startswith("anytalk-batches"):
+                    os.kill(p.pid, signal.SIGKILL)
+
+    cfg = _cfg(train_teacher_set, tmp_path / "k", epochs=3)
+    with pytest.raises(T.TrainError, match=r"batch worker 0 died .*continue it with --resume"):
+        T.train(cfg, on_epoch=kill_the_worker)
+    run = T.train(cfg, resume=True)
+    assert [h["epoch"] for h in json.loads((run / T.HISTORY_FILE).read_text())] == [1, 2, 3]
+
+
 def test_ema_schedule_is_the_running_mean_then_the_fixed_decay():
     net = torch.nn.Linear(1, 1, bias=False)
     ema = T._ema_copy(net)

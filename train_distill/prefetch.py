@@ -15,11 +15,14 @@ the parent holds no write end of the pipe, so its read ends in EOF instead of wa
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 from typing import Any, Callable
 
 #: How often (s) the parent, waiting for a batch, looks whether its child is still alive.
 POLL_S = 1.0
+
+
+class BatchWorkerError(RuntimeError):
+    """A child failed to make a batch, or died before handing it over."""
 
 
 def prefetch_supported() -> bool:
@@ -69,7 +72,7 @@ class BatchPrefetcher:
 
     def get(self, step: int) -> Any:
         """The batch of ``step`` (the next consecutive one); a child's error or death is
-        raised as RuntimeError."""
+        raised as :class:`BatchWorkerError`."""
         if step != self._next:
             raise ValueError(f"batches are made in order: expected step {self._next}, got {step}")
         i = (step - self._start) % self._workers
@@ -81,11 +84,11 @@ class BatchPrefetcher:
             kind, got, payload = conn.recv()
         except (EOFError, OSError):
             proc.join(timeout=1.0)
-            raise RuntimeError(f"batch worker {i} died (exit code {proc.exitcode}) before step {step}") from None
+            raise BatchWorkerError(f"batch worker {i} died (exit code {proc.exitcode}) before step {step}") from None
         if kind == "error":
-            raise RuntimeError(f"making batch {got} failed: {payload}")
+            raise BatchWorkerError(f"making batch {got} failed: {payload}")
         if got != step:  # cannot happen with one pipe per child; a guard for the order
-            raise RuntimeError(f"batch worker {i} returned step {got} for step {step}")
+            raise BatchWorkerError(f"batch worker {i} returned step {got} for step {step}")
         self._next += 1
         return payload
 

@@ -611,7 +611,7 @@ def train(config: TrainConfig, resume: bool = False,
 
     from .dataset import CropSampler, fixed_val_batches, load_teacher_data
     from .model import Student, git_commit, save_checkpoint
-    from .prefetch import BatchPrefetcher, prefetch_supported
+    from .prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
 
     config.validate()
     if not config.data:
@@ -744,7 +744,14 @@ def train(config: TrainConfig, resume: bool = False,
                 g["lr"] = lr
                 g["betas"] = (beta1, g["betas"][1])
             torch.manual_seed(config.seed * 1_000_003 + state["step"])
-            batch = prefetch.get(state["step"]) if prefetch is not None else make_batch(state["step"])
+            if prefetch is None:
+                batch = make_batch(state["step"])
+            else:
+                try:
+                    batch = prefetch.get(state["step"])
+                except BatchWorkerError as exc:
+                    raise TrainError(f"{run_dir}: {exc}; the run is saved: continue it with --resume "
+                                     "(--batch-workers 0 makes the batches in this process)") from None
             model.train()
             total, lf, lrc, _ = _losses(model, batch, config, seal, phone_head)
             opt.zero_grad(set_to_none=True)
