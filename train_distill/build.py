@@ -114,8 +114,10 @@ def choose_val_speakers(voices: Sequence, rng: random.Random, mode: str = "gende
         known = {v.speaker for v in voices}
         missing = sorted(named - known)
         if missing:
+            engine = missing[0].split(":")[0] + ":"
+            near = sorted(k for k in known if k.startswith(engine)) or sorted(known)  # same engine first
             raise BuildError(f"--val-speakers: no voice of speaker {missing[0]!r} here (known: "
-                             f"{', '.join(sorted(known)[:8])}{' ...' if len(known) > 8 else ''})")
+                             f"{', '.join(near[:8])}{' ...' if len(near) > 8 else ''})")
         return named
     by_engine: dict[str, set[str]] = defaultdict(set)
     gender: dict[str, str | None] = {}
