@@ -193,6 +193,8 @@
 #       silence, so the code was not kept
 #     a wider Feat2BS (model.feat2bs_hidden 256 via --config): 89.0 / 89.5 / 98.3 / 1.19x; 97.3/93.4,
 #       80.6/85.0; fed the teacher's features it opens 93.2% (round 20's: 94.0%): width is not it
+#     Feat2BS also fed the body's hidden state (model.feat2bs_skip, which would cost retargeting):
+#       88.8 / 88.5 / 98.5 / 1.37x; 96.3/92.4, 81.2/84.0 (15.5 min alone with the batch worker)
 #   (in flite rms's P segments the quietest 5 ms is mid-segment and the burst at 0.63 of it, so the
 #   midpoint is in the closure; the lips close anywhere in the segment on only 83.4% of its P's)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
