@@ -24,6 +24,8 @@ Reports:
 * ``streaming_ms_per_hop`` (+ ``_torch``, ``_k1``): cost per 10 ms hop when streaming;
   ``streaming_max_abs_diff``: largest difference between the streamed and the offline
   weights (the engine's streaming output equals offline up to float rounding);
+* ``resampler_us_per_10ms``: the live input resampler (:class:`StreamResampler`) fed
+  10 ms chunks of 48 kHz and 44.1 kHz audio (to the model's rate), µs per chunk;
 * ``peak_rss_mb_runtime``: peak RSS of a subprocess that imports only the runtime and
   streams + converts the same audio (and whether torch/librosa got imported there).
 
@@ -68,6 +70,27 @@ def _best(fns: dict, repeats: int) -> dict:
             fn()
             best[name] = min(best[name], time.thread_time() - t0)
     return best
+
+
+def _resampler_cost(seconds: float, sr_out: int, repeats: int) -> dict:
+    """µs of thread CPU per 10 ms chunk of the streaming input resampler, per input rate."""
+    import numpy as np
+
+    from anytalk_rt.runtime.resample import StreamResampler
+
+    out = {}
+    for sr_in in (48000, 44100):
+        x = np.random.default_rng(7).standard_normal(int(seconds * sr_in)).astype(np.float32)
+        hop = sr_in // 100
+
+        def stream(x=x, hop=hop, sr_in=sr_in):
+            s = StreamResampler(sr_in, sr_out)
+            for i in range(0, len(x), hop):
+                s.process(x[i:i + hop])
+
+        t = _best({"r": stream}, max(3, repeats // 2))["r"]
+        out[str(sr_in)] = round(1e6 * t / (len(x) / hop), 2)
+    return out
 
 
 def _rss_probe(model_path: Path, seconds: float) -> dict:
@@ -211,6 +234,7 @@ def measure(args) -> dict:
         diff = float(np.abs(streamed[0][:n_cmp] - ref[:n_cmp]).max()) if n_cmp else 0.0
         per_hop_k1 = streaming_pair(1) if k != 1 else per_hop
         eng.configure(frames_per_call=k)
+        resampler_us = _resampler_cost(args.seconds, card.sample_rate, args.repeats)
         rss = _rss_probe(onnx_path, args.seconds)
         size = os.path.getsize(onnx_path)
 
@@ -226,7 +250,7 @@ def measure(args) -> dict:
         "speedup_vs_torch_streaming": per_hop["torch"] / per_hop["onnx"],
         "streaming_ms_per_hop_k1": per_hop_k1["onnx"], "streaming_ms_per_hop_torch_k1": per_hop_k1["torch"],
         "speedup_vs_torch_streaming_k1": per_hop_k1["torch"] / per_hop_k1["onnx"],
-        "streaming_max_abs_diff": diff,
+        "streaming_max_abs_diff": diff, "resampler_us_per_10ms": resampler_us,
         "peak_rss_mb_runtime": rss.get("peak_rss_mb"), "runtime_imports_torch": rss.get("torch_imported"),
         "runtime_imports_librosa": rss.get("librosa_imported"),
         "targets": {"rtf_onnx": 2000, "speedup_vs_torch": 5, "streaming_ms_per_hop": 0.1},
@@ -263,6 +287,8 @@ def run(args: argparse.Namespace) -> int:
         ("  ... at 1 hop/call: onnx / torch",
          f"{res['streaming_ms_per_hop_k1']:.4f} / {res['streaming_ms_per_hop_torch_k1']:.4f}", ""),
         ("streamed vs offline weights, max diff", f"{res['streaming_max_abs_diff']:.1e}", "float rounding"),
+        ("input resampler, µs per 10 ms (48k / 44.1k)",
+         f"{res['resampler_us_per_10ms']['48000']:.1f} / {res['resampler_us_per_10ms']['44100']:.1f}", ""),
         ("peak RSS of runtime path", f"{res['peak_rss_mb_runtime']} MB" if res["peak_rss_mb_runtime"] else
          res.get("rss_error", "n/a"), ""),
         ("runtime imports torch / librosa", f"{res['runtime_imports_torch']} / {res['runtime_imports_librosa']}", "False / False"),

@@ -23,4 +23,6 @@ def test_bench_student_reports_both_speedups(exported_model):
     assert res["speedup_vs_torch_offline"] == pytest.approx(res["rtf_onnx"] / res["rtf_torch"])
     assert res["streaming_max_abs_diff"] <= 1e-5  # streaming output equals offline
     assert res["runtime_imports_torch"] is False and res["runtime_imports_librosa"] is False
+    assert set(res["resampler_us_per_10ms"]) == {"48000", "44100"}
+    assert all(v > 0 for v in res["resampler_us_per_10ms"].values())
     assert res["targets"] == {"rtf_onnx": 2000, "speedup_vs_torch": 5, "streaming_ms_per_hop": 0.1}

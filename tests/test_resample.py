@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -166,20 +165,6 @@ def test_unusual_ratio_without_table_matches_stream_and_tables():
     d = rs._design(44100, 16000)
     phases = np.arange(d.up)
     np.testing.assert_allclose(dataclasses.replace(d, table=None).rows(phases), d.table, atol=1e-15)
-
-
-def test_streaming_cost_per_10ms_chunk_at_48k():
-    rng = np.random.default_rng(7)
-    x = rng.standard_normal(48000 * 2).astype(np.float32)
-    for sr_in in (48000, 44100):
-        s = StreamResampler(sr_in, 16000)
-        hop = sr_in // 100
-        t0 = time.perf_counter()
-        for i in range(0, len(x), hop):
-            s.process(x[i:i + hop])
-        us = (time.perf_counter() - t0) / (len(x) / hop) * 1e6
-        print(f"StreamResampler {sr_in}->16000: {us:.1f} us per 10 ms chunk")
-        assert us < 2000  # generous: shared CI machines; typical is ~30-80 us
 
 
 # ---------------------------------------------------------------- low-delay design

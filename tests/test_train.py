@@ -432,3 +432,73 @@ def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
         b_on.mel_warp = None
         unwarped = float(T._losses(model, b_on, cfg, None)[0])
     assert warped != pytest.approx(unwarped, rel=1e-6)
+
+
+def test_feat2bs_fit_lowers_its_error_on_the_teachers_features_and_is_seeded(train_teacher_set):
+    from anytalk_rt.train_distill.feat2bs_fit import fit_feat2bs
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    cfg = _cfg(train_teacher_set, "unused")
+    scfg = T.student_config(data, cfg)
+
+    def fresh():
+        torch.manual_seed(0)
+        m = Student(scfg)
+        m.set_normalisation(feat_std=data.feature_stats()[1].ravel())
+        return m
+
+    def mse(m):
+        with torch.no_grad():
+            errs = []
+            for c in data.val:
+                z = m.normalise_feat(torch.from_numpy(c.feat)).reshape(len(c.feat), -1).T[None]
+                errs.append(((m.decode(z)[1][0] - torch.from_numpy(c.weights)) ** 2).mean().item())
+        return float(np.mean(errs))
+
+    a, b = fresh(), fresh()
+    before = mse(a)
+    body0 = {k: v.clone() for k, v in a.state_dict().items() if not k.startswith("feat2bs")}
+    frozen = [p.requires_grad_(False) for p in a.feat2bs.parameters()]
+    lines = []
+    last = fit_feat2bs(a, data.train, 6, seed=3, log=lines.append)
+    assert fit_feat2bs(b, data.train, 6, seed=3) == last  # deterministic for a seed
+    after = mse(a)  # measured on the held-out voice's clips
+    assert after < 0.25 * before, (before, after)
+    assert len(lines) == 1 and "passes" in lines[0]
+    assert all(not p.requires_grad and p.grad is None for p in frozen)  # flags restored
+    for k, v in a.state_dict().items():  # only Feat2BS changed
+        if k in body0:
+            assert torch.equal(v, body0[k]), k
+    with pytest.raises(ValueError, match="epochs"):
+        fit_feat2bs(a, data.train, 0)
+
+
+def test_a_frozen_fitted_feat2bs_stays_fixed_while_the_body_trains(train_teacher_set, tmp_path):
+    kw = dict(feat2bs_fit_epochs=3, freeze_feat2bs=True)
+    short = T.train(_cfg(train_teacher_set, tmp_path / "one", epochs=1, **kw))
+    longer = T.train(_cfg(train_teacher_set, tmp_path / "three", epochs=3, **kw))
+    sa, sb = (torch.load(r / T.CHECKPOINT, weights_only=True)["state_dict"] for r in (short, longer))
+    f2b = [k for k in sa if k.startswith("feat2bs")]
+    assert f2b and all(torch.equal(sa[k], sb[k]) for k in f2b)  # the fit, never trained after it
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if k not in f2b)  # the body learned
+    joint = T.train(_cfg(train_teacher_set, tmp_path / "joint", epochs=1, feat2bs_fit_epochs=3))
+    sj = torch.load(joint / T.CHECKPOINT, weights_only=True)["state_dict"]
+    assert any(not torch.equal(sa[k], sj[k]) for k in f2b)  # not frozen: trained on from the fit
+
+
+def test_feat2bs_fit_options_are_checked_and_reach_the_config(tmp_path):
+    with pytest.raises(T.TrainError, match="feat2bs_fit_epochs >= 1"):
+        T.TrainConfig(freeze_feat2bs=True).validate()
+    with pytest.raises(T.TrainError, match="feat2bs_fit_epochs must be"):
+        T.TrainConfig(feat2bs_fit_epochs=-1).validate()
+    import argparse
+
+    from anytalk_rt.train_distill import cli_train
+
+    p = argparse.ArgumentParser()
+    cli_train.add_arguments(p)
+    args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--feat2bs-fit-epochs", "4",
+                         "--freeze-feat2bs"])
+    cfg = cli_train.resolve_config(args)
+    assert cfg.feat2bs_fit_epochs == 4 and cfg.freeze_feat2bs

@@ -22,7 +22,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
-            "phone_weight": "phone_weight", "ema_decay": "ema_decay"}
+            "phone_weight": "phone_weight", "ema_decay": "ema_decay",
+            "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,6 +81,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phone-weight", type=float,
                         help="weight of the auxiliary phone-classification loss (a training-only head "
                              "on the body; default 0 = off)")
+    parser.add_argument("--feat2bs-fit-epochs", type=int, metavar="N",
+                        help="first fit Feat2BS alone on the teacher's features for N passes "
+                             "(default 0 = off: joint training from random weights)")
+    parser.add_argument("--freeze-feat2bs", action="store_true",
+                        help="keep that fitted Feat2BS fixed while Audio2Feat is distilled "
+                             "(needs --feat2bs-fit-epochs)")
     parser.add_argument("--ema-decay", type=float, metavar="D",
                         help="ship an exponential moving average of the parameters with this decay "
                              "(e.g. 0.999; default 0 = off)")
@@ -117,6 +124,8 @@ def resolve_config(args: argparse.Namespace):
         v = getattr(args, opt, None)
         if v is not None:
             base["model"] = {**base.get("model", {}), key: v}
+    if getattr(args, "freeze_feat2bs", False):
+        base["freeze_feat2bs"] = True
     if getattr(args, "speech_gate", False):
         base["model"] = {**base.get("model", {}), "speech_gate": True}
     cfg = TrainConfig.from_dict(base)

@@ -146,6 +146,14 @@ class TrainConfig:
     (``scripts/train_default.sh``): held-out lip-gap jerk lower on every seed (mean 1.32x ->
     1.23x the teacher's), silence stillness +0.6 points, closure and opening within seed
     noise; 1.0 cost closure."""
+    feat2bs_fit_epochs: int = 0
+    """Before distillation, fit Feat2BS alone on the teacher's own features of the training
+    clips for this many passes (:mod:`feat2bs_fit`; 0 = off, the paper's joint training
+    from random weights). Jointly trained, round 20's Feat2BS opened 94.0% of the held-out
+    open vowels even given the teacher's features; fitted alone, 99.7%."""
+    freeze_feat2bs: bool = False
+    """Keep the fitted Feat2BS fixed during distillation (needs ``feat2bs_fit_epochs``):
+    Audio2Feat then learns features that the teacher-exact decoder maps to the right weights."""
     ema_decay: float = 0.0
     """Decay of an exponential moving average of the student's parameters (0 = off; e.g.
     0.995). With it on, the checkpoint, the per-epoch validation and the final report are
@@ -257,6 +265,10 @@ class TrainConfig:
             bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
         if self.phone_weight < 0:
             bad(f"phone_weight must be >= 0, got {self.phone_weight}")
+        if not isinstance(self.feat2bs_fit_epochs, int) or self.feat2bs_fit_epochs < 0:
+            bad(f"feat2bs_fit_epochs must be an int >= 0, got {self.feat2bs_fit_epochs!r}")
+        if self.freeze_feat2bs and self.feat2bs_fit_epochs == 0:
+            bad("freeze_feat2bs keeps a fitted Feat2BS fixed: set feat2bs_fit_epochs >= 1 too")
         if not 0.0 <= self.ema_decay < 1.0:
             bad(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.soft_mix <= 1.0:
@@ -669,7 +681,11 @@ def train(config: TrainConfig, resume: bool = False,
         from .dataset import PHONE_CLASSES
 
         phone_head = torch.nn.Conv1d(scfg.channels, len(PHONE_CLASSES), 1)
-    params = list(model.parameters()) + (list(phone_head.parameters()) if phone_head is not None else [])
+    if config.freeze_feat2bs:  # fitted below, then fixed: not optimised, not weight-decayed
+        for p in model.feat2bs.parameters():
+            p.requires_grad_(False)
+    params = [p for p in model.parameters() if p.requires_grad]
+    params += list(phone_head.parameters()) if phone_head is not None else []
     opt = torch.optim.AdamW(params, lr=config.lr_max / config.div_factor,
                             weight_decay=config.weight_decay, betas=(0.95, 0.999))
     commit = git_commit()
@@ -697,10 +713,18 @@ def train(config: TrainConfig, resume: bool = False,
         state = saved["state"]
         norm_stats = {k: saved[k] for k in ("mel_mean", "mel_std", "feat_std")}
     else:
-        run_dir.mkdir(parents=True, exist_ok=True)
         _, fstd = data.feature_stats()
         mm, ms = mel_stats(model, data.train, seed=config.seed)
         model.set_normalisation(mel_mean=mm, mel_std=ms, feat_std=fstd.ravel())
+        if config.feat2bs_fit_epochs:
+            from .feat2bs_fit import fit_feat2bs
+
+            try:
+                fit_feat2bs(model, data.train, config.feat2bs_fit_epochs, seed=config.seed,
+                            log=None if not config.progress else (lambda m: print(m, file=sys.stderr)))
+            except ValueError as exc:
+                raise TrainError(str(exc)) from None
+        run_dir.mkdir(parents=True, exist_ok=True)  # after the checks above: no empty run left
         norm_stats = {"mel_mean": list(model.cfg.mel_mean), "mel_std": list(model.cfg.mel_std),
                       "feat_std": list(model.cfg.feat_std)}
         _atomic_json(run_dir / CONFIG_FILE, _resolved(config, model.cfg, aug_cfg, commit))
