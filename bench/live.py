@@ -105,7 +105,7 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         # The paced WAV stands in for a microphone unless told otherwise: same block limit.
         max_block = source.max_block_ms if (device or file_blocks) else MicSource.max_block_ms
         plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler,
-                         sampling=sampling, max_block_ms=max_block)
+                         sampling=sampling, max_block_ms=max_block, can_align=source.can_align)
         plan.apply(engine, source)
         live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
@@ -119,6 +119,7 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         result["input_latency_ms"] = live["input_latency_ms"]
         result["lookahead_ms"] = float(engine.card.lookahead_ms)
         result.update(frames_per_call=plan.frames_per_call, block_ms=plan.block_ms,
+                      blocks_on_call_grid=plan.aligned,
                       resampler=plan.resampler, frame_sampling=plan.sampling, budget_ms=plan.budget_ms,
                       sample_rate=source.sample_rate, max_block_ms=max_block)
         result["targets"] = {"cpu_percent": 5.0, "p99_ms": round(plan.algorithmic_ms + 20.0, 2),
@@ -126,9 +127,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         result["model"] = str(engine.model_path)
         result["source"] = source.name
         if simulate_minutes > 0:
-            engine.reset()
             sim_src = WavSource(wav, loop=True, speed=0, max_seconds=simulate_minutes * 60)
-            sim_src.set_block_ms(plan.block_ms)
+            plan.apply(engine, sim_src)  # a new stream, the same blocks (and grid)
             stats = LivePipeline(sim_src, engine, [], fps=fps, warn=lambda m: None,
                                  sampling=plan.sampling).run()
             result["drift_frames"] = stats.drift_frames()

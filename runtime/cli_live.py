@@ -52,8 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="least model frames per inference call (default: planned, e.g. 5 from a "
                           "microphone, 3 from a file); adds (K-1) x 10 ms, saves calls with short blocks")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
-                     help="audio block length in ms (default: planned, e.g. 8 ms from a microphone, "
-                          "25 ms from a file; shorter = lower latency, more wake-ups)")
+                     help="audio block length in ms (default: planned, e.g. 10 ms from a microphone, "
+                          "25 ms from a file; whole 10 ms hops go on the model's call grid and "
+                          "add no latency; other lengths add theirs)")
     lat.add_argument("--resampler", choices=("auto", "standard", "low-delay"), default="auto",
                      help="input resampler when the input rate is not the model's: standard "
                           "(passband to 90%% of Nyquist) or low-delay (75%%, ~2.5x less delay)")
@@ -221,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
         plan = plan_live(engine.card, source.sample_rate, args.frames_per_call, args.block_ms,
                          None if args.resampler == "auto" else args.resampler,
                          sampling=None if args.frame_sampling == "auto" else args.frame_sampling,
-                         max_block_ms=source.max_block_ms)
+                         max_block_ms=source.max_block_ms, can_align=source.can_align)
         plan.apply(engine, source)
     except BaseException:
         for s in sinks:

@@ -16,8 +16,9 @@ sample arrived; the capture time of a sample at audio time ``t`` is estimated fr
 the capture time of the sample whose pose the frame shows (its own time when
 interpolated, the held engine frame's when held), so it includes the model's
 lookahead, block buffering, resampling and compute. :attr:`LiveStats.algorithmic_ms` is
-the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + one block +
-resampler delay, + one engine frame for interpolated frames, + batching beyond one hop).
+the part fixed by design (:func:`algorithmic_latency_ms`: lookahead + one block (none on
+the call grid) + resampler delay, + one engine frame for interpolated frames, + batching
+beyond one hop).
 
 Latency plan (:func:`plan_live`, used by ``anytalk-rt live`` and ``bench live``): the
 source block, the least hops per graph call (``frames_per_call``), the output frame
@@ -34,12 +35,20 @@ to the source's :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`. A file 
 may have long blocks: with 48 kHz input a 60 ms model gets 38 ms blocks, held frames and
 the low-delay resampler (99.3 ms; 26 calls and 26 blocks a second where 4-hop calls on
 8 ms blocks make 25 and 125: ~15% less live CPU measured side by side), the 50 ms default
-model 3 hops per call on 25 ms blocks (98.2 ms), a 20 ms model 18 ms blocks (39.3 ms). A
-microphone keeps blocks of 10 ms at most (PortAudio's capture buffer is two blocks: long
-ones arrive late and unevenly), so there the planner batches hops instead: 5 per call on
-8 ms blocks for the 50 ms model and 4 for a 60 ms one (99.3 ms), 2 for the 20 ms one
-(39.3 ms). Held frames save the engine hop an interpolated frame waits for, which buys one
-more hop per call or a 10 ms longer block.
+model 3 hops per call on 25 ms blocks (98.2 ms). A microphone keeps blocks of 10 ms at
+most (PortAudio's capture buffer is two blocks: long ones arrive late and unevenly), so
+there the planner batches hops instead.
+
+Blocks on the call grid (:func:`blocks_align`): a block of whole hops of input can end
+exactly where a graph call's audio is complete, so the sample a call waits for is the
+last of a block and the block adds no wait. :meth:`LivePlan.apply` sets the source's
+grid from the engine's first call; a file pacer starts with a shorter block, a
+microphone drops the head of its first PortAudio block (under one block). So a 48 kHz
+microphone runs the 50 ms default model at 5 hops per call on 10 ms blocks with the
+standard resampler: 93.2 ms, 20 calls and 100 blocks a second (off the grid: 8 ms
+blocks and the low-delay resampler, 99.3 ms and 125 blocks); the 20 ms model 2 hops per
+call (33.2 ms). Held frames save the engine hop an interpolated frame waits for, which
+buys one more hop per call or a 10 ms longer block.
 
 Frame layout: an ARKit model's frames carry the 52 ARKit shapes in Apple's order
 (model columns matched by name); any other model's (e.g. retargeted to a VRM's
@@ -382,14 +391,36 @@ def _resampler_ms(card, sample_rate: int, resampler: str) -> float:
     return 1000.0 * StreamResampler(int(sample_rate), card.sample_rate, resampler).latency_s
 
 
+def hop_input_samples(card, sample_rate: int) -> int | None:
+    """Input samples per model hop at ``sample_rate`` Hz, or ``None`` when not a whole number
+    (22.05 kHz: 220.5 per 10 ms)."""
+    n = card.hop * int(sample_rate)
+    return n // card.sample_rate if n % card.sample_rate == 0 else None
+
+
+def blocks_align(card, sample_rate: int, frames_per_call: int, block_ms: float) -> bool:
+    """Whether source blocks of ``block_ms`` can end exactly where graph calls become
+    possible: a block of ``m`` whole hops of input, ``m`` dividing ``frames_per_call``.
+    Put on that grid (:meth:`LivePlan.apply`), a block adds no wait: the sample that
+    completes a call's audio is the last one of a block. Then pending audio is always
+    whole blocks, so the grid holds even when a late call runs more hops."""
+    h = hop_input_samples(card, sample_rate)
+    if h is None:
+        return False
+    b = max(1, int(round(int(sample_rate) * float(block_ms) / 1000.0)))
+    return b % h == 0 and int(frames_per_call) % (b // h) == 0
+
+
 def latency_ms_for(card, sample_rate: int, frames_per_call: int, block_ms: float,
-                   resampler: str = "standard", sampling: str = "linear") -> float:
+                   resampler: str = "standard", sampling: str = "linear", aligned: bool = False) -> float:
     """Algorithmic latency, ms, of a model card with these live settings: lookahead +
-    ``(frames_per_call - 1)`` hops of batching + one source block + the input
-    resampler's look-ahead at ``sample_rate`` + one engine hop with ``linear`` frame
-    sampling (an output frame waits for the engine frame after its time; ``hold``
-    frames do not wait, see :class:`FrameResampler`)."""
-    return _latency_ms(card, frames_per_call, block_ms, _resampler_ms(card, sample_rate, resampler), sampling)
+    ``(frames_per_call - 1)`` hops of batching + one source block (none for blocks on
+    the call grid, ``aligned``: see :func:`blocks_align`) + the input resampler's
+    look-ahead at ``sample_rate`` + one engine hop with ``linear`` frame sampling (an
+    output frame waits for the engine frame after its time; ``hold`` frames do not
+    wait, see :class:`FrameResampler`)."""
+    return _latency_ms(card, frames_per_call, 0.0 if aligned else block_ms,
+                       _resampler_ms(card, sample_rate, resampler), sampling)
 
 
 def _latency_ms(card, frames_per_call: int, block_ms: float, resampler_ms: float, sampling: str) -> float:
@@ -400,11 +431,20 @@ def _latency_ms(card, frames_per_call: int, block_ms: float, resampler_ms: float
     return float(card.lookahead_ms) + batch_ms + float(block_ms) + wait_ms + resampler_ms
 
 
+def source_aligned(engine, source: Source) -> bool:
+    """Whether ``source`` delivers blocks on ``engine``'s call grid (see :func:`blocks_align`)."""
+    if getattr(source, "block_phase", None) is None or not getattr(source, "block", 0):
+        return False
+    block_ms = 1000.0 * source.block / source.sample_rate
+    return blocks_align(engine.card, source.sample_rate, int(getattr(engine, "frames_per_call", 1)), block_ms)
+
+
 def algorithmic_latency_ms(engine, source: Source, sampling: str = "linear") -> float:
     """Latency fixed by design, ms, of ``engine`` fed by ``source`` (see :func:`latency_ms_for`)."""
     block_ms = 1000.0 * getattr(source, "block", 0) / source.sample_rate
     return latency_ms_for(engine.card, source.sample_rate, int(getattr(engine, "frames_per_call", 1)),
-                          block_ms, getattr(engine, "resampler", "standard"), sampling)
+                          block_ms, getattr(engine, "resampler", "standard"), sampling,
+                          aligned=source_aligned(engine, source))
 
 
 @dataclass(frozen=True)
@@ -423,6 +463,8 @@ class LivePlan:
     """The budget it was planned for, ms."""
     sampling: str = "linear"
     """Output frame sampling (``linear`` / ``hold``, see :class:`FrameResampler`)."""
+    aligned: bool = False
+    """Blocks end where graph calls become possible (:func:`blocks_align`): no block wait."""
 
     @property
     def fits(self) -> bool:
@@ -430,14 +472,20 @@ class LivePlan:
         return self.algorithmic_ms <= self.budget_ms + 1e-9
 
     def apply(self, engine, source: Source) -> None:
-        """Configure ``engine`` (batching, resampler) and ``source`` (block) before starting."""
+        """Configure ``engine`` (batching, resampler) and ``source`` (block and, for an
+        aligned plan, the grid: blocks end where the ring holds the audio of the first
+        graph call plus whole blocks) before starting."""
         engine.configure(frames_per_call=self.frames_per_call, resampler=self.resampler)
-        source.set_block_ms(self.block_ms)
+        phase = None
+        if self.aligned:
+            phase = engine.samples_needed(source.sample_rate)  # input of the first call
+        source.set_block_ms(self.block_ms, phase=phase)
 
     def describe(self) -> str:
         """One line for the start-up message."""
         frames = "held" if self.sampling == "hold" else "interpolated"
-        return (f"at least {self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks, "
+        grid = " on the call grid" if self.aligned else ""
+        return (f"at least {self.frames_per_call} frame(s) per call, {self.block_ms:g} ms blocks{grid}, "
                 f"{self.resampler} resampler, {frames} output frames: "
                 f"algorithmic latency {self.algorithmic_ms:.1f} ms "
                 f"(budget {self.budget_ms:.0f} ms)")
@@ -445,11 +493,14 @@ class LivePlan:
 
 def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_ms: float | None = None,
               resampler: str | None = None, budget_ms: float | None = None,
-              sampling: str | None = None, max_block_ms: float = PLAN_MAX_BLOCK_MS) -> LivePlan:
+              sampling: str | None = None, max_block_ms: float = PLAN_MAX_BLOCK_MS,
+              can_align: bool = False) -> LivePlan:
     """Choose live settings for a model card and input rate (see the module docstring).
 
     Blocks are whole ms up to ``max_block_ms`` (pass the source's
-    :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`: 10 ms for a microphone).
+    :attr:`~anytalk_rt.runtime.sources.Source.max_block_ms`: 10 ms for a microphone);
+    with ``can_align`` (the source's :attr:`~anytalk_rt.runtime.sources.Source.can_align`)
+    blocks that fit the call grid (:func:`blocks_align`) are planned on it and add no wait.
     Given values are kept as they are; the others are chosen to fit ``budget_ms``
     (default :func:`latency_budget_ms`) at the least :func:`plan_cost`, ties going to
     interpolated frames, then the standard resampler. When nothing fits, the
@@ -472,7 +523,8 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     res_ms = {r: _resampler_ms(card, sample_rate, r) for r in res_options}  # one resampler each
 
     def plan(k: int, b: float, r: str, m: str) -> LivePlan:
-        return LivePlan(k, b, r, _latency_ms(card, k, b, res_ms[r], m), budget, m)
+        aligned = bool(can_align) and blocks_align(card, sample_rate, k, b)
+        return LivePlan(k, b, r, _latency_ms(card, k, 0.0 if aligned else b, res_ms[r], m), budget, m, aligned)
 
     candidates = [plan(k, b, r, m) for k in ks for m in samplings for b in blocks for r in res_options]
     fitting = [p for p in candidates if p.fits]

@@ -81,14 +81,29 @@ class Source:
 
     #: Samples per block delivered into the ring.
     block: int = 0
+    #: With a phase, every block ends where the ring's total sample count is
+    #: ``block_phase`` modulo :attr:`block` (the live planner puts block ends where graph
+    #: calls become possible, so a block adds no wait); ``None`` = blocks from the start.
+    block_phase: int | None = None
+    #: Whether the source can deliver its blocks on such a grid (a file pacer and a
+    #: PortAudio stream can; a pipe delivers what the producer wrote).
+    can_align = False
     #: Longest block the live planner may choose for this source, ms. Files and pipes
     #: are cut as we like (a long block is one wake-up of the live loop per block);
     #: :class:`MicSource` lowers it.
     max_block_ms: float = 40.0
 
-    def set_block_ms(self, block_ms: float) -> None:
-        """Deliver blocks of ``block_ms`` ms (call before :meth:`start`)."""
+    def set_block_ms(self, block_ms: float, phase: int | None = None) -> None:
+        """Deliver blocks of ``block_ms`` ms (call before :meth:`start`), ending where
+        the ring's total is ``phase`` modulo the block when a phase is given."""
         self.block = _block_samples(self.sample_rate, block_ms)
+        if phase is not None and not self.can_align:
+            raise AudioError(f"{self.name} cannot deliver blocks on a fixed grid")
+        self.block_phase = None if phase is None else int(phase) % self.block
+
+    def _samples_to_grid(self, total: int) -> int:
+        """Samples from ring total ``total`` to the next block end of the grid (1..block)."""
+        return self.block - (total - (self.block_phase or 0)) % self.block
 
     def start(self) -> None:
         """Begin delivering audio."""
@@ -202,6 +217,7 @@ class MicSource(Source):
     """
 
     can_reconnect = True
+    can_align = True
     #: PortAudio gives a capture stream a host buffer of two blocks and delivers blocks
     #: as the host fills them, so longer blocks mean later and more irregular callbacks:
     #: through PulseAudio, 38 ms blocks measured p99 137 ms against 99 ms algorithmic
@@ -223,12 +239,18 @@ class MicSource(Source):
         self._closing = False
         self._stopped_by_error = False
         self._last_callback = 0.0
+        self._drop = 0  # samples of the next callback to discard (block grid, see _open)
         self.status_flags = 0  # count of callbacks that reported over/underflow
 
     def _callback(self, indata, frames, time_info, status) -> None:
         # Runs on the PortAudio thread: copy the raw float32 frames and return. A raw
         # stream hands over a cffi buffer, so no numpy array is made per block.
         now = time.monotonic()
+        if self._drop:  # the first block after (re)opening: cut so blocks end on the grid
+            mv = memoryview(indata).cast("B")
+            cut = min(self._drop, frames)
+            self._drop -= cut
+            indata = mv[cut * 4 * self.channels:]
         self.ring.write_frames(indata, now)
         self._last_callback = now
         if status:
@@ -241,6 +263,9 @@ class MicSource(Source):
         sd = _sounddevice()
         self._closing = False
         self._stopped_by_error = False
+        # PortAudio's callbacks bring exactly `block` frames: dropping the first few once
+        # (< one block, ~ms of the stream's start) puts every later block end on the grid.
+        self._drop = 0 if self.block_phase is None else self.block - self._samples_to_grid(self.ring.total_written)
         try:
             stream = sd.RawInputStream(
                 device=self.device.index, samplerate=self.sample_rate, channels=self.channels,
@@ -322,10 +347,13 @@ class WavSource(Source):
     """An audio file played into the ring in real time (``speed`` x real time).
 
     Blocks are released on an absolute schedule (start + samples / rate) so the pace
-    does not drift. ``loop`` restarts the file without a gap; audio time keeps
-    counting. ``speed=0`` releases as fast as the consumer reads (no overruns) — for
-    simulations and benchmarks.
+    does not drift; they end on the block grid (:attr:`Source.block_phase`), so the
+    first one may be shorter, and so may the one that ends at a loop's wrap. ``loop``
+    restarts the file without a gap; audio time keeps counting. ``speed=0`` releases as
+    fast as the consumer reads (no overruns) — for simulations and benchmarks.
     """
+
+    can_align = True
 
     def __init__(self, path: str | Path, loop: bool = False, speed: float = 1.0,
                  block_ms: float = BLOCK_MS, ring_seconds: float = RING_SECONDS,
@@ -360,7 +388,7 @@ class WavSource(Source):
                 if not self.loop:
                     break
                 pos = 0
-            n = min(self.block, n_total - pos)
+            n = min(self._samples_to_grid(sent), n_total - pos)
             if self.max_samples is not None:
                 n = min(n, self.max_samples - sent)
                 if n <= 0:

@@ -276,3 +276,108 @@ def test_cli_live_prints_the_plan(exported_model, tmp_path):
                           "--osc", "127.0.0.1:9", "--json"], capture_output=True, text=True, timeout=60)
     assert lin.returncode == 0, lin.stderr
     assert "held output frames" in lin.stderr and json.loads(lin.stdout.strip().splitlines()[-1])["frames"] == 30
+
+
+# ---------------------------------------------------------------- blocks on the call grid
+def test_blocks_align_only_in_whole_hops_that_divide_the_call():
+    from anytalk_rt.runtime.live import blocks_align, hop_input_samples
+
+    card = _card(50)
+    assert hop_input_samples(card, 48000) == 480 and hop_input_samples(card, 22050) is None
+    assert blocks_align(card, 48000, 5, 10.0) and blocks_align(card, 44100, 5, 10.0)
+    assert blocks_align(card, 48000, 4, 20.0) and blocks_align(card, 16000, 6, 30.0)
+    assert not blocks_align(card, 48000, 5, 8.0)  # 8 ms blocks straddle hops
+    assert not blocks_align(card, 48000, 5, 20.0)  # 2-hop blocks, 5-hop calls: the grid drifts
+    assert not blocks_align(card, 22050, 5, 10.0)  # 220.5 samples per hop
+
+
+def test_a_microphone_plan_on_the_call_grid_drops_the_block_wait():
+    card = _card(50)
+    old = plan_live(card, 48000, max_block_ms=10)
+    new = plan_live(card, 48000, max_block_ms=10, can_align=True)
+    assert (old.frames_per_call, old.block_ms, old.aligned) == (5, 8.0, False)
+    assert (new.frames_per_call, new.block_ms, new.aligned, new.resampler) == (5, 10.0, True, "standard")
+    # lookahead + 4 hops + the standard resampler's 3.2 ms: no block term
+    assert new.algorithmic_ms == pytest.approx(latency_ms_for(card, 48000, 5, 10.0, "standard", "hold",
+                                                             aligned=True))
+    assert new.algorithmic_ms == pytest.approx(
+        latency_ms_for(card, 48000, 5, 10.0, "standard", "hold") - 10.0)
+    assert new.algorithmic_ms < old.algorithmic_ms <= 100.0
+    assert plan_cost(card, 5, 10.0) < plan_cost(card, 5, 8.0)  # 100 blocks a second, not 125
+    assert "on the call grid" in new.describe()
+    # 22.05 kHz has no whole-sample hop: the old plan
+    assert not plan_live(card, 22050, max_block_ms=10, can_align=True).aligned
+
+
+def _block_ends(src: WavSource) -> list[int]:
+    ring = src.ring
+    return [ring._stamp_end[k] for k in range(ring._stamps)]
+
+
+def test_a_file_source_ends_its_blocks_on_the_grid(tmp_path):
+    wav = write_test_wav(tmp_path / "g.wav", 0.3, sr=48000)  # 14400 samples
+    src = WavSource(wav, speed=0)
+    src.set_block_ms(10.0, phase=149)
+    assert src.block_phase == 149
+    src.start()
+    deadline = time.monotonic() + 5
+    while not src.finished and time.monotonic() < deadline:
+        src.ring.read()
+        time.sleep(0.001)
+    ends = _block_ends(src)
+    assert ends[0] == 149 and ends[-1] == 14400
+    assert all(e % 480 == 149 for e in ends[:-1]) and sorted(ends) == ends
+    with pytest.raises(AnyTalkError, match="grid"):  # a pipe cannot keep a grid
+        from anytalk_rt.runtime.sources import StdinSource
+
+        StdinSource(16000, stream=open(wav, "rb")).set_block_ms(10.0, phase=3)
+
+
+def test_a_microphone_drops_the_head_of_its_first_block_to_reach_the_grid():
+    from anytalk_rt.runtime.sources import MicSource
+
+    mic = MicSource.__new__(MicSource)  # the callback and the grid arithmetic, no device
+    mic.channels, mic.ring, mic.status_flags = 1, RingBuffer(48000), 0
+    mic.block, mic.block_phase = 480, 149
+    mic._drop = mic.block - mic._samples_to_grid(mic.ring.total_written)
+    assert mic._drop == 480 - 149
+    block = np.arange(480, dtype=np.float32)
+    for _ in range(3):
+        mic._callback(memoryview(block).cast("B"), 480, None, 0)
+    assert _block_ends(mic) == [149, 149 + 480, 149 + 960]
+    np.testing.assert_array_equal(mic.ring.read(max_samples=149).samples[:, 0], block[480 - 149:])
+    # after a reconnect the grid is kept from the ring's total on
+    mic._drop = mic.block - mic._samples_to_grid(mic.ring.total_written)
+    assert mic._drop == 0
+
+
+def test_a_live_run_on_the_grid_calls_the_graph_once_per_call_and_matches_the_old_blocks(
+        exported_model, tmp_path):
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "s.wav", 1.0, sr=48000)
+    out = {}
+    for aligned in (False, True):  # paced in real time, as a microphone delivers
+        engine, src = StreamingEngine(exported_model), WavSource(wav)
+        plan = plan_live(engine.card, 48000, frames_per_call=3, block_ms=10.0 if aligned else 8.0,
+                         sampling="hold", can_align=True)
+        assert plan.aligned == aligned
+        plan.apply(engine, src)
+        pushes = []
+        push = engine.push
+
+        def counted(x, sr, push=push, engine=engine, pushes=pushes):
+            r = push(x, sr)
+            pushes.append(engine.samples_needed(sr))  # what the next call still needs
+            return r
+
+        engine.push = counted
+        frames = []
+        LivePipeline(src, engine, [], fps=60, post=OFF, sampling="hold",
+                     on_frame=lambda f, t: frames.append(f.weights.copy())).run()
+        out[aligned] = (np.array(frames), pushes)
+    # On the grid every read ends exactly where a call's audio is complete: the next call
+    # needs a whole call (3 hops of 480 input samples), however many blocks a read held.
+    assert len(out[True][1]) > 10 and set(out[True][1][:-1]) == {3 * 480}
+    assert len(set(out[False][1])) > 1  # 8 ms blocks end anywhere in a hop
+    np.testing.assert_allclose(out[True][0], out[False][0], atol=1e-6)  # blocks change no frame
