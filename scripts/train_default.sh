@@ -195,6 +195,17 @@
 #       80.6/85.0; fed the teacher's features it opens 93.2% (round 20's: 94.0%): width is not it
 #     Feat2BS also fed the body's hidden state (model.feat2bs_skip, which would cost retargeting):
 #       88.8 / 88.5 / 98.5 / 1.37x; 96.3/92.4, 81.2/84.0 (15.5 min alone with the batch worker)
+#   Session 11 (same set and held-out clips; --batch-workers 0, two runs in parallel, ~21 min):
+#     Feat2BS fitted alone on the teacher's features first (--feat2bs-fit-epochs 8: from the
+#       teacher's own held-out features it then opens 99.7%, the joint round 20 Feat2BS 94.0%)
+#       and kept fixed (--freeze-feat2bs): 82.9 / 93.8 / 95.5 / 1.26x; 91.0/96.2, 74.6/91.0
+#       the same, trained on jointly from the fit:  88.9 / 89.8 / 97.9 / 1.14x; 97.1/93.4, 80.6/85.6
+#       (the joint Feat2BS is biased to close: it seals from the student's inexact features and
+#       pays in opening; the exact one opens and pays in closure. Neither moves both)
+#   (where round 20 misses on the held-out clips: 67% of the failed open vowels follow or
+#   precede a P/B/M (26% of the passed ones), and vowels under 70 ms fail 21% (5% above);
+#   the teacher itself opens those only to a median 0.34 jaw gaps. Failed closures are mostly
+#   near misses (gap 0.10-0.15), except flite rms's P's: median 0.20, never closed in 70%)
 #   (in flite rms's P segments the quietest 5 ms is mid-segment and the burst at 0.63 of it, so the
 #   midpoint is in the closure; the lips close anywhere in the segment on only 83.4% of its P's)
 #   (closure + opening stays at 189-190 with 36 epochs or a 2.2x wider body as well. On 240
