@@ -28,8 +28,9 @@ limit (:attr:`anytalk_rt.runtime.sources.MicSource.max_block_ms`, 10 ms), not wi
 longer blocks ``live --input-wav`` gets (``--file-blocks`` measures those).
 The settings are those ``anytalk-rt live`` would choose
 (:func:`anytalk_rt.runtime.live.plan_live`: least frames per call, output frame sampling,
-block length and resampler from the model card) unless given; they are reported as
-``frames_per_call``, ``frame_sampling``, ``block_ms``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
+block length and resampler from the model card, blocks on the call grid where they fit)
+unless given; they are reported as ``frames_per_call``, ``frame_sampling``, ``block_ms``,
+``blocks_on_call_grid``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
 (CPU <= 5% of a core, p99 <= algorithmic + 20 ms, algorithmic within the budget).
 """
 from __future__ import annotations
@@ -158,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
           f"p99 {res['p99_ms']:.1f} ms   (algorithmic {res['algorithmic_ms']:.1f} ms of a "
           f"{res['budget_ms']:.0f} ms budget, lookahead {res['lookahead_ms']:.0f} ms)")
     print(f"settings: at least {res['frames_per_call']} frame(s) per call, "
-          f"{res['block_ms']:g} ms blocks, "
+          f"{res['block_ms']:g} ms blocks{' on the call grid' if res['blocks_on_call_grid'] else ''}, "
           f"{res['resampler']} resampler, {res['frame_sampling']} output frames, "
           f"input {res['sample_rate']} Hz")
     print(f"CPU {res['cpu_percent']:.1f}% of one core (inference thread {res['cpu_percent_inference']:.1f}%, "

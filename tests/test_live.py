@@ -338,6 +338,7 @@ def test_bench_live_reports_the_issue_keys(exported_model, tmp_path):
         res["cpu_percent_runtime"] - res["cpu_percent_inference"], abs=0.02)
     # the paced WAV is planned as the microphone it stands in for, unless told otherwise
     assert res["max_block_ms"] == 10.0 and res["block_ms"] <= 10.0
+    assert res["blocks_on_call_grid"] is True  # the paced WAV keeps the call grid like a microphone
     res = run_bench(exported_model, wav, seconds=0.5, simulate_minutes=0, file_blocks=True)
     assert res["max_block_ms"] == 40.0 and res["block_ms"] > 10.0
 
