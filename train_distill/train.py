@@ -150,7 +150,10 @@ class TrainConfig:
     """Before distillation, fit Feat2BS alone on the teacher's own features of the training
     clips for this many passes (:mod:`feat2bs_fit`; 0 = off, the paper's joint training
     from random weights). Jointly trained, round 20's Feat2BS opened 94.0% of the held-out
-    open vowels even given the teacher's features; fitted alone, 99.7%."""
+    open vowels even given the teacher's features; fitted alone, 99.7%. End to end on round
+    20's recipe (session 11, per-engine set): frozen 82.9 / 93.8 / 95.5 / 1.26x (closure /
+    opening / silence / jerk), trained on from the fit 88.9 / 89.8 / 97.9 / 1.14x, against
+    round 20's 92.1 / 91.4 / 99.4 / 1.23x: the exact decoder opens more and seals less."""
     freeze_feat2bs: bool = False
     """Keep the fitted Feat2BS fixed during distillation (needs ``feat2bs_fit_epochs``):
     Audio2Feat then learns features that the teacher-exact decoder maps to the right weights."""
