@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1, phone head 0.3)
+#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1, phone head 0.3, feature FIR sigma 2 / hw 4)
 #   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed LOW_SEED)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
@@ -20,9 +20,10 @@
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
 #   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
-#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_PHONE the same for the low-latency variant. The defaults
-#   reproduce the shipped models (round 9's recipe; the default one with the phone head): the
-#   default one (round 20, 50 ms, seed 1, PHONE 0.3) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
+#   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
+#   wider feature FIR): the default one (round 21, 50 ms, seed 1, PHONE 0.3, SMOOTH_SIGMA 2
+#   SMOOTH_HW 4) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
 #   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
@@ -137,7 +138,7 @@
 #   40 classes; not exported, so the graph and its cost are unchanged) and soft targets
 #   (`anytalk-rt soft-targets`: the mean output of trained students, blended into the
 #   targets; not used here, since they need the four earlier runs: past the 30-minute budget):
-#     round 20 (shipped default from 2026-12-17): PHONE 0.3:
+#     round 20 (shipped default 2026-12-17 to 12-18): PHONE 0.3:
 #                                         91.8 / 91.8 / 99.4 / 1.23x; 97.7/93.9, 85.8/89.5; 99.8%, 0.859;
 #                                         still on 8 of 8; first 300 training clips: piper 89.4/83.4,
 #                                         flite 86.1/93.3 (round 19: 91.2/83.7, 88.6/93.9)
@@ -202,6 +203,20 @@
 #       the same, trained on jointly from the fit:  88.9 / 89.8 / 97.9 / 1.14x; 97.1/93.4, 80.6/85.6
 #       (the joint Feat2BS is biased to close: it seals from the student's inexact features and
 #       pays in opening; the exact one opens and pays in closure. Neither moves both)
+#     the feature FIR on the smoothing axis (round 20 otherwise): SMOOTH_SIGMA 0 (off):
+#       81.0 / 87.2 / 97.8 / 2.69x; sigma 1 / hw 2: 90.4 / 89.6 / 99.1 / 1.68x; sigma 2 / hw 4:
+#     round 21 (shipped default from 2026-12-18, evening): SMOOTH_SIGMA 2 SMOOTH_HW 4, seed 1:
+#                                         93.2 / 88.2 / 98.1 / 1.01x; 98.4/91.8, 87.8/84.0; corr 0.767;
+#                                         real ALSA voice: silence 100%, corr 0.855, jerk 2.29x (round
+#                                         20: 99.8%, 0.859, 2.64x), still on 8 of 8; first 300 training
+#                                         clips: piper 91.3/82.4, flite 87.7/93.0
+#       the same with OPEN 3:            92.6 / 91.1 / 97.7 / 1.05x; 98.2/92.7, 86.8/89.3; real voice 100%,
+#                                         corr 0.873, 8 of 8 still
+#       the same (OPEN 2) with seed 2:   87.2 / 89.7 / 99.0 / 0.96x; 96.7/91.7, 77.6/87.5; 7 of 8 still
+#       (the wider FIR meets the jerk target on all three runs, 0.96-1.05x, where sigma 1.5 gave
+#       1.21-1.26x on five seeds; closure and opening stay within the seed noise. Round 21 is the
+#       best of these three on the held-out clips, so its figures carry that choice: it meets
+#       the silence and jerk targets, round 20 the silence one only, for 3.2 points of opening)
 #   (where round 20 misses on the held-out clips: 67% of the failed open vowels follow or
 #   precede a P/B/M (26% of the passed ones), and vowels under 70 ms fail 21% (5% above);
 #   the teacher itself opens those only to a median 0.34 jaw gaps. Failed closures are mostly
@@ -235,8 +250,8 @@ GATE=${GATE:-1.0}
 OPEN=${OPEN:-2}
 LOOKAHEAD=${LOOKAHEAD:-50}
 SEED=${SEED:-1}
-SMOOTH_SIGMA=${SMOOTH_SIGMA:-1.5}
-SMOOTH_HW=${SMOOTH_HW:-3}
+SMOOTH_SIGMA=${SMOOTH_SIGMA:-2.0}
+SMOOTH_HW=${SMOOTH_HW:-4}
 # The default variant's recipe (round 9) ...
 SEAL=${SEAL:-6}
 JERK=${JERK:-3}
@@ -256,19 +271,21 @@ LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
 LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
 LOW_PHONE=${LOW_PHONE:-0}
 LOW_SEED=${LOW_SEED:-1}
+LOW_SMOOTH_SIGMA=${LOW_SMOOTH_SIGMA:-1.5}  # round 9's feature FIR
+LOW_SMOOTH_HW=${LOW_SMOOTH_HW:-3}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 MODELS="$ROOT/anytalk_rt/models"
 
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS"
 
-train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone
-    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} resume=()
+train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma half_width
+    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
         --gap-asym "$GAP_ASYM" --vel-weight "$VEL"
-        --smooth-sigma "$SMOOTH_SIGMA" --smooth-half-width "$SMOOTH_HW" --smooth-on "$SMOOTH_ON"
+        --smooth-sigma "$sig" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON"
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
         --phone-weight "$phone" --no-progress "${resume[@]}")
@@ -284,10 +301,10 @@ variants=(default lowlatency)
 run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
-            "$SMOOTH_W_HW" "$PHONE"
+            "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
-            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE"
+            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW"
     fi
 }
 
