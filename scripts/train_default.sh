@@ -201,6 +201,7 @@
 #       teacher's own held-out features it then opens 99.7%, the joint round 20 Feat2BS 94.0%)
 #       and kept fixed (--freeze-feat2bs): 82.9 / 93.8 / 95.5 / 1.26x; 91.0/96.2, 74.6/91.0
 #       the same, trained on jointly from the fit:  88.9 / 89.8 / 97.9 / 1.14x; 97.1/93.4, 80.6/85.6
+#       frozen with SEAL 12:                        86.6 / 91.2 / 96.6 / 1.29x; 94.3/93.7, 78.8/88.3
 #       (the joint Feat2BS is biased to close: it seals from the student's inexact features and
 #       pays in opening; the exact one opens and pays in closure. Neither moves both)
 #     the feature FIR on the smoothing axis (round 20 otherwise): SMOOTH_SIGMA 0 (off):
@@ -213,9 +214,11 @@
 #       the same with OPEN 3:            92.6 / 91.1 / 97.7 / 1.05x; 98.2/92.7, 86.8/89.3; real voice 100%,
 #                                         corr 0.873, 8 of 8 still
 #       the same (OPEN 2) with seed 2:   87.2 / 89.7 / 99.0 / 0.96x; 96.7/91.7, 77.6/87.5; 7 of 8 still
-#       (the wider FIR meets the jerk target on all three runs, 0.96-1.05x, where sigma 1.5 gave
+#       the same with OPEN 3 STILL 15:  87.5 / 90.1 / 98.0 / 1.01x; 97.7/91.4, 77.2/88.6
+#     SMOOTH_SIGMA 2.5 SMOOTH_HW 5 (OPEN 2): 91.7 / 87.6 / 97.6 / 0.89x; 96.7/90.8, 86.6/84.0
+#       (the wider FIR meets the jerk target on all four runs, 0.96-1.05x, where sigma 1.5 gave
 #       1.21-1.26x on five seeds; closure and opening stay within the seed noise. Round 21 is the
-#       best of these three on the held-out clips, so its figures carry that choice: it meets
+#       best of these four on the held-out clips, so its figures carry that choice: it meets
 #       the silence and jerk targets, round 20 the silence one only, for 3.2 points of opening)
 #   (where round 20 misses on the held-out clips: 67% of the failed open vowels follow or
 #   precede a P/B/M (26% of the passed ones), and vowels under 70 ms fail 21% (5% above);
