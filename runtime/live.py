@@ -84,7 +84,7 @@ from ..errors import AnyTalkError, ModelError
 from .latency_probe import LatencyProbe
 from .postprocess import LevelMeter, PostConfig, PostProcessor
 from .sinks import Frame, Sink
-from .sources import DeviceLost, Source
+from .sources import DeviceLost, Source, _block_samples
 
 Warn = Callable[[str], None]
 
@@ -407,7 +407,7 @@ def blocks_align(card, sample_rate: int, frames_per_call: int, block_ms: float) 
     h = hop_input_samples(card, sample_rate)
     if h is None:
         return False
-    b = max(1, int(round(int(sample_rate) * float(block_ms) / 1000.0)))
+    b = _block_samples(int(sample_rate), block_ms)  # the source's own rounding
     return b % h == 0 and int(frames_per_call) % (b // h) == 0
 
 
