@@ -244,6 +244,41 @@ def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
     assert head.weight.grad.abs().sum() > 0 and model.in_proj.weight.grad.abs().sum() > 0
 
 
+def test_focus_mask_marks_bilabials_and_the_open_vowels_next_to_them():
+    phones = [("sil", 0.0, 0.1), ("M", 0.1, 0.15), ("AA1", 0.15, 0.25), ("T", 0.25, 0.4),
+              ("AE1", 0.4, 0.5), ("IY1", 0.5, 0.55), ("B", 0.55, 0.6)]
+    hot = phone_onehot(phones, 60)[None]
+    m = T.focus_mask(hot, radius=3)[0]
+    assert m.shape == (60,) and set(np.unique(m)) <= {0.0, 1.0}
+    assert (m[10:15] == 1).all() and (m[55:60] == 1).all()  # the M and the B themselves
+    assert (m[15:18] == 1).all() and (m[18:25] == 0).all()  # AA: only its frames near the M
+    assert not m[25:40].any()  # a T is not in the focus
+    assert not m[40:50].any()  # AE is 5+ frames from any bilabial
+    assert not m[50:55].any()  # IY is next to the B but not an open vowel
+    assert not m[:10].any()
+
+
+def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
+    off = _cfg(train_teacher_set, "unused")
+    on = _cfg(train_teacher_set, "unused", focus_weight=2.0, focus_radius_frames=4)
+    model = Student(T.student_config(data, off)).eval()
+    b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    m = T.focus_mask(b.phones, 4)
+    assert 0 < m.sum() < m.size
+    with torch.no_grad():
+        base = float(T._losses(model, b, off, None)[0])
+        focused = float(T._losses(model, b, on, None)[0])
+        pw = model(torch.from_numpy(b.audio), b.context + 60, return_gate=True)[1][:, b.context:].numpy()
+    err = ((pw - b.weights) ** 2).mean(-1)
+    expect = 2.0 * off.recon_weight * float((err * m).sum() / m.sum())
+    assert focused - base == pytest.approx(expect, rel=1e-3)
+    with pytest.raises(T.TrainError, match="focus_weight"):
+        T.TrainConfig(data="d", out="o", focus_weight=-1).validate()
+
+
 def test_seal_cue_matches_rig_gap():
     rig = T.load_rig_for("facecap")
     if rig is None:
@@ -502,3 +537,18 @@ def test_feat2bs_fit_options_are_checked_and_reach_the_config(tmp_path):
                          "--freeze-feat2bs"])
     cfg = cli_train.resolve_config(args)
     assert cfg.feat2bs_fit_epochs == 4 and cfg.freeze_feat2bs
+
+
+def test_focus_options_reach_the_config(tmp_path):
+    import argparse
+
+    from anytalk_rt.train_distill import cli_train
+
+    p = argparse.ArgumentParser()
+    cli_train.add_arguments(p)
+    args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--focus-weight", "3",
+                         "--focus-radius", "6"])
+    cfg = cli_train.resolve_config(args)
+    assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6
+    with pytest.raises(T.TrainError, match="focus_radius_frames"):
+        T.TrainConfig(focus_radius_frames=-2).validate()

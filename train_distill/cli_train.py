@@ -22,7 +22,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "gap_weight": "gap_weight", "gap_asym": "gap_asym", "gate_weight": "gate_weight", "open_weight": "open_weight",
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
-            "phone_weight": "phone_weight", "ema_decay": "ema_decay",
+            "phone_weight": "phone_weight", "focus_weight": "focus_weight",
+            "focus_radius": "focus_radius_frames", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
@@ -81,6 +82,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phone-weight", type=float,
                         help="weight of the auxiliary phone-classification loss (a training-only head "
                              "on the body; default 0 = off)")
+    parser.add_argument("--focus-weight", type=float,
+                        help="weight of a reconstruction term on P/B/M frames and the open vowels "
+                             "next to them (times the recon weight; default 0 = off)")
+    parser.add_argument("--focus-radius", type=int, metavar="FRAMES",
+                        help="open vowels within this many 10 ms frames of a P/B/M are in the "
+                             "focus term (default 8)")
     parser.add_argument("--feat2bs-fit-epochs", type=int, metavar="N",
                         help="first fit Feat2BS alone on the teacher's features for N passes "
                              "(default 0 = off: joint training from random weights)")

@@ -146,6 +146,16 @@ class TrainConfig:
     (``scripts/train_default.sh``): held-out lip-gap jerk lower on every seed (mean 1.32x ->
     1.23x the teacher's), silence stillness +0.6 points, closure and opening within seed
     noise; 1.0 cost closure."""
+    focus_weight: float = 0.0
+    """Weight of a focused reconstruction term (0 = off): ``norm`` of the weight error
+    (as L_recon, times ``recon_weight``) averaged over the frames of P/B/M segments and of
+    open vowels (AA AE AH AO) within ``focus_radius_frames`` of one. These are the fast
+    sealed-open-sealed transitions where the student's misses gather (two thirds of its
+    failed openings are next to a bilabial); the term spends its accuracy there instead
+    of on the whole sequence. Needs the clips' phone tracks (loaded as for
+    ``phone_weight``)."""
+    focus_radius_frames: int = 8
+    """Frames (10 ms) from a P/B/M frame within which an open vowel is in the focus."""
     feat2bs_fit_epochs: int = 0
     """Before distillation, fit Feat2BS alone on the teacher's own features of the training
     clips for this many passes (:mod:`feat2bs_fit`; 0 = off, the paper's joint training
@@ -268,6 +278,10 @@ class TrainConfig:
             bad("gate_weight, gate_rest_eps and gate_dilate must be >= 0")
         if self.phone_weight < 0:
             bad(f"phone_weight must be >= 0, got {self.phone_weight}")
+        if self.focus_weight < 0:
+            bad(f"focus_weight must be >= 0, got {self.focus_weight}")
+        if not isinstance(self.focus_radius_frames, int) or not 0 <= self.focus_radius_frames <= 100:
+            bad(f"focus_radius_frames must be an int in 0..100, got {self.focus_radius_frames!r}")
         if not isinstance(self.feat2bs_fit_epochs, int) or self.feat2bs_fit_epochs < 0:
             bad(f"feat2bs_fit_epochs must be an int >= 0, got {self.feat2bs_fit_epochs!r}")
         if self.freeze_feat2bs and self.feat2bs_fit_epochs == 0:
@@ -535,6 +549,21 @@ def gate_target(feat: np.ndarray, rest_eps: float, dilate: int) -> np.ndarray:
     return active.astype(np.float32)
 
 
+def focus_mask(phones: np.ndarray, radius: int) -> np.ndarray:
+    """(B, F, P) phone tracks -> (B, F) float 0/1: frames of P/B/M, and of open vowels
+    (AA AE AH AO) within ``radius`` frames of a P/B/M frame (see ``TrainConfig.focus_weight``)."""
+    from .dataset import PHONE_CLASSES
+
+    idx = {p: i for i, p in enumerate(PHONE_CLASSES)}
+    bil = phones[..., [idx["P"], idx["B"], idx["M"]]].sum(-1) > 0.5
+    vowel = phones[..., [idx["AA"], idx["AE"], idx["AH"], idx["AO"]]].sum(-1) > 0.5
+    near = bil.copy()
+    for k in range(1, radius + 1):
+        near[:, k:] |= bil[:, :-k]
+        near[:, :-k] |= bil[:, k:]
+    return (bil | (vowel & near)).astype(np.float32)
+
+
 def excess_jerk(student, teacher, window: int):
     """Mean over frames of relu(|d3 student| - max over ``window`` frames of |d3 teacher|).
 
@@ -601,6 +630,11 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
     if seal is not None and cfg.seal_weight > 0:
         ls = seal(pw, torch.from_numpy(batch.bilabial))
         total = total + cfg.seal_weight * ls
+    if cfg.focus_weight > 0 and batch.phones is not None:
+        m = torch.from_numpy(focus_mask(batch.phones, cfg.focus_radius_frames))
+        err = (pw - tw).abs() if cfg.norm == "l1" else (pw - tw).square()
+        lfoc = (err.mean(-1) * m).sum() / m.sum().clamp_min(1.0)
+        total = total + cfg.focus_weight * cfg.recon_weight * lfoc
     if use_phones:
         logp = torch.log_softmax(phone_head(out[3][:, :, ctx:]), dim=1)  # (B, P, n)
         target = torch.from_numpy(batch.phones).transpose(1, 2)
@@ -647,7 +681,7 @@ def train(config: TrainConfig, resume: bool = False,
     _seed_all(config.seed)
     aug_cfg = AugmentConfig.from_dict(config.augment)
     data = load_teacher_data(config.data, audio_dtype=config.audio_dtype, progress=config.progress,
-                             max_clips=config.max_clips, phone_tracks=config.phone_weight > 0)
+                             max_clips=config.max_clips, phone_tracks=config.phone_weight > 0 or config.focus_weight > 0)
     if not data.val:
         print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
     if config.soft_targets:
