@@ -20,6 +20,8 @@
 #   term; 0 = off), SMOOTH_SIGMA / SMOOTH_HW (the student's fixed causal Gaussian, sigma
 #   and half-width in 10 ms frames); LOW_SEAL, LOW_JERK, LOW_JERK_MODE, LOW_STILL,
 #   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
+#   FOCUS / FOCUS_RADIUS (a second reconstruction term on P/B/M frames and the open vowels
+#   within FOCUS_RADIUS 10 ms frames of one; 0 = off), LOW_FOCUS the same for the low-latency variant;
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
 #   wider feature FIR): the default one (round 21, 50 ms, seed 1, PHONE 0.3, SMOOTH_SIGMA 2
@@ -233,6 +235,25 @@
 #   (closure failures are near misses, median gap 0.13 jaw gaps against the 0.10 bound, a
 #   third of them P/B/M under 50 ms; excess-mode jerk costs little closure per unit of jerk:
 #   8 -> 20 took 1.11x to 0.89x for 0.9 points; the opening cue costs closure and silence)
+#   Sessions 12-13 (same set and held-out clips, round 21's recipe plus the change shown, seed 1,
+#   two runs in parallel with --batch-workers 0; closure / opening / silence / jerk held out,
+#   then espeak steph3 and flite rms closure / opening, then held-out lip-gap corr):
+#     OPEN 3 with open_min 0.25 (--config): 88.8 / 87.6 / 98.5 / 1.06x; 97.7/92.4, 79.8/82.1; 0.754
+#     FOCUS 2 FOCUS_RADIUS 8:            96.9 / 90.7 / 95.1 / 1.31x; 99.8/94.3, 94.0/86.5; 0.739;
+#                                         real ALSA voice silence 90.4%, corr 0.830; 7 of 8 still
+#     FOCUS 2, STILL 20, weight FIR (SMOOTH_W_SIGMA 0.7 SMOOTH_W_HW 1):
+#                                         96.7 / 92.1 / 92.2 / 1.16x; 99.8/94.3, 93.6/89.6; 0.727;
+#                                         real voice 95.5%, corr 0.788; 1 of 8 still
+#     the same with FOCUS_RADIUS 30:     94.3 / 94.5 / 93.7 / 1.14x; 98.8/95.8, 89.6/93.0; 0.722;
+#                                         real voice 100%, corr 0.732; 6 of 8 still
+#   (the focus term lifts the hard flite voice's closure by 6 points and opening by up to 9,
+#   but costs silence: its misses are jawOpen and mouthPress still moving > 0.5 units/s
+#   50-100 ms after the last phone, 217 of 221 failed frames by speed, none by gap)
+#   Post-hoc remaps of round 21's output, measured on 300 training clips and the held-out
+#   ones (no retraining): jawOpen and mouthClose x1.1 to x1.2 trade 1-2 points of closure for
+#   2-5 of opening with jerk up in proportion (1.10-1.29x); an unsharp mask on the mouth
+#   shapes (0.2-0.4 x (w - Gaussian(w, 4-16 frames))) gains 1-2 points of closure, under 2 of
+#   opening, for 1.21-1.43x jerk. Neither reaches 95 / 95 within the jerk target.
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -263,6 +284,8 @@ STILL=${STILL:-10}
 SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
 SMOOTH_W_HW=${SMOOTH_W_HW:-0}
 PHONE=${PHONE:-0.3}
+FOCUS=${FOCUS:-0}
+FOCUS_RADIUS=${FOCUS_RADIUS:-8}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -273,6 +296,7 @@ LOW_STILL=${LOW_STILL:-10}
 LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
 LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
 LOW_PHONE=${LOW_PHONE:-0}
+LOW_FOCUS=${LOW_FOCUS:-0}
 LOW_SEED=${LOW_SEED:-1}
 LOW_SMOOTH_SIGMA=${LOW_SMOOTH_SIGMA:-1.5}  # round 9's feature FIR
 LOW_SMOOTH_HW=${LOW_SMOOTH_HW:-3}
@@ -282,8 +306,9 @@ MODELS="$ROOT/anytalk_rt/models"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS"
 
-train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma half_width
-    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12} resume=()
+train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma half_width focus
+    local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
+    local focus=${13} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -291,7 +316,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --smooth-sigma "$sig" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON"
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
-        --phone-weight "$phone" --no-progress "${resume[@]}")
+        --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --no-progress "${resume[@]}")
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
@@ -304,10 +329,10 @@ variants=(default lowlatency)
 run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
-            "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW"
+            "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
-            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW"
+            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS"
     fi
 }
 
