@@ -246,6 +246,18 @@
 #                                         real voice 95.5%, corr 0.788; 1 of 8 still
 #     the same with FOCUS_RADIUS 30:     94.3 / 94.5 / 93.7 / 1.14x; 98.8/95.8, 89.6/93.0; 0.722;
 #                                         real voice 100%, corr 0.732; 6 of 8 still
+#     FOCUS 2 FOCUS_RADIUS 30, STILL 30, JERK 6, weight FIR 0.7/1:
+#                                         95.5 / 93.2 / 97.4 / 1.01x; 99.4/94.3, 91.4/92.0; 0.718;
+#                                         real voice 100%, corr 0.769; 5 of 8 still, and at rest
+#                                         (2 s of digital silence) jawOpen 0.11, mouthPress 0.12
+#     the same without the weight FIR:   93.7 / 93.1 / 98.2 / 1.12x; 98.8/96.2, 88.4/89.5; 0.726;
+#                                         real voice 100%, corr 0.753; 6 of 8 still
+#   (not shipped: the best closure + opening of any run, but the rest pose is no longer neutral.
+#   A P/B/M closure looks like rest in the lip landmarks, while the teacher's weights there hold
+#   the jaw slightly open with the lips pressed. Weighting those frames teaches Feat2BS to map
+#   near-rest features to that pose, and it then holds that pose in silence. Round 21 rests at
+#   0.00 on all 8 inputs. The lip-gap correlation is also lower: 0.72-0.74 held out and
+#   0.73-0.83 on the real voice, against 0.767 and 0.855)
 #   (the focus term lifts the hard flite voice's closure by 6 points and opening by up to 9,
 #   but costs silence: its misses are jawOpen and mouthPress still moving > 0.5 units/s
 #   50-100 ms after the last phone, 217 of 221 failed frames by speed, none by gap)
