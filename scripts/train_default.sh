@@ -252,6 +252,11 @@
 #                                         (2 s of digital silence) jawOpen 0.11, mouthPress 0.12
 #     the same without the weight FIR:   93.7 / 93.1 / 98.2 / 1.12x; 98.8/96.2, 88.4/89.5; 0.726;
 #                                         real voice 100%, corr 0.753; 6 of 8 still
+#     the same with the weight FIR, seed 2: 94.0 / 94.9 / 97.0 / 0.99x; 96.5/95.0, 91.4/94.7; 0.727;
+#                                         real voice 99.8%, corr 0.789; 8 of 8 still, at rest
+#                                         mouthPress 0.11
+#     the same with FOCUS 1 (seed 1):    93.9 / 90.4 / 98.2 / 0.90x; 98.2/91.4, 89.4/89.3; 0.716;
+#                                         real voice 100%, corr 0.758; 5 of 8 still
 #   (not shipped: the best closure + opening of any run, but the rest pose is no longer neutral.
 #   A P/B/M closure looks like rest in the lip landmarks, while the teacher's weights there hold
 #   the jaw slightly open with the lips pressed. Weighting those frames teaches Feat2BS to map
