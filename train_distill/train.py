@@ -153,7 +153,9 @@ class TrainConfig:
     sealed-open-sealed transitions where the student's misses gather (two thirds of its
     failed openings are next to a bilabial); the term spends its accuracy there instead
     of on the whole sequence. Needs the clips' phone tracks (loaded as for
-    ``phone_weight``)."""
+    ``phone_weight``). Measured at 2 (radius 30, STILL 30, JERK 6, weight FIR 0.7/1):
+    closure + opening 189 on the held-out voices against round 21's 177-181, but the rest
+    pose is no longer neutral (mouthPress ~0.11 on digital silence; see train_default.sh)."""
     focus_radius_frames: int = 8
     """Frames (10 ms) from a P/B/M frame within which an open vowel is in the focus."""
     feat2bs_fit_epochs: int = 0
