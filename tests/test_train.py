@@ -279,6 +279,36 @@ def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
         T.TrainConfig(data="d", out="o", focus_weight=-1).validate()
 
 
+def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_rest(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    off = _cfg(train_teacher_set, "unused")
+    on = _cfg(train_teacher_set, "unused", rest_weight=3.0)
+    model = Student(T.student_config(data, off)).eval()
+    with torch.no_grad():  # a Feat2BS that holds the lips pressed at rest, as the focus runs did
+        model.feat2bs[2].bias[model.cfg.shape_names.index("mouthPressLeft")] = 1.0
+    b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    with torch.no_grad():
+        base = float(T._losses(model, b, off, None)[0])
+        anchored = float(T._losses(model, b, on, None)[0])
+        rest = model.decode(torch.zeros(1, 28, 1))[1][0, 0].numpy()
+    assert rest.max() > 0.5  # sigmoid(1 + ...) on mouthPressLeft
+    expect = 3.0 * off.recon_weight * float((rest ** 2).mean())
+    assert anchored - base == pytest.approx(expect, rel=1e-4)
+    # the term alone drives the rest pose towards all zeros
+    opt = torch.optim.Adam(model.feat2bs.parameters(), lr=0.05)
+    for _ in range(50):
+        opt.zero_grad()
+        T.rest_pose_error(model).backward()
+        opt.step()
+    with torch.no_grad():
+        after = model.decode(torch.zeros(1, 28, 1))[1][0, 0].numpy()
+    assert after.max() < 0.1
+    with pytest.raises(T.TrainError, match="rest_weight"):
+        T.TrainConfig(data="d", out="o", rest_weight=-1).validate()
+
+
 def test_seal_cue_matches_rig_gap():
     rig = T.load_rig_for("facecap")
     if rig is None:
@@ -547,8 +577,8 @@ def test_focus_options_reach_the_config(tmp_path):
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
     args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--focus-weight", "3",
-                         "--focus-radius", "6"])
+                         "--focus-radius", "6", "--rest-weight", "2.5"])
     cfg = cli_train.resolve_config(args)
-    assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6
+    assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6 and cfg.rest_weight == 2.5
     with pytest.raises(T.TrainError, match="focus_radius_frames"):
         T.TrainConfig(focus_radius_frames=-2).validate()

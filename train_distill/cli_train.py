@@ -23,7 +23,7 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
-            "focus_radius": "focus_radius_frames", "ema_decay": "ema_decay",
+            "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
@@ -88,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--focus-radius", type=int, metavar="FRAMES",
                         help="open vowels within this many 10 ms frames of a P/B/M are in the "
                              "focus term (default 8)")
+    parser.add_argument("--rest-weight", type=float,
+                        help="weight of a rest-pose anchor: Feat2BS's output at the neutral "
+                             "features is pulled to all zeros (times the recon weight; default 0 = off)")
     parser.add_argument("--feat2bs-fit-epochs", type=int, metavar="N",
                         help="first fit Feat2BS alone on the teacher's features for N passes "
                              "(default 0 = off: joint training from random weights)")

@@ -158,6 +158,12 @@ class TrainConfig:
     pose is no longer neutral (mouthPress ~0.11 on digital silence; see train_default.sh)."""
     focus_radius_frames: int = 8
     """Frames (10 ms) from a P/B/M frame within which an open vowel is in the focus."""
+    rest_weight: float = 0.0
+    """Weight of a rest-pose anchor (0 = off): ``rest_weight x recon_weight x`` the mean
+    square of Feat2BS's weights at the neutral features (``z = 0``, where the speech gate
+    puts them in silence). The rig's rest pose is all zeros, so this keeps silence
+    neutral when other terms (the focus term above all: a P/B/M closure looks like rest
+    in the lip landmarks) pull Feat2BS's output near ``z = 0`` towards a pressed-lips pose."""
     feat2bs_fit_epochs: int = 0
     """Before distillation, fit Feat2BS alone on the teacher's own features of the training
     clips for this many passes (:mod:`feat2bs_fit`; 0 = off, the paper's joint training
@@ -282,6 +288,8 @@ class TrainConfig:
             bad(f"phone_weight must be >= 0, got {self.phone_weight}")
         if self.focus_weight < 0:
             bad(f"focus_weight must be >= 0, got {self.focus_weight}")
+        if self.rest_weight < 0:
+            bad(f"rest_weight must be >= 0, got {self.rest_weight}")
         if not isinstance(self.focus_radius_frames, int) or not 0 <= self.focus_radius_frames <= 100:
             bad(f"focus_radius_frames must be an int in 0..100, got {self.focus_radius_frames!r}")
         if not isinstance(self.feat2bs_fit_epochs, int) or self.feat2bs_fit_epochs < 0:
@@ -566,6 +574,15 @@ def focus_mask(phones: np.ndarray, radius: int) -> np.ndarray:
     return (bil | (vowel & near)).astype(np.float32)
 
 
+def rest_pose_error(model):
+    """Mean square of Feat2BS's weights at the neutral features ``z = 0`` (rest is all zeros)."""
+    import torch
+
+    z = torch.zeros(1, model.feat_head.out_channels, 1, device=model.feat_std.device)
+    h = torch.zeros(1, model.cfg.channels, 1, device=z.device) if model.cfg.feat2bs_skip else None
+    return model.decode(z, h)[1].square().mean()
+
+
 def excess_jerk(student, teacher, window: int):
     """Mean over frames of relu(|d3 student| - max over ``window`` frames of |d3 teacher|).
 
@@ -637,6 +654,8 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
         err = (pw - tw).abs() if cfg.norm == "l1" else (pw - tw).square()
         lfoc = (err.mean(-1) * m).sum() / m.sum().clamp_min(1.0)
         total = total + cfg.focus_weight * cfg.recon_weight * lfoc
+    if cfg.rest_weight > 0:
+        total = total + cfg.rest_weight * cfg.recon_weight * rest_pose_error(model)
     if use_phones:
         logp = torch.log_softmax(phone_head(out[3][:, :, ctx:]), dim=1)  # (B, P, n)
         target = torch.from_numpy(batch.phones).transpose(1, 2)
