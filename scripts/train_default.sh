@@ -22,6 +22,7 @@
 #   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
 #   FOCUS / FOCUS_RADIUS (a second reconstruction term on P/B/M frames and the open vowels
 #   within FOCUS_RADIUS 10 ms frames of one; 0 = off), LOW_FOCUS the same for the low-latency variant;
+#   FOCUS_ROUNDED=1 (also every rounded-vowel frame in the focus term),
 #   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off, both variants);
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
@@ -305,6 +306,7 @@ PHONE=${PHONE:-0.3}
 FOCUS=${FOCUS:-0}
 FOCUS_RADIUS=${FOCUS_RADIUS:-8}
 REST=${REST:-0}
+FOCUS_ROUNDED=${FOCUS_ROUNDED:-0}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -336,6 +338,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
         --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --rest-weight "$REST" --no-progress "${resume[@]}")
+    if [[ "$FOCUS_ROUNDED" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }

@@ -258,6 +258,17 @@ def test_focus_mask_marks_bilabials_and_the_open_vowels_next_to_them():
     assert not m[:10].any()
 
 
+def test_focus_mask_with_rounded_adds_every_rounded_vowel_frame():
+    phones = [("sil", 0.0, 0.1), ("UW1", 0.1, 0.2), ("T", 0.2, 0.3), ("W", 0.3, 0.35),
+              ("IY1", 0.35, 0.45), ("M", 0.45, 0.5)]
+    hot = phone_onehot(phones, 50)[None]
+    plain, rounded = T.focus_mask(hot, radius=2)[0], T.focus_mask(hot, radius=2, rounded=True)[0]
+    assert not plain[10:20].any() and (rounded[10:20] == 1).all()  # UW, far from the M
+    assert (rounded[30:35] == 1).all() and not plain[30:35].any()  # W is rounded too
+    assert not rounded[20:30].any() and not rounded[35:45].any()  # T and IY are not
+    assert (rounded[45:50] == 1).all() and (plain[45:50] == 1).all()
+
+
 def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
     from anytalk_rt.train_distill.model import Student
 
@@ -577,8 +588,10 @@ def test_focus_options_reach_the_config(tmp_path):
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
     args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--focus-weight", "3",
-                         "--focus-radius", "6", "--rest-weight", "2.5"])
+                         "--focus-radius", "6", "--rest-weight", "2.5", "--focus-rounded"])
     cfg = cli_train.resolve_config(args)
     assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6 and cfg.rest_weight == 2.5
+    assert cfg.focus_rounded
+    assert not cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r")])).focus_rounded
     with pytest.raises(T.TrainError, match="focus_radius_frames"):
         T.TrainConfig(focus_radius_frames=-2).validate()

@@ -88,6 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--focus-radius", type=int, metavar="FRAMES",
                         help="open vowels within this many 10 ms frames of a P/B/M are in the "
                              "focus term (default 8)")
+    parser.add_argument("--focus-rounded", action="store_true",
+                        help="also put every rounded-vowel frame (UW UH OW OY W) in the focus term")
     parser.add_argument("--rest-weight", type=float,
                         help="weight of a rest-pose anchor: Feat2BS's output at the neutral "
                              "features is pulled to all zeros (times the recon weight; default 0 = off)")
@@ -136,6 +138,8 @@ def resolve_config(args: argparse.Namespace):
             base["model"] = {**base.get("model", {}), key: v}
     if getattr(args, "freeze_feat2bs", False):
         base["freeze_feat2bs"] = True
+    if getattr(args, "focus_rounded", False):
+        base["focus_rounded"] = True
     if getattr(args, "speech_gate", False):
         base["model"] = {**base.get("model", {}), "speech_gate": True}
     cfg = TrainConfig.from_dict(base)

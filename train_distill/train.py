@@ -158,6 +158,10 @@ class TrainConfig:
     pose is no longer neutral (mouthPress ~0.11 on digital silence; see train_default.sh)."""
     focus_radius_frames: int = 8
     """Frames (10 ms) from a P/B/M frame within which an open vowel is in the focus."""
+    focus_rounded: bool = False
+    """Also put every frame of a rounded phone (UW UH OW OY W) in the focus term's mask: the
+    focus on P/B/M and open vowels alone lowered the held-out rounding (mouth narrowing on
+    rounded vowels) from 7.2% to 4.5% (the teacher's: 14.8%)."""
     rest_weight: float = 0.0
     """Weight of a rest-pose anchor (0 = off): ``rest_weight x recon_weight x`` the mean
     square of Feat2BS's weights at the neutral features (``z = 0``, where the speech gate
@@ -559,19 +563,27 @@ def gate_target(feat: np.ndarray, rest_eps: float, dilate: int) -> np.ndarray:
     return active.astype(np.float32)
 
 
-def focus_mask(phones: np.ndarray, radius: int) -> np.ndarray:
+def focus_mask(phones: np.ndarray, radius: int, rounded: bool = False) -> np.ndarray:
     """(B, F, P) phone tracks -> (B, F) float 0/1: frames of P/B/M, and of open vowels
-    (AA AE AH AO) within ``radius`` frames of a P/B/M frame (see ``TrainConfig.focus_weight``)."""
+    (AA AE AH AO) within ``radius`` frames of a P/B/M frame (see ``TrainConfig.focus_weight``);
+    with ``rounded`` also every frame of a rounded phone (UW UH OW OY W)."""
     from .dataset import PHONE_CLASSES
+    from .metrics import BILABIALS, OPEN_VOWELS, ROUNDED
 
     idx = {p: i for i, p in enumerate(PHONE_CLASSES)}
-    bil = phones[..., [idx["P"], idx["B"], idx["M"]]].sum(-1) > 0.5
-    vowel = phones[..., [idx["AA"], idx["AE"], idx["AH"], idx["AO"]]].sum(-1) > 0.5
+
+    def any_of(names) -> np.ndarray:
+        return phones[..., sorted(idx[p] for p in names)].sum(-1) > 0.5
+
+    bil = any_of(BILABIALS)
     near = bil.copy()
     for k in range(1, radius + 1):
         near[:, k:] |= bil[:, :-k]
         near[:, :-k] |= bil[:, k:]
-    return (bil | (vowel & near)).astype(np.float32)
+    mask = bil | (any_of(OPEN_VOWELS) & near)
+    if rounded:
+        mask |= any_of(ROUNDED)
+    return mask.astype(np.float32)
 
 
 def rest_pose_error(model):
@@ -650,7 +662,7 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
         ls = seal(pw, torch.from_numpy(batch.bilabial))
         total = total + cfg.seal_weight * ls
     if cfg.focus_weight > 0 and batch.phones is not None:
-        m = torch.from_numpy(focus_mask(batch.phones, cfg.focus_radius_frames))
+        m = torch.from_numpy(focus_mask(batch.phones, cfg.focus_radius_frames, cfg.focus_rounded))
         err = (pw - tw).abs() if cfg.norm == "l1" else (pw - tw).square()
         lfoc = (err.mean(-1) * m).sum() / m.sum().clamp_min(1.0)
         total = total + cfg.focus_weight * cfg.recon_weight * lfoc
