@@ -88,8 +88,9 @@ def test_weight_smoothing_layout_exports_and_streams_like_offline(tmp_path):
     from anytalk_rt.train_distill.model import save_checkpoint
     from fixtures_model import make_random_student
 
-    model = make_random_student(7, smooth_on="features", speech_gate=True, smooth_sigma_frames=1.5,
-                                smooth_half_width=3, smooth_weights_sigma=1.0, smooth_weights_half_width=2)
+    model = make_random_student(7, smooth_on="features", speech_gate=True, gate_weights=True,
+                                smooth_sigma_frames=1.5, smooth_half_width=3, smooth_weights_sigma=1.0,
+                                smooth_weights_half_width=2)
     run = tmp_path / "run"
     save_checkpoint(run / "checkpoint.pt", model, {"note": "random init (tests)"})
     out = tmp_path / "m.onnx"

@@ -90,11 +90,28 @@ def test_lookahead_is_exact(lookahead_ms):
     assert not torch.equal(w0[0, i], w2[0, i])
 
 
+def test_gate_weights_multiplies_the_weights_by_the_speech_gate():
+    plain = make_random_student(3, smooth_on="features", speech_gate=True)
+    gated = make_random_student(3, smooth_on="features", speech_gate=True, gate_weights=True)
+    gated.load_state_dict(plain.state_dict())
+    x = torch.from_numpy(speechlike(0.8, seed=2))[None]
+    with torch.no_grad():
+        _, w0, g = plain(x, return_gate=True)
+        _, w1, g1 = gated(x, return_gate=True)
+    assert torch.equal(g, g1)
+    assert float((w1 - w0 * torch.sigmoid(g)[..., None]).abs().max()) < 1e-6
+    assert float((w1 - w0).abs().max()) > 1e-3
+    with pytest.raises(ModelError, match="gate_weights needs speech_gate"):
+        StudentConfig(gate_weights=True).validate()
+
+
 @pytest.mark.parametrize("overrides", [
     {}, {"n_fft": 400, "lookahead_ms": 20},
     {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4},
     {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 1.5, "smooth_half_width": 3,
      "smooth_weights_sigma": 1.0, "smooth_weights_half_width": 2},
+    {"smooth_on": "features", "speech_gate": True, "gate_weights": True, "smooth_sigma_frames": 2.0,
+     "smooth_half_width": 4, "smooth_weights_sigma": 0.7, "smooth_weights_half_width": 1},
     {"lookahead_ms": 20, "smooth_on": "features", "speech_gate": True, "smooth_weights_sigma": 1.0,
      "smooth_weights_half_width": 3}])
 def test_streaming_matches_offline_in_torch(overrides):

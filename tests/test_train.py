@@ -592,6 +592,9 @@ def test_focus_options_reach_the_config(tmp_path):
     cfg = cli_train.resolve_config(args)
     assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6 and cfg.rest_weight == 2.5
     assert cfg.focus_rounded
+    gw = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--speech-gate",
+                                                "--gate-weights"]))
+    assert gw.model["gate_weights"] and gw.model["speech_gate"]
     assert not cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r")])).focus_rounded
     with pytest.raises(T.TrainError, match="focus_radius_frames"):
         T.TrainConfig(focus_radius_frames=-2).validate()

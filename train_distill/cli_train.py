@@ -76,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="half-width of the weight smoothing kernel in frames (taps = 2*W+1; default 0)")
     parser.add_argument("--speech-gate", action="store_true",
                         help="add the speech-presence gate (features x gate; still in silence)")
+    parser.add_argument("--gate-weights", action="store_true",
+                        help="also multiply the output weights by the speech gate (with --speech-gate): "
+                             "a closing gate then takes the mouth exactly to the rest pose")
     parser.add_argument("--gate-weight", type=float,
                         help="weight of the gate's cross-entropy target (default 0; with --speech-gate)")
     parser.add_argument("--vel-weight", type=float, help="weight of the velocity-matching term (default 0)")
@@ -142,6 +145,8 @@ def resolve_config(args: argparse.Namespace):
         base["focus_rounded"] = True
     if getattr(args, "speech_gate", False):
         base["model"] = {**base.get("model", {}), "speech_gate": True}
+    if getattr(args, "gate_weights", False):
+        base["model"] = {**base.get("model", {}), "gate_weights": True}
     cfg = TrainConfig.from_dict(base)
     if not cfg.data:
         raise TrainError("no teacher set given: pass --data DIR (a directory made by 'anytalk-rt teacher build')")

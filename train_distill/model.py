@@ -135,6 +135,12 @@ class StudentConfig:
     features are ``g * z``. In silence ``g`` saturates near 0, so the features sit at the
     neutral pose and frame-to-frame jitter is multiplied away (silence stillness). The
     gate multiplies after the feature smoothing, so it can shut within a frame or two."""
+    gate_weights: bool = False
+    """Also multiply Feat2BS's output weights by the speech gate (needs ``speech_gate``).
+    The rig's rest pose is all zeros, so a closing gate then takes the mouth to rest
+    whatever Feat2BS makes of the small leftover features: with the focus term, Feat2BS
+    is steep near the neutral features (a P/B/M closure looks like rest in the lip
+    landmarks), and a gate that only falls to ~0.04 in silence left mouthPress at 0.09."""
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -212,6 +218,8 @@ class StudentConfig:
         if not isinstance(self.smooth_weights_half_width, int) or not 0 <= self.smooth_weights_half_width <= 50:
             bad("smooth_weights_half_width must be an int in 0..50 (0 = off), got "
                 f"{self.smooth_weights_half_width!r}")
+        if self.gate_weights and not self.speech_gate:
+            bad("gate_weights needs speech_gate")
         if self.smooth_on not in ("hidden", "features"):
             bad(f"smooth_on must be 'hidden' or 'features', got {self.smooth_on!r}")
         if len(self.shape_names) != self.n_shapes:
@@ -541,6 +549,15 @@ class Student(nn.Module):
         """Features times the speech gate (identity without a gate)."""
         return z if gate_logit is None else z * torch.sigmoid(gate_logit)
 
+    def decode_gated(self, z: torch.Tensor, gate_logit: torch.Tensor | None,
+                     h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`decode` of the gated features; with ``gate_weights`` the weights (B, F, N)
+        are multiplied by the gate as well (before the weight FIR)."""
+        feat, weights = self.decode(self.gated(z, gate_logit), h)
+        if self.cfg.gate_weights and gate_logit is not None:
+            weights = weights * torch.sigmoid(gate_logit).transpose(1, 2)
+        return feat, weights
+
     def decode(self, z: torch.Tensor, h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised features z (B, 28, F) -> (physical feat (B,F,14,2), weights (B,F,N)) via Feat2BS.
 
@@ -572,7 +589,7 @@ class Student(nn.Module):
         if keep:
             z, h = z[:, :, keep:], h[:, :, keep:]
             gate_logit = gate_logit[:, :, keep:] if gate_logit is not None else None
-        feat, weights = self.decode(self.gated(z, gate_logit), h)
+        feat, weights = self.decode_gated(z, gate_logit, h)
         if self.smooth_weights is not None:
             weights = self.smooth_weights(weights.transpose(1, 2)).transpose(1, 2)
         if skip - keep:
@@ -671,7 +688,7 @@ class StreamingStudent(nn.Module):
         if s.smooth_features:
             z, c = s.smooth.step(z, states[len(s.blocks)])
             new_states.append(c)
-        feat, weights = s.decode(s.gated(z, gate_logit), h)
+        feat, weights = s.decode_gated(z, gate_logit, h)
         if s.smooth_weights is not None:
             k = len(s.blocks) + (1 if s.smooth is not None else 0)
             wt, c = s.smooth_weights.step(weights.transpose(1, 2), states[k])
