@@ -22,7 +22,8 @@
 #   PHONE (weight of the auxiliary phone-classification loss, a training-only head; 0 = off);
 #   FOCUS / FOCUS_RADIUS (a second reconstruction term on P/B/M frames and the open vowels
 #   within FOCUS_RADIUS 10 ms frames of one; 0 = off), LOW_FOCUS the same for the low-latency variant;
-#   FOCUS_ROUNDED=1 (also every rounded-vowel frame in the focus term),
+#   FOCUS_ROUNDED=1 (also every rounded-vowel frame in the focus term), GATE_WEIGHTS=1 (the output
+#   weights times the speech gate too: rest is exact when the gate closes),
 #   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off, both variants);
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
@@ -273,6 +274,21 @@
 #   2-5 of opening with jerk up in proportion (1.10-1.29x); an unsharp mask on the mouth
 #   shapes (0.2-0.4 x (w - Gaussian(w, 4-16 frames))) gains 1-2 points of closure, under 2 of
 #   opening, for 1.21-1.43x jerk. Neither reaches 95 / 95 within the jerk target.
+#   Session 14 (same set and held-out clips; the focus recipe above: FOCUS 2 FOCUS_RADIUS 30
+#   STILL 30 JERK 6 weight FIR 0.7/1, seed 1, plus the change shown; "at rest" is the largest
+#   weight on 2 s of digital silence, "F2BS(0)" Feat2BS's output at the neutral features):
+#     REST 1 (rest-pose anchor):         95.8 / 92.1 / 95.7 / 0.98x; 98.8/95.3, 92.8/88.5; 0.712;
+#                                         F2BS(0) 0.01, but at rest mouthPress 0.08
+#     REST 4:                            95.0 / 93.1 / 97.5 / 1.02x; 97.8/94.7, 92.0/91.3; 0.713;
+#                                         at rest 0.007; real voice silence 99.6%, corr 0.760; 7 of 8 still
+#     REST 4, a 48/96 body (model.channels / expand via --config; 0.73x the graph's time):
+#                                         95.5 / 92.6 / 94.1 / 1.01x; 98.4/93.3, 92.6/91.8; 0.696;
+#                                         F2BS(0) 0.004 but at rest mouthPress 0.09 (its gate leaks 0.04)
+#     REST 4, OPEN 3, STILL 40:          94.3 / 94.7 / 98.0 / 0.96x; 97.3/95.8, 91.2/93.5; 0.720;
+#                                         real voice silence 99.9%, corr 0.780; at rest jawOpen 0.11
+#                                         (gate leak again: F2BS(0) is 0.003)
+#   (the rest anchor holds Feat2BS(0) at rest, but Feat2BS is steep near it, and a gate that
+#   leaks a few percent in silence still moves the mouth: hence model.gate_weights)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -307,6 +323,7 @@ FOCUS=${FOCUS:-0}
 FOCUS_RADIUS=${FOCUS_RADIUS:-8}
 REST=${REST:-0}
 FOCUS_ROUNDED=${FOCUS_ROUNDED:-0}
+GATE_WEIGHTS=${GATE_WEIGHTS:-0}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -339,6 +356,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
         --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --rest-weight "$REST" --no-progress "${resume[@]}")
     if [[ "$FOCUS_ROUNDED" == 1 ]]; then cmd+=(--focus-rounded); fi
+    if [[ "$GATE_WEIGHTS" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
