@@ -24,6 +24,7 @@
 #   within FOCUS_RADIUS 10 ms frames of one; 0 = off), LOW_FOCUS the same for the low-latency variant;
 #   FOCUS_ROUNDED=1 (also every rounded-vowel frame in the focus term), GATE_WEIGHTS=1 (the output
 #   weights times the speech gate too: rest is exact when the gate closes),
+#   START (stream-start rest term: a fresh stream of silence / quiet noise pulled to rest; 0 = off),
 #   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off, both variants);
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
@@ -324,6 +325,7 @@ FOCUS_RADIUS=${FOCUS_RADIUS:-8}
 REST=${REST:-0}
 FOCUS_ROUNDED=${FOCUS_ROUNDED:-0}
 GATE_WEIGHTS=${GATE_WEIGHTS:-0}
+START=${START:-0}
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -354,7 +356,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --smooth-sigma "$sig" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON"
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
-        --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --rest-weight "$REST" --no-progress "${resume[@]}")
+        --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --rest-weight "$REST" --start-weight "$START" --no-progress "${resume[@]}")
     if [[ "$FOCUS_ROUNDED" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ "$GATE_WEIGHTS" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi

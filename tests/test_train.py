@@ -320,6 +320,29 @@ def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_re
         T.TrainConfig(data="d", out="o", rest_weight=-1).validate()
 
 
+def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    x = T.silence_inputs()
+    assert x.shape == (4, 19200) and not x[0].any()
+    rms_db = 20 * np.log10(np.sqrt((x[1:].astype(np.float64) ** 2).mean(axis=1)))
+    assert np.allclose(rms_db, [-40, -55, -70], atol=0.2)
+    data = load_teacher_data(train_teacher_set)
+    off = _cfg(train_teacher_set, "unused")
+    on = _cfg(train_teacher_set, "unused", start_weight=2.0)
+    model = Student(T.student_config(data, off)).eval()
+    b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    with torch.no_grad():
+        base = float(T._losses(model, b, off, None)[0])
+        scored = float(T._losses(model, b, on, None)[0])
+        w = model(torch.from_numpy(x))[1].numpy()
+    expect = 2.0 * off.recon_weight * float((w.astype(np.float64) ** 2).sum(-1).mean())
+    assert expect > 1.0  # an untrained Feat2BS sits near 0.5 on every shape
+    assert scored - base == pytest.approx(expect, rel=1e-4)
+    with pytest.raises(T.TrainError, match="start_weight"):
+        T.TrainConfig(data="d", out="o", start_weight=-0.5).validate()
+
+
 def test_seal_cue_matches_rig_gap():
     rig = T.load_rig_for("facecap")
     if rig is None:
@@ -588,10 +611,11 @@ def test_focus_options_reach_the_config(tmp_path):
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
     args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--focus-weight", "3",
-                         "--focus-radius", "6", "--rest-weight", "2.5", "--focus-rounded"])
+                         "--focus-radius", "6", "--rest-weight", "2.5", "--focus-rounded",
+                         "--start-weight", "7"])
     cfg = cli_train.resolve_config(args)
     assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6 and cfg.rest_weight == 2.5
-    assert cfg.focus_rounded
+    assert cfg.focus_rounded and cfg.start_weight == 7.0
     gw = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--speech-gate",
                                                 "--gate-weights"]))
     assert gw.model["gate_weights"] and gw.model["speech_gate"]

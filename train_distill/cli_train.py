@@ -23,7 +23,7 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
-            "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight", "ema_decay": "ema_decay",
+            "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight", "start_weight": "start_weight", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
@@ -91,6 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--focus-radius", type=int, metavar="FRAMES",
                         help="open vowels within this many 10 ms frames of a P/B/M are in the "
                              "focus term (default 8)")
+    parser.add_argument("--start-weight", type=float,
+                        help="weight of a stream-start rest term: a fresh stream of silence or quiet "
+                             "noise is pulled to the rest pose (times the recon weight; default 0 = off)")
     parser.add_argument("--focus-rounded", action="store_true",
                         help="also put every rounded-vowel frame (UW UH OW OY W) in the focus term")
     parser.add_argument("--rest-weight", type=float,

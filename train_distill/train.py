@@ -158,6 +158,13 @@ class TrainConfig:
     pose is no longer neutral (mouthPress ~0.11 on digital silence; see train_default.sh)."""
     focus_radius_frames: int = 8
     """Frames (10 ms) from a P/B/M frame within which an open vowel is in the focus."""
+    start_weight: float = 0.0
+    """Weight of a stream-start rest term (0 = off): ``start_weight x recon_weight x`` the
+    per-frame sum of squared weights a fresh stream (zero state) gives on 1.2 s of digital
+    silence and of quiet white noise (-40, -55 and -70 dBFS). The rest pose is all zeros.
+    Training crops are scored only after ``context_s`` of audio, so without it no loss
+    ever sees the first half second of a stream, where the runtime starts every file and
+    session: the focus runs moved the lips there (mouthPress 0.05 at 0.3 s on zeros)."""
     focus_rounded: bool = False
     """Also put every frame of a rounded phone (UW UH OW OY W) in the focus term's mask: the
     focus on P/B/M and open vowels alone lowered the held-out rounding (mouth narrowing on
@@ -294,6 +301,8 @@ class TrainConfig:
             bad(f"focus_weight must be >= 0, got {self.focus_weight}")
         if self.rest_weight < 0:
             bad(f"rest_weight must be >= 0, got {self.rest_weight}")
+        if self.start_weight < 0:
+            bad(f"start_weight must be >= 0, got {self.start_weight}")
         if not isinstance(self.focus_radius_frames, int) or not 0 <= self.focus_radius_frames <= 100:
             bad(f"focus_radius_frames must be an int in 0..100, got {self.focus_radius_frames!r}")
         if not isinstance(self.feat2bs_fit_epochs, int) or self.feat2bs_fit_epochs < 0:
@@ -595,6 +604,24 @@ def rest_pose_error(model):
     return model.decode(z, h)[1].square().mean()
 
 
+def silence_inputs(seconds: float = 1.2, seed: int = 0) -> np.ndarray:
+    """(4, samples) float32 at 16 kHz: digital silence and white noise at -40, -55 and -70 dBFS."""
+    n = int(round(seconds * SR))
+    noise = np.random.default_rng(seed).standard_normal((3, n))
+    levels = 10.0 ** (np.array([-40.0, -55.0, -70.0]) / 20.0)
+    return np.concatenate([np.zeros((1, n)), noise * levels[:, None]]).astype(np.float32)
+
+
+def stream_start_error(model):
+    """Sum over shapes of the squared weights a fresh stream gives on :func:`silence_inputs`,
+    averaged over frames (rest is all zeros; summed, not averaged, over the N shapes, since
+    a twitch of one or two mouth shapes is what must not be diluted)."""
+    import torch
+
+    weights = model(torch.from_numpy(silence_inputs()).to(model.feat_std.device))[1]
+    return weights.square().sum(-1).mean()
+
+
 def excess_jerk(student, teacher, window: int):
     """Mean over frames of relu(|d3 student| - max over ``window`` frames of |d3 teacher|).
 
@@ -668,6 +695,8 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
         total = total + cfg.focus_weight * cfg.recon_weight * lfoc
     if cfg.rest_weight > 0:
         total = total + cfg.rest_weight * cfg.recon_weight * rest_pose_error(model)
+    if cfg.start_weight > 0:
+        total = total + cfg.start_weight * cfg.recon_weight * stream_start_error(model)
     if use_phones:
         logp = torch.log_softmax(phone_head(out[3][:, :, ctx:]), dim=1)  # (B, P, n)
         target = torch.from_numpy(batch.phones).transpose(1, 2)
