@@ -25,8 +25,9 @@
 #   FOCUS_ROUNDED=1 (also every rounded-vowel frame in the focus term), GATE_WEIGHTS=1 (the output
 #   weights times the speech gate too: rest is exact when the gate closes),
 #   START (stream-start rest term: a fresh stream of silence / quiet noise pulled to rest; 0 = off),
-#   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off, both variants);
-#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE the same for the low-latency variant. The defaults
+#   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off);
+#   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE, LOW_OPEN,
+#   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
 #   wider feature FIR): the default one (round 21, 50 ms, seed 1, PHONE 0.3, SMOOTH_SIGMA 2
 #   SMOOTH_HW 4) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
@@ -337,6 +338,12 @@ LOW_SMOOTH_W_SIGMA=${LOW_SMOOTH_W_SIGMA:-0}
 LOW_SMOOTH_W_HW=${LOW_SMOOTH_W_HW:-0}
 LOW_PHONE=${LOW_PHONE:-0}
 LOW_FOCUS=${LOW_FOCUS:-0}
+LOW_OPEN=${LOW_OPEN:-2}
+LOW_FOCUS_RADIUS=${LOW_FOCUS_RADIUS:-8}
+LOW_REST=${LOW_REST:-0}
+LOW_START=${LOW_START:-0}
+LOW_GATE_WEIGHTS=${LOW_GATE_WEIGHTS:-0}
+LOW_FOCUS_ROUNDED=${LOW_FOCUS_ROUNDED:-0}
 LOW_SEED=${LOW_SEED:-1}
 LOW_SMOOTH_SIGMA=${LOW_SMOOTH_SIGMA:-1.5}  # round 9's feature FIR
 LOW_SMOOTH_HW=${LOW_SMOOTH_HW:-3}
@@ -346,19 +353,20 @@ MODELS="$ROOT/anytalk_rt/models"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS"
 
-train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma half_width focus
+train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma
+                  # half_width focus open focus_radius rest start gate_weights(0|1) focus_rounded(0|1)
     local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
-    local focus=${13} resume=()
+    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
         --gap-asym "$GAP_ASYM" --vel-weight "$VEL"
         --smooth-sigma "$sig" --smooth-half-width "$hw" --smooth-on "$SMOOTH_ON"
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
-        --speech-gate --gate-weight "$GATE" --open-weight "$OPEN" --jerk-weight "$jerk" --still-weight "$still"
-        --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$FOCUS_RADIUS" --rest-weight "$REST" --start-weight "$START" --no-progress "${resume[@]}")
-    if [[ "$FOCUS_ROUNDED" == 1 ]]; then cmd+=(--focus-rounded); fi
-    if [[ "$GATE_WEIGHTS" == 1 ]]; then cmd+=(--gate-weights); fi
+        --speech-gate --gate-weight "$GATE" --open-weight "$open" --jerk-weight "$jerk" --still-weight "$still"
+        --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$fradius" --rest-weight "$rest" --start-weight "$start" --no-progress "${resume[@]}")
+    if [[ "$frounded" == 1 ]]; then cmd+=(--focus-rounded); fi
+    if [[ "$gweights" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
     "${cmd[@]}" > "$RUNS/$name.log" 2>&1
 }
@@ -371,10 +379,12 @@ variants=(default lowlatency)
 run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
-            "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS"
+            "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS" "$OPEN" "$FOCUS_RADIUS" "$REST" "$START" \
+            "$GATE_WEIGHTS" "$FOCUS_ROUNDED"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
-            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS"
+            "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS" \
+            "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED"
     fi
 }
 
