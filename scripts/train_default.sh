@@ -291,6 +291,21 @@
 #                                         (gate leak again: F2BS(0) is 0.003)
 #   (the rest anchor holds Feat2BS(0) at rest, but Feat2BS is steep near it, and a gate that
 #   leaks a few percent in silence still moves the mouth: hence model.gate_weights)
+#     REST 4, OPEN 3, STILL 40, GATE_WEIGHTS 1: 93.3 / 94.2 / 98.4 / 1.03x; 96.1/95.2, 90.4/93.0; 0.733;
+#                                         at rest 0.000 on 2 s of digital silence; rounding narrowing
+#                                         3.2% (round 21: 7.2%, the teacher 14.8%); real voice corr 0.840
+#                                         but silence 92.3%: a fresh stream moves the lips at 0.3-0.4 s
+#                                         (mouthPress 0.05 on zeros), where round 21 stays at 0.00.
+#                                         Training crops are scored only after 0.5 s of context, so no
+#                                         loss sees a stream's first half second
+#     the same with FOCUS_ROUNDED 1:     19.5 / 97.2 / 97.5 / 0.82x (rounding 7.8%, but P/B/M closure collapses)
+#     the same as the GATE_WEIGHTS run with START 5 (stream-start rest term):
+#                                         94.1 / 74.9 / 99.1 / 1.68x; corr 0.669 (far too strong: opening lost);
+#                                         with SEAL 9 too: 94.5 / 68.5 / 96.8 / 1.75x
+#   (not shipped: round 21 stays the default. The GATE_WEIGHTS run is the nearest to the four
+#   targets (opening +5.9 over round 21 at equal closure, silence and jerk), but its start
+#   transient would fail silence on every file and session start, and its lip-gap correlation
+#   and rounding are lower. START between 0.5 and 1 is the next thing to try)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
