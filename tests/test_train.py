@@ -335,7 +335,7 @@ def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
     with torch.no_grad():
         base = float(T._losses(model, b, off, None)[0])
         scored = float(T._losses(model, b, on, None)[0])
-        w = model(torch.from_numpy(x))[1].numpy()
+        w = model(torch.from_numpy(x.copy()))[1].numpy()
     expect = 2.0 * off.recon_weight * float((w.astype(np.float64) ** 2).sum(-1).mean())
     assert expect > 1.0  # an untrained Feat2BS sits near 0.5 on every shape
     assert scored - base == pytest.approx(expect, rel=1e-4)

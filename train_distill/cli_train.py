@@ -23,7 +23,8 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_weight": "jerk_weight", "still_weight": "still_weight", "jerk_mode": "jerk_mode",
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
-            "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight", "start_weight": "start_weight", "ema_decay": "ema_decay",
+            "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight",
+            "start_weight": "start_weight", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 

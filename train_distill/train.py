@@ -21,6 +21,7 @@ Run directory: ``config.json`` (resolved train + student + augmentation config, 
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -164,11 +165,15 @@ class TrainConfig:
     silence and of quiet white noise (-40, -55 and -70 dBFS). The rest pose is all zeros.
     Training crops are scored only after ``context_s`` of audio, so without it no loss
     ever sees the first half second of a stream, where the runtime starts every file and
-    session: the focus runs moved the lips there (mouthPress 0.05 at 0.3 s on zeros)."""
+    session: the focus runs moved the lips there (mouthPress 0.05 at 0.3 s on zeros).
+    Measured at 5 (on the gate_weights recipe in train_default.sh): still on 99.1% of the
+    silent frames, but opening fell from 94.2% to 74.9% and jerk rose to 1.68x: far too
+    strong; smaller weights are untested."""
     focus_rounded: bool = False
     """Also put every frame of a rounded phone (UW UH OW OY W) in the focus term's mask: the
     focus on P/B/M and open vowels alone lowered the held-out rounding (mouth narrowing on
-    rounded vowels) from 7.2% to 4.5% (the teacher's: 14.8%)."""
+    rounded vowels) from 7.2% to 4.5% (the teacher's: 14.8%). Measured once with it on:
+    rounding back to 7.8%, but P/B/M closure collapsed to 19.5%."""
     rest_weight: float = 0.0
     """Weight of a rest-pose anchor (0 = off): ``rest_weight x recon_weight x`` the mean
     square of Feat2BS's weights at the neutral features (``z = 0``, where the speech gate
@@ -604,12 +609,16 @@ def rest_pose_error(model):
     return model.decode(z, h)[1].square().mean()
 
 
+@functools.lru_cache(maxsize=1)
 def silence_inputs(seconds: float = 1.2, seed: int = 0) -> np.ndarray:
-    """(4, samples) float32 at 16 kHz: digital silence and white noise at -40, -55 and -70 dBFS."""
+    """(4, samples) float32 at 16 kHz: digital silence and white noise at -40, -55 and -70 dBFS
+    (made once: read-only)."""
     n = int(round(seconds * SR))
     noise = np.random.default_rng(seed).standard_normal((3, n))
     levels = 10.0 ** (np.array([-40.0, -55.0, -70.0]) / 20.0)
-    return np.concatenate([np.zeros((1, n)), noise * levels[:, None]]).astype(np.float32)
+    out = np.concatenate([np.zeros((1, n)), noise * levels[:, None]]).astype(np.float32)
+    out.flags.writeable = False
+    return out
 
 
 def stream_start_error(model):
@@ -618,7 +627,7 @@ def stream_start_error(model):
     a twitch of one or two mouth shapes is what must not be diluted)."""
     import torch
 
-    weights = model(torch.from_numpy(silence_inputs()).to(model.feat_std.device))[1]
+    weights = model(torch.from_numpy(silence_inputs().copy()).to(model.feat_std.device))[1]
     return weights.square().sum(-1).mean()
 
 
