@@ -300,12 +300,15 @@
 #                                         loss sees a stream's first half second
 #     the same with FOCUS_ROUNDED 1:     19.5 / 97.2 / 97.5 / 0.82x (rounding 7.8%, but P/B/M closure collapses)
 #     the same as the GATE_WEIGHTS run with START 5 (stream-start rest term):
-#                                         94.1 / 74.9 / 99.1 / 1.68x; corr 0.669 (far too strong: opening lost);
-#                                         with SEAL 9 too: 94.5 / 68.5 / 96.8 / 1.75x
+#                                         94.1 / 74.9 / 99.1 / 1.68x; corr 0.669; with SEAL 9 too: 94.5 / 68.5 /
+#                                         96.8 / 1.75x; START 0.5: 91.5 / 71.3 / 99.4 / 1.81x. All three were
+#                                         trained while the silence pass ran BatchNorm in training mode
+#                                         (its statistics leaked into the running ones): fixed since, the
+#                                         term itself unmeasured
 #   (not shipped: round 21 stays the default. The GATE_WEIGHTS run is the nearest to the four
 #   targets (opening +5.9 over round 21 at equal closure, silence and jerk), but its start
 #   transient would fail silence on every file and session start, and its lip-gap correlation
-#   and rounding are lower. START between 0.5 and 1 is the next thing to try)
+#   and rounding are lower. START with the BatchNorm fix is the next thing to try)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;

@@ -341,6 +341,17 @@ def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
     assert scored - base == pytest.approx(expect, rel=1e-4)
     with pytest.raises(T.TrainError, match="start_weight"):
         T.TrainConfig(data="d", out="o", start_weight=-0.5).validate()
+    # in training mode the silence pass neither uses nor updates BatchNorm's batch statistics
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k or "num_batches" in k}
+    err = T.stream_start_error(model)
+    err.backward()
+    after = model.state_dict()
+    assert all(torch.equal(v, after[k]) for k, v in before.items())
+    assert model.blocks[0].bn.training and model.feat2bs[0].weight.grad is not None
+    model.eval()
+    with torch.no_grad():
+        assert float(T.stream_start_error(model)) == pytest.approx(float(err), rel=1e-5)
 
 
 def test_seal_cue_matches_rig_gap():

@@ -166,9 +166,9 @@ class TrainConfig:
     Training crops are scored only after ``context_s`` of audio, so without it no loss
     ever sees the first half second of a stream, where the runtime starts every file and
     session: the focus runs moved the lips there (mouthPress 0.05 at 0.3 s on zeros).
-    Measured at 5 (on the gate_weights recipe in train_default.sh): still on 99.1% of the
-    silent frames, but opening fell from 94.2% to 74.9% and jerk rose to 1.68x: far too
-    strong; smaller weights are untested."""
+    Runs at 5 and 0.5 lost opening (75%, 71%) and jerk (1.7-1.8x), but they were trained
+    before this pass kept BatchNorm in eval mode (see :func:`stream_start_error`), so the
+    term itself is unmeasured."""
     focus_rounded: bool = False
     """Also put every frame of a rounded phone (UW UH OW OY W) in the focus term's mask: the
     focus on P/B/M and open vowels alone lowered the held-out rounding (mouth narrowing on
@@ -627,7 +627,17 @@ def stream_start_error(model):
     a twitch of one or two mouth shapes is what must not be diluted)."""
     import torch
 
-    weights = model(torch.from_numpy(silence_inputs().copy()).to(model.feat_std.device))[1]
+    # BatchNorm in eval mode for this pass: batch statistics of four silent clips would
+    # both normalise them unlike any real batch and leak into the running statistics the
+    # exported graph uses (the START runs in train_default.sh were trained so: opening 71-75%).
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.training]
+    for m in norms:
+        m.eval()
+    try:
+        weights = model(torch.from_numpy(silence_inputs().copy()).to(model.feat_std.device))[1]
+    finally:
+        for m in norms:
+            m.train()
     return weights.square().sum(-1).mean()
 
 
