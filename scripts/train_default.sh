@@ -309,6 +309,31 @@
 #   targets (opening +5.9 over round 21 at equal closure, silence and jerk), but its start
 #   transient would fail silence on every file and session start, and its lip-gap correlation
 #   and rounding are lower. START with the BatchNorm fix is the next thing to try)
+#   Session 15 (the GATE_WEIGHTS run's recipe with START fixed, plus the change shown; real voice
+#   = scripts/eval_real_voice.sh: silence on the 8 clips, lip-gap corr, inputs without speech still):
+#     START 0.5:                         94.2 / 93.8 / 98.3 / 1.08x; 96.9/93.9, 91.4/93.7; 0.725; real voice
+#                                         99.0%, corr 0.836, 8 of 8 still (the start transient is gone)
+#     START 1:                           95.5 / 94.3 / 97.3 / 1.10x; 97.7/95.0, 93.2/93.5; 0.732; real voice
+#                                         99.8%, corr 0.830, 8 of 8 still
+#   (jerk rises with the term's weight, lip-gap jerk 5479 -> 5743 -> 5826 widths/s^3 for START 0,
+#   0.5, 1; the weights' jerk 1121 -> 1337 -> 1482 units/s^3)
+#     START 0.5, JERK 9:                 94.0 / 93.9 / 97.6 / 1.02x; 96.3/95.3, 91.6/92.3; 0.734; real voice
+#                                         99.9%, corr 0.833, 8 of 8 still; rounding narrowing 3.1%
+#   Narrower and cheaper graphs (CONFIG, model overrides; time of the ONNX graph relative to the
+#   64/128 body's, offline, one thread; same recipe with START 0.5):
+#     40/80 body, 64 mels up to 6 kHz (0.65x): 90.3 / 91.9 / 97.2 / 0.97x; 92.0/93.4, 88.6/90.2; 0.732
+#     the same with n_fft 240 (0.60x):   90.0 / 91.6 / 98.0 / 0.98x; 92.0/94.5, 88.0/88.3; 0.728
+#     48/96, n_fft 240, 64 mels to 6 kHz (0.70x; bench student: rtf_onnx 1903 against 1424):
+#                                         92.0 / 91.7 / 96.2 / 0.95x; 94.3/94.2, 89.6/89.0; 0.728; real voice
+#                                         95.8%, corr 0.845
+#       the same with STILL 30:          89.9 / 93.9 / 94.5 / 0.93x; 92.6/95.8, 87.2/91.8; 0.734
+#       the same with JERK 3:            91.8 / 93.7 / 97.2 / 1.08x
+#   (the narrow bodies lose 2-4 points of closure to the 64/128 one and are smoother; a graph
+#   fast enough for rtf_onnx >= 2000 with margin, 0.60x, loses the most)
+#   (not shipped: round 21 stays the default. START 0.5 + JERK 9 is the nearest yet: +0.9 closure
+#   and +5.6 opening over round 21 at equal jerk, no start transient, but silence 97.6% (round 21
+#   98.1%, the target 98%), lip-gap correlation 0.734 against 0.767 (real voice 0.833 against
+#   0.855) and rounding narrowing 3.1% against 7.2%: a trade, not an improvement everywhere)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -345,6 +370,7 @@ REST=${REST:-0}
 FOCUS_ROUNDED=${FOCUS_ROUNDED:-0}
 GATE_WEIGHTS=${GATE_WEIGHTS:-0}
 START=${START:-0}
+CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
 # opening 74%), so a default recipe with the weight FIR needs another one here.
@@ -360,6 +386,7 @@ LOW_OPEN=${LOW_OPEN:-2}
 LOW_FOCUS_RADIUS=${LOW_FOCUS_RADIUS:-8}
 LOW_REST=${LOW_REST:-0}
 LOW_START=${LOW_START:-0}
+LOW_CONFIG=${LOW_CONFIG:-}
 LOW_GATE_WEIGHTS=${LOW_GATE_WEIGHTS:-0}
 LOW_FOCUS_ROUNDED=${LOW_FOCUS_ROUNDED:-0}
 LOW_SEED=${LOW_SEED:-1}
@@ -373,8 +400,9 @@ mkdir -p "$RUNS"
 
 train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma
                   # half_width focus open focus_radius rest start gate_weights(0|1) focus_rounded(0|1)
+                  # config_json (may be empty)
     local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
-    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} resume=()
+    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -383,6 +411,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
         --smooth-weights-sigma "$wsig" --smooth-weights-half-width "$whw" --jerk-mode "$jmode"
         --speech-gate --gate-weight "$GATE" --open-weight "$open" --jerk-weight "$jerk" --still-weight "$still"
         --phone-weight "$phone" --focus-weight "$focus" --focus-radius "$fradius" --rest-weight "$rest" --start-weight "$start" --no-progress "${resume[@]}")
+    if [[ -n "$config" ]]; then cmd+=(--config "$config"); fi
     if [[ "$frounded" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ "$gweights" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
@@ -398,11 +427,12 @@ run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
             "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS" "$OPEN" "$FOCUS_RADIUS" "$REST" "$START" \
-            "$GATE_WEIGHTS" "$FOCUS_ROUNDED"
+            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
             "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS" \
-            "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED"
+            "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED" \
+            "$LOW_CONFIG"
     fi
 }
 
