@@ -319,6 +319,11 @@
 #   0.5, 1; the weights' jerk 1121 -> 1337 -> 1482 units/s^3)
 #     START 0.5, JERK 9:                 94.0 / 93.9 / 97.6 / 1.02x; 96.3/95.3, 91.6/92.3; 0.734; real voice
 #                                         99.9%, corr 0.833, 8 of 8 still; rounding narrowing 3.1%
+#     START 0.5, JERK 9, STILL 50:       95.4 / 94.7 / 97.6 / 0.98x; 98.4/95.3, 92.2/94.0; 0.734; rounding 3.7%
+#                                         (closure past 95 for the first time with opening near it; silence
+#                                         is still short, real voice unmeasured)
+#     START 0.5, JERK 9, seed 2:         92.7 / 93.9 / 97.4 / 0.95x; 97.1/94.7, 88.2/93.0; 0.725; rounding 4.5%
+#                                         (seed 1 -> 2 moves closure 1.3 points: single runs differ by that much)
 #   Narrower and cheaper graphs (CONFIG, model overrides; time of the ONNX graph relative to the
 #   64/128 body's, offline, one thread; same recipe with START 0.5):
 #     40/80 body, 64 mels up to 6 kHz (0.65x): 90.3 / 91.9 / 97.2 / 0.97x; 92.0/93.4, 88.6/90.2; 0.732
