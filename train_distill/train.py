@@ -166,9 +166,10 @@ class TrainConfig:
     Training crops are scored only after ``context_s`` of audio, so without it no loss
     ever sees the first half second of a stream, where the runtime starts every file and
     session: the focus runs moved the lips there (mouthPress 0.05 at 0.3 s on zeros).
-    Runs at 5 and 0.5 lost opening (75%, 71%) and jerk (1.7-1.8x), but they were trained
-    before this pass kept BatchNorm in eval mode (see :func:`stream_start_error`), so the
-    term itself is unmeasured."""
+    Measured with BatchNorm in eval mode for this pass (see :func:`stream_start_error`):
+    0.5 and 1 remove the start transient (real-voice silence 99.0% / 99.8%) but raise the
+    held-out jerk with the weight (1.03x -> 1.08x -> 1.10x); a jerk weight of 9 brings it
+    back to 1.02x (train_default.sh, session 15)."""
     focus_rounded: bool = False
     """Also put every frame of a rounded phone (UW UH OW OY W) in the focus term's mask: the
     focus on P/B/M and open vowels alone lowered the held-out rounding (mouth narrowing on
