@@ -477,6 +477,46 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
 
 
+def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(train_teacher_set):
+    """The settling term adds settle_weight x the mean, over at-rest frames, of how far the
+    fastest shape's step exceeds settle_speed (units/s at 100 Hz); a high enough speed
+    charges nothing."""
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    plain = T.TrainConfig(data="x", out="y")
+    scfg = T.student_config(data, plain)
+    torch.manual_seed(0)
+    model = Student(scfg).eval()
+    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    on = T.TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=0.3)
+    never = T.TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=1e6)
+    with torch.no_grad():
+        base = float(T._losses(model, batch, plain, None)[0])
+        scored = float(T._losses(model, batch, on, None)[0])
+        free = float(T._losses(model, batch, never, None)[0])
+        pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
+    rest = 1.0 - T.gate_target(batch.feat, plain.gate_rest_eps, plain.gate_dilate)[:, 1:]
+    step = np.abs(np.diff(pw.numpy().astype(np.float64), axis=1)).max(-1)
+    over = np.maximum(step - 0.3 / 100.0, 0.0)
+    expect = 50.0 * float((over * rest).sum() / max(rest.sum(), 1.0))
+    assert rest.sum() > 0 and expect > 0
+    assert scored - base == pytest.approx(expect, rel=1e-3)
+    assert free == pytest.approx(base, rel=1e-6)
+    for bad in ({"settle_weight": -1.0}, {"settle_speed": -0.1}):
+        with pytest.raises(T.TrainError, match="settle_"):
+            T.TrainConfig(data="x", out="y", **bad).validate()
+    import argparse
+
+    from anytalk_rt.train_distill import cli_train
+
+    p = argparse.ArgumentParser()
+    cli_train.add_arguments(p)
+    cfg = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", "r", "--settle-weight", "200",
+                                                 "--settle-speed", "0.25"]))
+    assert cfg.settle_weight == 200.0 and cfg.settle_speed == 0.25
+
+
 def test_cli_smoothing_options_reach_the_student_config(tmp_path):
     import argparse
 

@@ -24,7 +24,7 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
             "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight",
-            "start_weight": "start_weight", "ema_decay": "ema_decay",
+            "start_weight": "start_weight", "settle_weight": "settle_weight", "settle_speed": "settle_speed", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
@@ -62,6 +62,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="odd window over which the teacher's jerk is max-pooled in excess mode (default 5)")
     parser.add_argument("--still-weight", type=float,
                         help="weight of the stillness cue where the teacher's mouth is at rest (default 0)")
+    parser.add_argument("--settle-weight", type=float,
+                        help="weight of the settling hinge: at-rest frames whose fastest shape moves faster "
+                             "than --settle-speed (default 0)")
+    parser.add_argument("--settle-speed", type=float, metavar="UNITS_PER_S",
+                        help="speed above which --settle-weight charges a rest frame (default 0.3; "
+                             "the silence check allows 0.5)")
     parser.add_argument("--smooth-sigma", type=float, metavar="FRAMES",
                         help="student's fixed causal smoothing, Gaussian sigma in 10 ms frames "
                              "(default 1.0; 0 = off)")

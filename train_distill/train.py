@@ -127,6 +127,16 @@ class TrainConfig:
     from any motion), the student's frame-to-frame weight change (L1, summed over
     shapes) is penalised, so it settles when the teacher does instead of drifting
     through the audio tail after the last phone."""
+    settle_weight: float = 0.0
+    """Weight of a settling hinge (0 = off): in the same at-rest frames as ``still_weight``,
+    the amount by which the student's fastest-moving shape exceeds ``settle_speed`` is
+    penalised (L1, per frame). The L1 stillness cue pushes every small motion alike; the
+    held-out silence misses are all one kind — the jaw or mouthPress still moving faster
+    than the metric's 0.5 units/s 50-100 ms after the last phone — and this term spends its
+    gradient on exactly those frames."""
+    settle_speed: float = 0.3
+    """Speed (weight units per second) above which ``settle_weight`` charges a rest frame;
+    below the silence check's 0.5 units/s so a model trained to it passes with a margin."""
     vel_weight: float = 0.0
     """Weight of a velocity term: ``norm`` of the frame-to-frame change of the weights
     vs the teacher's (in L_recon units, scaled by recon_weight; 0 = off). Damps jitter."""
@@ -291,6 +301,10 @@ class TrainConfig:
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
         if self.still_weight < 0:
             bad(f"still_weight must be >= 0, got {self.still_weight}")
+        if self.settle_weight < 0:
+            bad(f"settle_weight must be >= 0, got {self.settle_weight}")
+        if not self.settle_speed >= 0:
+            bad(f"settle_speed must be >= 0 (units/s), got {self.settle_speed}")
         if self.jerk_weight < 0:
             bad(f"jerk_weight must be >= 0, got {self.jerk_weight}")
         if self.jerk_mode not in ("absolute", "excess"):
@@ -694,11 +708,17 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
             j_w = pw.diff(n=3, dim=1).abs().mean()
         total = total + cfg.jerk_weight * (j_gap + j_w)
     target = None
-    if cfg.still_weight > 0:
+    if cfg.still_weight > 0 or cfg.settle_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
         rest = 1.0 - target[:, 1:]
-        speed = (pw[:, 1:] - pw[:, :-1]).abs().sum(-1)
-        total = total + cfg.still_weight * (speed * rest).sum() / rest.sum().clamp_min(1.0)
+        step = (pw[:, 1:] - pw[:, :-1]).abs()
+        if cfg.still_weight > 0:
+            total = total + cfg.still_weight * (step.sum(-1) * rest).sum() / rest.sum().clamp_min(1.0)
+        if cfg.settle_weight > 0:
+            # Per-frame threshold: settle_speed units/s at the model's output rate.
+            limit = cfg.settle_speed * model.cfg.hop / SR
+            over = torch.relu(step.amax(-1) - limit)
+            total = total + cfg.settle_weight * (over * rest).sum() / rest.sum().clamp_min(1.0)
     if gl is not None and cfg.gate_weight > 0:
         if target is None:
             target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
