@@ -477,6 +477,47 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
 
 
+def test_vowel_middle_mask_marks_the_middle_of_long_enough_open_vowels():
+    P = len(PHONE_CLASSES)
+    track = ["sil"] * 3 + ["P"] * 4 + ["AH"] * 7 + ["Z"] * 3 + ["AA"] * 4 + ["IY"] * 6 + ["AO"] * 5
+    ph = np.zeros((1, len(track), P), np.float32)
+    for t, p in enumerate(track):
+        ph[0, t, PHONE_CLASSES.index(p)] = 1.0
+    m = T.vowel_middle_mask(ph)
+    # AH at 7..13 (middle 10), AA only 4 frames (skipped), IY not open, AO at 27..31 (middle 29)
+    assert np.flatnonzero(m[0]).tolist() == [9, 10, 11, 28, 29, 30]
+
+
+def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
+    rig = T.load_rig_for(data.rig_id)
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    seal = T.SealCue(rig, data.shape_names)
+    plain = T.TrainConfig(data="x", out="y")
+    on = T.TrainConfig(data="x", out="y", vowel_open_weight=10.0, vowel_open_target=0.32)
+    scfg = T.student_config(data, plain)
+    torch.manual_seed(0)
+    model = Student(scfg).eval()
+    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(8, np.random.default_rng(0))
+    m = T.vowel_middle_mask(batch.phones)
+    assert m.sum() > 0
+    with torch.no_grad():
+        base = float(T._losses(model, batch, plain, seal)[0])
+        scored = float(T._losses(model, batch, on, seal)[0])
+        pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
+        gs = seal.gap(pw).numpy()
+        gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
+    expect = 10.0 * float((np.maximum(np.minimum(gt, 0.32) - gs, 0) * m).sum() / m.sum())
+    assert expect > 0.1  # an untrained student sits far from the teacher's open vowels
+    assert scored - base == pytest.approx(expect, rel=1e-3, abs=1e-6)
+    for bad in ({"vowel_open_weight": -1.0}, {"vowel_open_target": 1.5}):
+        with pytest.raises(T.TrainError, match="vowel_open"):
+            T.TrainConfig(data="x", out="y", **bad).validate()
+
+
 def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(train_teacher_set):
     """The settling term adds settle_weight x the mean, over at-rest frames, of how far the
     fastest shape's step exceeds settle_speed (units/s at 100 Hz); a high enough speed

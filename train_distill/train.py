@@ -127,6 +127,16 @@ class TrainConfig:
     from any motion), the student's frame-to-frame weight change (L1, summed over
     shapes) is penalised, so it settles when the teacher does instead of drifting
     through the audio tail after the last phone."""
+    vowel_open_weight: float = 0.0
+    """Weight of a vowel-opening hinge (0 = off; needs the set's rig): at the middle frames
+    (+-1) of every open vowel (AA AE AH AO) at least 50 ms long — where the opening check
+    looks — the student is charged ``relu(min(vowel_open_target, teacher gap) - gap)``
+    (jaw-gap units, L1). The opening cue above only acts where the teacher is past
+    ``open_min`` (0.3); most held-out opening misses are 50-80 ms vowels next to a P/B/M
+    whose teacher gap is 0.25-0.35 and which the student opens to ~0.2."""
+    vowel_open_target: float = 0.32
+    """Gap (jaw-gap units) the vowel-opening hinge asks for, capped by the teacher's own gap;
+    above the check's 0.25 for a margin."""
     settle_weight: float = 0.0
     """Weight of a settling hinge (0 = off): in the same at-rest frames as ``still_weight``,
     the amount by which the student's fastest-moving shape exceeds ``settle_speed`` is
@@ -301,6 +311,9 @@ class TrainConfig:
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
         if self.still_weight < 0:
             bad(f"still_weight must be >= 0, got {self.still_weight}")
+        if self.vowel_open_weight < 0 or not 0 < self.vowel_open_target < 1:
+            bad("vowel_open_weight must be >= 0 and vowel_open_target in (0, 1) "
+                f"(got {self.vowel_open_weight}, {self.vowel_open_target})")
         if self.settle_weight < 0:
             bad(f"settle_weight must be >= 0, got {self.settle_weight}")
         if not self.settle_speed >= 0:
@@ -615,6 +628,29 @@ def focus_mask(phones: np.ndarray, radius: int, rounded: bool = False) -> np.nda
     return mask.astype(np.float32)
 
 
+def vowel_middle_mask(phones: np.ndarray, min_frames: int = 5, half: int = 1) -> np.ndarray:
+    """(B, F, P) phone tracks -> (B, F) float 0/1: the middle frame +-``half`` of every run of
+    one open vowel (AA AE AH AO) at least ``min_frames`` long (runs cut by the crop's edges
+    included: their middle is a guess, but the vowel is open there too)."""
+    from .dataset import PHONE_CLASSES
+    from .metrics import OPEN_VOWELS
+
+    open_ids = np.array([i for i, p in enumerate(PHONE_CLASSES) if p in OPEN_VOWELS])
+    cls = np.where(phones.max(-1) > 0.5, phones.argmax(-1), -1)
+    mask = np.zeros(cls.shape, np.float32)
+    n = cls.shape[1]
+    for b in range(cls.shape[0]):
+        row = cls[b]
+        edges = np.flatnonzero(np.diff(row)) + 1
+        starts = np.concatenate([[0], edges])
+        ends = np.concatenate([edges, [n]])
+        for a, e in zip(starts, ends):
+            if e - a >= min_frames and np.isin(row[a], open_ids):
+                m = (a + e - 1) // 2
+                mask[b, max(0, m - half):min(n, m + half + 1)] = 1.0
+    return mask
+
+
 def rest_pose_error(model):
     """Mean square of Feat2BS's weights at the neutral features ``z = 0`` (rest is all zeros)."""
     import torch
@@ -707,6 +743,11 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
             j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
             j_w = pw.diff(n=3, dim=1).abs().mean()
         total = total + cfg.jerk_weight * (j_gap + j_w)
+    if seal is not None and cfg.vowel_open_weight > 0 and batch.phones is not None:
+        m = torch.from_numpy(vowel_middle_mask(batch.phones))
+        want = torch.clamp(seal.gap(tw), max=cfg.vowel_open_target)
+        short = torch.relu(want - seal.gap(pw))
+        total = total + cfg.vowel_open_weight * (short * m).sum() / m.sum().clamp_min(1.0)
     target = None
     if cfg.still_weight > 0 or cfg.settle_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
@@ -783,7 +824,8 @@ def train(config: TrainConfig, resume: bool = False,
     _seed_all(config.seed)
     aug_cfg = AugmentConfig.from_dict(config.augment)
     data = load_teacher_data(config.data, audio_dtype=config.audio_dtype, progress=config.progress,
-                             max_clips=config.max_clips, phone_tracks=config.phone_weight > 0 or config.focus_weight > 0)
+                             max_clips=config.max_clips, phone_tracks=(config.phone_weight > 0 or config.focus_weight > 0
+                                           or config.vowel_open_weight > 0))
     if not data.val:
         print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
     if config.soft_targets:
@@ -798,7 +840,7 @@ def train(config: TrainConfig, resume: bool = False,
     scfg = student_config(data, config)
     model = Student(scfg)
     rig = load_rig_for(data.rig_id)
-    needs_rig = (config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0
+    needs_rig = (config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0 or config.vowel_open_weight > 0
                  or config.jerk_weight > 0)
     seal = SealCue(rig, data.shape_names) if (needs_rig and rig is not None) else None
     if needs_rig and rig is None:
