@@ -477,6 +477,18 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
         T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
 
 
+def test_silence_check_mask_keeps_long_silences_less_their_margins():
+    P = len(PHONE_CLASSES)
+    track = ["sil"] * 25 + ["AH"] * 5 + ["sil"] * 10 + ["M"] * 5 + [None] * 22
+    ph = np.zeros((1, len(track), P), np.float32)
+    for t, p in enumerate(track):
+        if p is not None:  # frames without a phone count as silence, as in the check
+            ph[0, t, PHONE_CLASSES.index(p)] = 1.0
+    m = T.silence_check_mask(ph)
+    # 0..24: 5..19; the 10-frame pause is too short; 45..66: 50..61
+    assert np.flatnonzero(m[0]).tolist() == list(range(5, 20)) + list(range(50, 62))
+
+
 def test_vowel_middle_mask_marks_the_middle_of_long_enough_open_vowels():
     P = len(PHONE_CLASSES)
     track = ["sil"] * 3 + ["P"] * 4 + ["AH"] * 7 + ["Z"] * 3 + ["AA"] * 4 + ["IY"] * 6 + ["AO"] * 5
@@ -524,7 +536,7 @@ def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(trai
     charges nothing."""
     from anytalk_rt.train_distill.model import Student
 
-    data = load_teacher_data(train_teacher_set)
+    data = load_teacher_data(train_teacher_set, phone_tracks=True)
     plain = T.TrainConfig(data="x", out="y")
     scfg = T.student_config(data, plain)
     torch.manual_seed(0)
@@ -538,6 +550,7 @@ def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(trai
         free = float(T._losses(model, batch, never, None)[0])
         pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
     rest = 1.0 - T.gate_target(batch.feat, plain.gate_rest_eps, plain.gate_dilate)[:, 1:]
+    rest = np.maximum(rest, T.silence_check_mask(batch.phones)[:, 1:])
     step = np.abs(np.diff(pw.numpy().astype(np.float64), axis=1)).max(-1)
     over = np.maximum(step - 0.3 / 100.0, 0.0)
     expect = 50.0 * float((over * rest).sum() / max(rest.sum(), 1.0))

@@ -138,12 +138,15 @@ class TrainConfig:
     """Gap (jaw-gap units) the vowel-opening hinge asks for, capped by the teacher's own gap;
     above the check's 0.25 for a margin."""
     settle_weight: float = 0.0
-    """Weight of a settling hinge (0 = off): in the same at-rest frames as ``still_weight``,
-    the amount by which the student's fastest-moving shape exceeds ``settle_speed`` is
-    penalised (L1, per frame). The L1 stillness cue pushes every small motion alike; the
-    held-out silence misses are all one kind — the jaw or mouthPress still moving faster
-    than the metric's 0.5 units/s 50-100 ms after the last phone — and this term spends its
-    gradient on exactly those frames."""
+    """Weight of a settling hinge (0 = off): in the at-rest frames of ``still_weight`` and in
+    the frames the silence check scores (silences of at least 200 ms, 50 ms in from speech:
+    :func:`silence_check_mask`), the amount by which the student's fastest-moving shape
+    exceeds ``settle_speed`` is penalised (L1, per frame). The L1 stillness cue pushes every
+    small motion alike, and only where the teacher's landmarks are at rest; the held-out
+    silence misses are all one kind — the jaw or mouthPress still moving faster than the
+    check's 0.5 units/s 50-100 ms after the last phone, often while the teacher's own lips
+    are still settling (so not "at rest") — and this term spends its gradient there.
+    Loads the phone tracks."""
     settle_speed: float = 0.3
     """Speed (weight units per second) above which ``settle_weight`` charges a rest frame;
     below the silence check's 0.5 units/s so a model trained to it passes with a margin."""
@@ -628,6 +631,23 @@ def focus_mask(phones: np.ndarray, radius: int, rounded: bool = False) -> np.nda
     return mask.astype(np.float32)
 
 
+def silence_check_mask(phones: np.ndarray, min_frames: int = 20, margin: int = 5) -> np.ndarray:
+    """(B, F, P) phone tracks -> (B, F) float 0/1: the frames the silence check scores —
+    runs of silence (or no phone) at least ``min_frames`` long, less ``margin`` frames at
+    each end. Unlike the check, the margin is kept at the crop's edges too, since speech may
+    lie just beyond them."""
+    sil = (phones.max(-1) <= 0.5) | (phones.argmax(-1) == 0)  # class 0 is "sil"
+    mask = np.zeros(sil.shape, np.float32)
+    n = sil.shape[1]
+    for b in range(sil.shape[0]):
+        row = sil[b].astype(np.int8)
+        d = np.diff(np.concatenate([[0], row, [0]]))
+        for a, e in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):
+            if e - a >= min_frames:
+                mask[b, a + margin:max(a + margin, e - margin)] = 1.0
+    return mask
+
+
 def vowel_middle_mask(phones: np.ndarray, min_frames: int = 5, half: int = 1) -> np.ndarray:
     """(B, F, P) phone tracks -> (B, F) float 0/1: the middle frame +-``half`` of every run of
     one open vowel (AA AE AH AO) at least ``min_frames`` long (runs cut by the crop's edges
@@ -756,10 +776,13 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
         if cfg.still_weight > 0:
             total = total + cfg.still_weight * (step.sum(-1) * rest).sum() / rest.sum().clamp_min(1.0)
         if cfg.settle_weight > 0:
+            where = rest
+            if batch.phones is not None:
+                where = torch.maximum(rest, torch.from_numpy(silence_check_mask(batch.phones))[:, 1:])
             # Per-frame threshold: settle_speed units/s at the model's output rate.
             limit = cfg.settle_speed * model.cfg.hop / SR
             over = torch.relu(step.amax(-1) - limit)
-            total = total + cfg.settle_weight * (over * rest).sum() / rest.sum().clamp_min(1.0)
+            total = total + cfg.settle_weight * (over * where).sum() / where.sum().clamp_min(1.0)
     if gl is not None and cfg.gate_weight > 0:
         if target is None:
             target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
@@ -825,7 +848,7 @@ def train(config: TrainConfig, resume: bool = False,
     aug_cfg = AugmentConfig.from_dict(config.augment)
     data = load_teacher_data(config.data, audio_dtype=config.audio_dtype, progress=config.progress,
                              max_clips=config.max_clips, phone_tracks=(config.phone_weight > 0 or config.focus_weight > 0
-                                           or config.vowel_open_weight > 0))
+                                           or config.vowel_open_weight > 0 or config.settle_weight > 0))
     if not data.val:
         print(f"warning: {config.data} has no 'val' clips; validating on training voices", file=sys.stderr)
     if config.soft_targets:
