@@ -27,9 +27,10 @@
 #   START (stream-start rest term: a fresh stream of silence / quiet noise pulled to rest; 0 = off),
 #   REST (rest-pose anchor: Feat2BS's output at the neutral features pulled to all zeros; 0 = off),
 #   SETTLE (settling hinge: at-rest frames whose fastest shape moves > 0.3 units/s; 0 = off),
-#   VOWEL_OPEN (opening hinge at the middle of open vowels, capped by the teacher's gap; 0 = off);
+#   VOWEL_OPEN (opening hinge at the middle of open vowels, capped by the teacher's gap; 0 = off),
+#   CLOSE (closure hinge at the middle of P/B/M, allowing 0.06 jaw gaps or the teacher's; 0 = off);
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE, LOW_OPEN,
-#   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_SETTLE, LOW_VOWEL_OPEN, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
+#   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_SETTLE, LOW_VOWEL_OPEN, LOW_CLOSE, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
 #   wider feature FIR): the default one (round 21, 50 ms, seed 1, PHONE 0.3, SMOOTH_SIGMA 2
 #   SMOOTH_HW 4) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
@@ -379,6 +380,7 @@ GATE_WEIGHTS=${GATE_WEIGHTS:-0}
 START=${START:-0}
 SETTLE=${SETTLE:-0}  # settling hinge in at-rest frames (--settle-weight)
 VOWEL_OPEN=${VOWEL_OPEN:-0}  # opening hinge at open-vowel middles (--vowel-open-weight)
+CLOSE=${CLOSE:-0}  # closure hinge at P/B/M middles (--close-weight)
 CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
@@ -397,6 +399,7 @@ LOW_REST=${LOW_REST:-0}
 LOW_START=${LOW_START:-0}
 LOW_SETTLE=${LOW_SETTLE:-0}
 LOW_VOWEL_OPEN=${LOW_VOWEL_OPEN:-0}
+LOW_CLOSE=${LOW_CLOSE:-0}
 LOW_CONFIG=${LOW_CONFIG:-}
 LOW_GATE_WEIGHTS=${LOW_GATE_WEIGHTS:-0}
 LOW_FOCUS_ROUNDED=${LOW_FOCUS_ROUNDED:-0}
@@ -411,9 +414,9 @@ mkdir -p "$RUNS"
 
 train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma
                   # half_width focus open focus_radius rest start gate_weights(0|1) focus_rounded(0|1)
-                  # config_json (may be empty) settle vowel_open (0 = flag left out)
+                  # config_json (may be empty) settle vowel_open close (0 = flag left out)
     local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
-    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} resume=()
+    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} close=${23} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -425,6 +428,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
     if [[ -n "$config" ]]; then cmd+=(--config "$config"); fi
     if [[ "$settle" != 0 ]]; then cmd+=(--settle-weight "$settle"); fi
     if [[ "$vopen" != 0 ]]; then cmd+=(--vowel-open-weight "$vopen"); fi
+    if [[ "$close" != 0 ]]; then cmd+=(--close-weight "$close"); fi
     if [[ "$frounded" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ "$gweights" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
@@ -440,12 +444,12 @@ run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
             "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS" "$OPEN" "$FOCUS_RADIUS" "$REST" "$START" \
-            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN"
+            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN" "$CLOSE"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
             "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS" \
             "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED" \
-            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN"
+            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN" "$LOW_CLOSE"
     fi
 }
 

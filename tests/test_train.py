@@ -530,6 +530,53 @@ def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_se
             T.TrainConfig(data="x", out="y", **bad).validate()
 
 
+def test_run_middles_stay_inside_their_runs():
+    keep = np.array([[0, 1, 1, 1, 0, 0, 1, 1, 1, 1, 1, 0, 1]], bool)
+    m = T.run_middles(keep.astype(np.int8), keep)
+    assert np.flatnonzero(m[0]).tolist() == [1, 2, 3, 7, 8, 9, 12]
+    assert np.flatnonzero(T.run_middles(keep.astype(np.int8), keep, min_frames=4)[0]).tolist() == [7, 8, 9]
+
+
+def test_closure_hinge_charges_lips_apart_at_the_middle_of_a_bilabial(train_teacher_set):
+    from anytalk_rt.train_distill.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    rig = T.load_rig_for(data.rig_id)
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    seal = T.SealCue(rig, data.shape_names)
+    plain = T.TrainConfig(data="x", out="y")
+    on = T.TrainConfig(data="x", out="y", close_weight=10.0, close_target=0.06)
+    scfg = T.student_config(data, plain)
+    torch.manual_seed(0)
+    model = Student(scfg).eval()
+    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(8, np.random.default_rng(0))
+    m = T.run_middles(batch.bilabial.astype(np.int8), batch.bilabial)
+    assert m.sum() > 0 and not (m.astype(bool) & ~batch.bilabial).any()
+    with torch.no_grad():
+        base = float(T._losses(model, batch, plain, seal)[0])
+        scored = float(T._losses(model, batch, on, seal)[0])
+        pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
+        gs = seal.gap(pw).numpy()
+        gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
+    expect = 10.0 * float((np.maximum(gs - np.maximum(gt, 0.06), 0) * m).sum() / m.sum())
+    assert expect > 0.1  # an untrained student's lips are apart on P/B/M
+    assert scored - base == pytest.approx(expect, rel=1e-3)
+    for bad in ({"close_weight": -1.0}, {"close_target": 1.0}):
+        with pytest.raises(T.TrainError, match="close_"):
+            T.TrainConfig(data="x", out="y", **bad).validate()
+    import argparse
+
+    from anytalk_rt.train_distill import cli_train
+
+    p = argparse.ArgumentParser()
+    cli_train.add_arguments(p)
+    cfg = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", "r", "--close-weight", "4",
+                                                 "--close-target", "0.05", "--vowel-open-weight", "3",
+                                                 "--vowel-open-target", "0.3"]))
+    assert (cfg.close_weight, cfg.close_target, cfg.vowel_open_weight, cfg.vowel_open_target) == (4, 0.05, 3, 0.3)
+
+
 def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(train_teacher_set):
     """The settling term adds settle_weight x the mean, over at-rest frames, of how far the
     fastest shape's step exceeds settle_speed (units/s at 100 Hz); a high enough speed

@@ -24,7 +24,7 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
             "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight",
-            "start_weight": "start_weight", "settle_weight": "settle_weight", "vowel_open_weight": "vowel_open_weight", "vowel_open_target": "vowel_open_target", "settle_speed": "settle_speed", "ema_decay": "ema_decay",
+            "start_weight": "start_weight", "settle_weight": "settle_weight", "vowel_open_weight": "vowel_open_weight", "close_weight": "close_weight", "close_target": "close_target", "vowel_open_target": "vowel_open_target", "settle_speed": "settle_speed", "ema_decay": "ema_decay",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
@@ -67,6 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              ">= 50 ms) where the student's lips are nearer than --vowel-open-target (default 0)")
     parser.add_argument("--vowel-open-target", type=float, metavar="JAW_GAPS",
                         help="lip gap that hinge asks for, capped by the teacher's (default 0.32)")
+    parser.add_argument("--close-weight", type=float,
+                        help="weight of the closure hinge at the middle of P/B/M where the student's lips "
+                             "are wider apart than --close-target (default 0)")
+    parser.add_argument("--close-target", type=float, metavar="JAW_GAPS",
+                        help="lip gap that hinge allows, or the teacher's if wider (default 0.06)")
     parser.add_argument("--settle-weight", type=float,
                         help="weight of the settling hinge: at-rest frames whose fastest shape moves faster "
                              "than --settle-speed (default 0)")

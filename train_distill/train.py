@@ -137,6 +137,14 @@ class TrainConfig:
     vowel_open_target: float = 0.32
     """Gap (jaw-gap units) the vowel-opening hinge asks for, capped by the teacher's own gap;
     above the check's 0.25 for a margin."""
+    close_weight: float = 0.0
+    """Weight of a closure hinge (0 = off; needs the set's rig): at the middle frames (+-1)
+    of every P/B/M — where the closure check looks — the student is charged
+    ``relu(gap - max(close_target, teacher gap))`` (jaw-gap units, L1). The sealing cue
+    (``seal_weight``) is a squared hinge over every bilabial frame, whose gradient fades
+    on the near misses (gaps of 0.1-0.2) the check fails."""
+    close_target: float = 0.06
+    """Gap (jaw-gap units) the closure hinge allows, below the check's 0.10 for a margin."""
     settle_weight: float = 0.0
     """Weight of a settling hinge (0 = off): in the at-rest frames of ``still_weight`` and in
     the frames the silence check scores (silences of at least 200 ms, 50 ms in from speech:
@@ -317,6 +325,9 @@ class TrainConfig:
         if self.vowel_open_weight < 0 or not 0 < self.vowel_open_target < 1:
             bad("vowel_open_weight must be >= 0 and vowel_open_target in (0, 1) "
                 f"(got {self.vowel_open_weight}, {self.vowel_open_target})")
+        if self.close_weight < 0 or not 0 <= self.close_target < 1:
+            bad("close_weight must be >= 0 and close_target in [0, 1) "
+                f"(got {self.close_weight}, {self.close_target})")
         if self.settle_weight < 0:
             bad(f"settle_weight must be >= 0, got {self.settle_weight}")
         if not self.settle_speed >= 0:
@@ -657,17 +668,22 @@ def vowel_middle_mask(phones: np.ndarray, min_frames: int = 5, half: int = 1) ->
 
     open_ids = np.array([i for i, p in enumerate(PHONE_CLASSES) if p in OPEN_VOWELS])
     cls = np.where(phones.max(-1) > 0.5, phones.argmax(-1), -1)
-    mask = np.zeros(cls.shape, np.float32)
-    n = cls.shape[1]
-    for b in range(cls.shape[0]):
-        row = cls[b]
+    return run_middles(cls, np.isin(cls, open_ids), min_frames, half)
+
+
+def run_middles(labels: np.ndarray, keep: np.ndarray, min_frames: int = 1, half: int = 1) -> np.ndarray:
+    """(B, F) frame labels and a (B, F) bool of frames to consider -> (B, F) float 0/1: the
+    middle frame +-``half`` (within the run) of every run of one label inside ``keep`` at least
+    ``min_frames`` long."""
+    mask = np.zeros(labels.shape, np.float32)
+    n = labels.shape[1]
+    for b in range(labels.shape[0]):
+        row = np.where(keep[b], labels[b], -1)
         edges = np.flatnonzero(np.diff(row)) + 1
-        starts = np.concatenate([[0], edges])
-        ends = np.concatenate([edges, [n]])
-        for a, e in zip(starts, ends):
-            if e - a >= min_frames and np.isin(row[a], open_ids):
+        for a, e in zip(np.concatenate([[0], edges]), np.concatenate([edges, [n]])):
+            if e - a >= min_frames and keep[b, a]:
                 m = (a + e - 1) // 2
-                mask[b, max(0, m - half):min(n, m + half + 1)] = 1.0
+                mask[b, max(a, m - half):min(e, m + half + 1)] = 1.0  # never past the run
     return mask
 
 
@@ -768,6 +784,12 @@ def _losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=Non
         want = torch.clamp(seal.gap(tw), max=cfg.vowel_open_target)
         short = torch.relu(want - seal.gap(pw))
         total = total + cfg.vowel_open_weight * (short * m).sum() / m.sum().clamp_min(1.0)
+    if seal is not None and cfg.close_weight > 0:
+        bil = batch.bilabial
+        m = torch.from_numpy(run_middles(bil.astype(np.int8), bil))
+        allow = torch.clamp(seal.gap(tw), min=cfg.close_target)
+        wide = torch.relu(seal.gap(pw) - allow)
+        total = total + cfg.close_weight * (wide * m).sum() / m.sum().clamp_min(1.0)
     target = None
     if cfg.still_weight > 0 or cfg.settle_weight > 0:
         target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
@@ -863,7 +885,8 @@ def train(config: TrainConfig, resume: bool = False,
     scfg = student_config(data, config)
     model = Student(scfg)
     rig = load_rig_for(data.rig_id)
-    needs_rig = (config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0 or config.vowel_open_weight > 0
+    needs_rig = (config.seal_weight > 0 or config.gap_weight > 0 or config.open_weight > 0
+                 or config.vowel_open_weight > 0 or config.close_weight > 0
                  or config.jerk_weight > 0)
     seal = SealCue(rig, data.shape_names) if (needs_rig and rig is not None) else None
     if needs_rig and rig is None:
