@@ -342,6 +342,19 @@
 #   and +5.6 opening over round 21 at equal jerk, no start transient, but silence 97.6% (round 21
 #   98.1%, the target 98%), lip-gap correlation 0.734 against 0.767 (real voice 0.833 against
 #   0.855) and rounding narrowing 3.1% against 7.2%: a trade, not an improvement everywhere)
+#   Session 16 (START 0.5, JERK 9, STILL 50 as above, plus the change shown; every held-out
+#   silence miss of that run is a speed miss 50-100 ms after the last phone, jawOpen or
+#   mouthPress still closing; most opening misses are 50-80 ms vowels next to a P/B/M):
+#     STILL 60 instead:                  94.1 / 92.4 / 97.7 / 0.99x; 96.1/93.3, 92.0/91.5; 0.724
+#     SETTLE 200 (rest frames only):     94.8 / 90.2 / 97.9 / 0.94x; 95.9/93.9, 93.6/86.0; 0.704
+#     VOWEL_OPEN 10:                     92.0 / 97.7 / 97.7 / 1.03x; 93.9/97.8, 90.0/97.7; 0.726; rounding 4.3%
+#     VOWEL_OPEN 10, SETTLE 300 (rest and scored-silence frames):
+#                                         92.6 / 94.8 / 98.6 / 0.97x; 92.2/94.3, 93.0/95.3; 0.658
+#     VOWEL_OPEN 10, SETTLE 300, CLOSE 10: 98.3 / 97.0 / 98.8 / 1.34x; 99.6/97.2, 97.0/96.8; 0.683;
+#                                         real voice 99.6%, corr 0.756, 8 of 8 still
+#     VOWEL_OPEN 7, SETTLE 200, CLOSE 10: 98.0 / 96.3 / 98.0 / 1.35x; 98.6/96.8, 97.4/95.8; 0.676
+#   (the three hinges, aligned with the checks' own frames, move closure, opening and silence
+#   past the targets together; the closure hinge costs jerk)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
