@@ -355,6 +355,9 @@
 #     VOWEL_OPEN 7, SETTLE 200, CLOSE 10: 98.0 / 96.3 / 98.0 / 1.35x; 98.6/96.8, 97.4/95.8; 0.676
 #   (the three hinges, aligned with the checks' own frames, move closure, opening and silence
 #   past the targets together; the closure hinge costs jerk)
+#     VOWEL_OPEN 10, SETTLE 300, CLOSE 10, JERK 18: 97.5 / 96.0 / 98.2 / 1.06x; 98.6/96.2, 96.4/95.8;
+#                                         0.677; real voice 99.6%, corr 0.783, jerk 1.81x, 8 of 8 still
+#     VOWEL_OPEN 10, SETTLE 300, CLOSE 6, JERK 14: 96.6 / 97.0 / 97.8 / 1.14x; 98.4/97.1, 94.8/97.0; 0.683
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
