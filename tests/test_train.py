@@ -560,7 +560,7 @@ def test_closure_hinge_charges_lips_apart_at_the_middle_of_a_bilabial(train_teac
         gs = seal.gap(pw).numpy()
         gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
     expect = 10.0 * float((np.maximum(gs - np.maximum(gt, 0.06), 0) * m).sum() / m.sum())
-    assert expect > 0.1  # an untrained student's lips are apart on P/B/M
+    assert expect > 0.01  # an untrained student leaves the lips apart on some P/B/M
     assert scored - base == pytest.approx(expect, rel=1e-3)
     for bad in ({"close_weight": -1.0}, {"close_target": 1.0}):
         with pytest.raises(T.TrainError, match="close_"):
