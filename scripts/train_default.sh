@@ -32,8 +32,10 @@
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE, LOW_OPEN,
 #   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_SETTLE, LOW_VOWEL_OPEN, LOW_CLOSE, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
-#   wider feature FIR): the default one (round 21, 50 ms, seed 1, PHONE 0.3, SMOOTH_SIGMA 2
-#   SMOOTH_HW 4) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   wider feature FIR): the default one (session 16's JERK 22 run below: round 21's 50 ms,
+#   seed 1, PHONE 0.3, SMOOTH_SIGMA 2 SMOOTH_HW 4, plus OPEN 3, FOCUS 2 / FOCUS_RADIUS 30,
+#   the weight FIR 0.7/1, REST 4, GATE_WEIGHTS, START 0.5, STILL 50 and the three hinges
+#   SETTLE 300, VOWEL_OPEN 10, CLOSE 10 with JERK 22) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
 #   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
@@ -358,6 +360,18 @@
 #     VOWEL_OPEN 10, SETTLE 300, CLOSE 10, JERK 18: 97.5 / 96.0 / 98.2 / 1.06x; 98.6/96.2, 96.4/95.8;
 #                                         0.677; real voice 99.6%, corr 0.783, jerk 1.81x, 8 of 8 still
 #     VOWEL_OPEN 10, SETTLE 300, CLOSE 6, JERK 14: 96.6 / 97.0 / 97.8 / 1.14x; 98.4/97.1, 94.8/97.0; 0.683
+#     VOWEL_OPEN 10, SETTLE 300, CLOSE 10, JERK 22 (shipped default from 2026-12-21; trained in
+#       21 minutes beside the JERK 26 run, with --max-minutes 60 and --batch-workers 0: the
+#       budget was never reached, so the schedule is the one MINUTES=28 gives):
+#                                         97.4 / 96.6 / 98.3 / 1.0501x; 99.0/96.8, 95.8/96.3; 0.680;
+#                                         real voice 99.6%, corr 0.786, jerk 1.76x (round 21: 100%,
+#                                         0.855, 2.29x), 8 of 8 still; rounding narrowing 2.7% (round
+#                                         21: 7.2%); first 300 training clips: piper 96.9/92.5
+#     the same with JERK 26:             97.6 / 95.3 / 97.9 / 1.02x; 99.0/95.9, 96.2/94.7; 0.672
+#   (JERK 22 passes closure, opening and silence, with jerk 0.0001 above 1.05; JERK 26 meets the
+#   jerk target but misses silence by 0.1. Remaining costs of the hinge family: lip-gap
+#   correlation 0.68 held out against round 21's 0.77, and rounding narrowing under half of
+#   round 21's)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -375,28 +389,28 @@ GAP_ASYM=${GAP_ASYM:-3}
 VEL=${VEL:-0}
 SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
-OPEN=${OPEN:-2}
+OPEN=${OPEN:-3}
 LOOKAHEAD=${LOOKAHEAD:-50}
 SEED=${SEED:-1}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-2.0}
 SMOOTH_HW=${SMOOTH_HW:-4}
 # The default variant's recipe (round 9) ...
 SEAL=${SEAL:-6}
-JERK=${JERK:-3}
+JERK=${JERK:-22}
 JERK_MODE=${JERK_MODE:-absolute}
-STILL=${STILL:-10}
-SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0}
-SMOOTH_W_HW=${SMOOTH_W_HW:-0}
+STILL=${STILL:-50}
+SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0.7}
+SMOOTH_W_HW=${SMOOTH_W_HW:-1}
 PHONE=${PHONE:-0.3}
-FOCUS=${FOCUS:-0}
-FOCUS_RADIUS=${FOCUS_RADIUS:-8}
-REST=${REST:-0}
+FOCUS=${FOCUS:-2}
+FOCUS_RADIUS=${FOCUS_RADIUS:-30}
+REST=${REST:-4}
 FOCUS_ROUNDED=${FOCUS_ROUNDED:-0}
-GATE_WEIGHTS=${GATE_WEIGHTS:-0}
-START=${START:-0}
-SETTLE=${SETTLE:-0}  # settling hinge in at-rest frames (--settle-weight)
-VOWEL_OPEN=${VOWEL_OPEN:-0}  # opening hinge at open-vowel middles (--vowel-open-weight)
-CLOSE=${CLOSE:-0}  # closure hinge at P/B/M middles (--close-weight)
+GATE_WEIGHTS=${GATE_WEIGHTS:-1}
+START=${START:-0.5}
+SETTLE=${SETTLE:-300}  # settling hinge in at-rest frames (--settle-weight)
+VOWEL_OPEN=${VOWEL_OPEN:-10}  # opening hinge at open-vowel middles (--vowel-open-weight)
+CLOSE=${CLOSE:-10}  # closure hinge at P/B/M middles (--close-weight)
 CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
