@@ -500,7 +500,9 @@ def test_vowel_middle_mask_marks_the_middle_of_long_enough_open_vowels():
     assert np.flatnonzero(m[0]).tolist() == [9, 10, 11, 28, 29, 30]
 
 
-def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_set):
+def _hinge_case(train_teacher_set, on: dict):
+    """An untrained student, a batch with phone tracks, the rig's lip-gap cue and the losses
+    without and with the config ``on``: (batch, base, scored, student gap, teacher gap)."""
     from anytalk_rt.train_distill.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
@@ -509,19 +511,24 @@ def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_se
         pytest.skip("built-in rig not available")
     seal = T.SealCue(rig, data.shape_names)
     plain = T.TrainConfig(data="x", out="y")
-    on = T.TrainConfig(data="x", out="y", vowel_open_weight=10.0, vowel_open_target=0.32)
     scfg = T.student_config(data, plain)
     torch.manual_seed(0)
     model = Student(scfg).eval()
     batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(8, np.random.default_rng(0))
-    m = T.vowel_middle_mask(batch.phones)
-    assert m.sum() > 0
     with torch.no_grad():
         base = float(T._losses(model, batch, plain, seal)[0])
-        scored = float(T._losses(model, batch, on, seal)[0])
+        scored = float(T._losses(model, batch, T.TrainConfig(data="x", out="y", **on), seal)[0])
         pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
         gs = seal.gap(pw).numpy()
         gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
+    return batch, base, scored, gs, gt
+
+
+def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_set):
+    batch, base, scored, gs, gt = _hinge_case(train_teacher_set, {"vowel_open_weight": 10.0,
+                                                                  "vowel_open_target": 0.32})
+    m = T.vowel_middle_mask(batch.phones)
+    assert m.sum() > 0
     expect = 10.0 * float((np.maximum(np.minimum(gt, 0.32) - gs, 0) * m).sum() / m.sum())
     assert expect > 0.1  # an untrained student sits far from the teacher's open vowels
     assert scored - base == pytest.approx(expect, rel=1e-3, abs=1e-6)
@@ -538,27 +545,9 @@ def test_run_middles_stay_inside_their_runs():
 
 
 def test_closure_hinge_charges_lips_apart_at_the_middle_of_a_bilabial(train_teacher_set):
-    from anytalk_rt.train_distill.model import Student
-
-    data = load_teacher_data(train_teacher_set)
-    rig = T.load_rig_for(data.rig_id)
-    if rig is None:
-        pytest.skip("built-in rig not available")
-    seal = T.SealCue(rig, data.shape_names)
-    plain = T.TrainConfig(data="x", out="y")
-    on = T.TrainConfig(data="x", out="y", close_weight=10.0, close_target=0.06)
-    scfg = T.student_config(data, plain)
-    torch.manual_seed(0)
-    model = Student(scfg).eval()
-    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(8, np.random.default_rng(0))
+    batch, base, scored, gs, gt = _hinge_case(train_teacher_set, {"close_weight": 10.0, "close_target": 0.06})
     m = T.run_middles(batch.bilabial.astype(np.int8), batch.bilabial)
     assert m.sum() > 0 and not (m.astype(bool) & ~batch.bilabial).any()
-    with torch.no_grad():
-        base = float(T._losses(model, batch, plain, seal)[0])
-        scored = float(T._losses(model, batch, on, seal)[0])
-        pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
-        gs = seal.gap(pw).numpy()
-        gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
     expect = 10.0 * float((np.maximum(gs - np.maximum(gt, 0.06), 0) * m).sum() / m.sum())
     assert expect > 0.01  # an untrained student leaves the lips apart on some P/B/M
     assert scored - base == pytest.approx(expect, rel=1e-3)
