@@ -24,7 +24,10 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "jerk_window": "jerk_window", "soft_targets": "soft_targets", "soft_mix": "soft_mix",
             "phone_weight": "phone_weight", "focus_weight": "focus_weight",
             "focus_radius": "focus_radius_frames", "rest_weight": "rest_weight",
-            "start_weight": "start_weight", "settle_weight": "settle_weight", "vowel_open_weight": "vowel_open_weight", "close_weight": "close_weight", "close_target": "close_target", "vowel_open_target": "vowel_open_target", "settle_speed": "settle_speed", "ema_decay": "ema_decay",
+            "start_weight": "start_weight", "ema_decay": "ema_decay",
+            "vowel_open_weight": "vowel_open_weight", "vowel_open_target": "vowel_open_target",
+            "close_weight": "close_weight", "close_target": "close_target",
+            "settle_weight": "settle_weight", "settle_speed": "settle_speed",
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 

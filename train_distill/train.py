@@ -649,12 +649,9 @@ def silence_check_mask(phones: np.ndarray, min_frames: int = 20, margin: int = 5
     lie just beyond them."""
     sil = (phones.max(-1) <= 0.5) | (phones.argmax(-1) == 0)  # class 0 is "sil"
     mask = np.zeros(sil.shape, np.float32)
-    n = sil.shape[1]
     for b in range(sil.shape[0]):
-        row = sil[b].astype(np.int8)
-        d = np.diff(np.concatenate([[0], row, [0]]))
-        for a, e in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):
-            if e - a >= min_frames:
+        for a, e in _runs(sil[b]):
+            if sil[b, a] and e - a >= min_frames:
                 mask[b, a + margin:max(a + margin, e - margin)] = 1.0
     return mask
 
@@ -676,15 +673,20 @@ def run_middles(labels: np.ndarray, keep: np.ndarray, min_frames: int = 1, half:
     middle frame +-``half`` (within the run) of every run of one label inside ``keep`` at least
     ``min_frames`` long."""
     mask = np.zeros(labels.shape, np.float32)
-    n = labels.shape[1]
     for b in range(labels.shape[0]):
-        row = np.where(keep[b], labels[b], -1)
-        edges = np.flatnonzero(np.diff(row)) + 1
-        for a, e in zip(np.concatenate([[0], edges]), np.concatenate([edges, [n]])):
+        for a, e in _runs(np.where(keep[b], labels[b], -1)):
             if e - a >= min_frames and keep[b, a]:
                 m = (a + e - 1) // 2
                 mask[b, max(a, m - half):min(e, m + half + 1)] = 1.0  # never past the run
     return mask
+
+
+def _runs(row: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, end)`` (end exclusive) of every run of equal values in a 1-D array."""
+    if len(row) == 0:
+        return []
+    edges = (np.flatnonzero(np.diff(row)) + 1).tolist()
+    return list(zip([0] + edges, edges + [len(row)]))
 
 
 def rest_pose_error(model):
