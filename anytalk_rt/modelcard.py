@@ -5,7 +5,8 @@ Written by ``anytalk-rt export`` as JSON next to the ``.onnx`` file (same stem,
 
 Streaming graph layout (format version 1):
 
-* input ``pcm`` float32 (1, k*hop) for any k >= 1 frames (mono, ``sample_rate`` Hz);
+* input ``pcm`` float32 (1, k*hop) for any k >= 1 frames that is a multiple of
+  ``body_stride`` (mono, ``sample_rate`` Hz);
 * inputs ``state_*`` float32, shapes in :attr:`ModelCard.states`, all zeros at stream
   start; ``state_pcm`` is the front end's last ``history_samples`` PCM samples,
   ``state_<i>`` block i's cached causal-conv inputs (1, channels, (kernel-1)*dilation),
@@ -33,7 +34,7 @@ from .atomic import atomic_write_text
 from .errors import ModelError
 
 CARD_FORMAT = "anytalk-rt-student"
-CARD_VERSION = 1
+CARD_VERSION = 2  # 2: body_stride (version-1 cards are read as body_stride 1)
 #: Key of the card's JSON in the ONNX ``metadata_props``.
 METADATA_KEY = "anytalk_rt.card"
 
@@ -53,7 +54,8 @@ class ModelCard:
     lookahead_frames: int
     """``lookahead_ms`` in frames: zeros to push (in frames) to flush the stream."""
     output_delay_frames: int
-    """Leading frames of a stream that belong to negative times (drop them)."""
+    """Leading frames of a stream that belong to negative times (drop them):
+    ``lookahead_frames - body_stride``."""
     receptive_field_frames: int
     """Frames of context one output depends on: the causal body's receptive field
     widened by the smoothing FIR (``taps - 1`` frames)."""
@@ -70,7 +72,10 @@ class ModelCard:
     output_rate: float = 100.0
     """Frames per second of the graph's output (``sample_rate / hop``)."""
     frames_per_call: int = 4
-    """Frames the runtime batches per call when streaming (any k >= 1 works)."""
+    """Frames the runtime batches per call when streaming (any multiple of ``body_stride``)."""
+    body_stride: int = 1
+    """Frames per body step: every call's ``pcm`` must hold a multiple of this many hops
+    (2: the body runs at half the output rate)."""
     feature_std: list[float] | None = None
     """Per-coordinate std of the (14, 2) features (flattened); ``feat`` is in physical units."""
     training_commit: str = "unknown"
@@ -162,8 +167,12 @@ class ModelCard:
 
         if self.sample_rate <= 0 or self.hop <= 0:
             bad(f"sample_rate and hop must be positive (got {self.sample_rate}, {self.hop})")
-        if self.lookahead_frames < 1 or self.output_delay_frames != self.lookahead_frames - 1:
-            bad(f"lookahead_frames={self.lookahead_frames} / output_delay_frames={self.output_delay_frames} inconsistent")
+        if self.body_stride not in (1, 2):
+            bad(f"body_stride must be 1 or 2, got {self.body_stride!r}")
+        if self.lookahead_frames < self.body_stride or \
+                self.output_delay_frames != self.lookahead_frames - self.body_stride:
+            bad(f"lookahead_frames={self.lookahead_frames} / output_delay_frames={self.output_delay_frames} "
+                f"inconsistent (body_stride {self.body_stride})")
         if not self.shape_names or len(set(self.shape_names)) != len(self.shape_names):
             bad("shape_names must be a non-empty list of distinct names")
         if "state_pcm" not in self.states or list(self.states["state_pcm"]) != [1, self.history_samples]:
@@ -171,8 +180,9 @@ class ModelCard:
         for name, shape in self.states.items():
             if not name.startswith("state_") or not all(isinstance(d, int) and d >= 0 for d in shape):
                 bad(f"bad state entry {name!r}: {shape!r}")
-        if self.frames_per_call < 1:
-            bad(f"frames_per_call must be >= 1, got {self.frames_per_call}")
+        if self.frames_per_call < 1 or self.frames_per_call % self.body_stride:
+            bad(f"frames_per_call must be a positive multiple of body_stride {self.body_stride}, "
+                f"got {self.frames_per_call}")
 
     def check_graph(self, inputs: dict[str, list[Any]], outputs: dict[str, list[Any]], where: str) -> None:
         """Check a graph's input/output names and shapes (name -> dims, str/None = dynamic)."""

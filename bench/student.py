@@ -14,7 +14,8 @@ Reports:
   call (default: the model card's), PyTorch eager
   (``StreamingStudent``) vs onnxruntime through the runtime engine (pushes of one hop, as
   live audio arrives). Per-call overhead dominates there, which is where onnxruntime
-  wins; ``speedup_vs_torch_streaming_k1`` is the same at one hop per call;
+  wins; ``speedup_vs_torch_streaming_k1`` is the same at the smallest call, one body step
+  (one hop; two for a model with ``body_stride`` 2);
 * ``speedup_vs_torch_offline`` = rtf_onnx / rtf_torch: whole clip in one call
   (``Student.forward`` vs ``StreamingEngine.frames``). This tiny network (~175k
   multiply-adds per frame) is compute-bound there in both runtimes, so the offline ratio
@@ -232,7 +233,8 @@ def measure(args) -> dict:
         ref = eng.frames(x[: len(x) // (k * hop) * k * hop], card.sample_rate).weights
         n_cmp = min(len(ref), len(streamed[0]))
         diff = float(np.abs(streamed[0][:n_cmp] - ref[:n_cmp]).max()) if n_cmp else 0.0
-        per_hop_k1 = streaming_pair(1) if k != 1 else per_hop
+        step = card.body_stride  # the smallest call: one body step
+        per_hop_k1 = streaming_pair(step) if k != step else per_hop
         eng.configure(frames_per_call=k)
         resampler_us = _resampler_cost(args.seconds, card.sample_rate, args.repeats)
         rss = _rss_probe(onnx_path, args.seconds)
@@ -245,7 +247,7 @@ def measure(args) -> dict:
         "rtf_onnx": dur / off["onnx"], "rtf_torch": dur / off["torch"],
         "speedup_vs_torch_offline": off["torch"] / off["onnx"],
         "frames_per_s_onnx": n_out / off["convert"], "fps": args.fps,
-        "frames_per_call": k,
+        "frames_per_call": k, "body_stride": card.body_stride,
         "streaming_ms_per_hop": per_hop["onnx"], "streaming_ms_per_hop_torch": per_hop["torch"],
         "speedup_vs_torch_streaming": per_hop["torch"] / per_hop["onnx"],
         "streaming_ms_per_hop_k1": per_hop_k1["onnx"], "streaming_ms_per_hop_torch_k1": per_hop_k1["torch"],
@@ -275,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
         ("parameters / ONNX size", f"{res['n_parameters']:,} / {res['onnx_bytes'] / 1e6:.2f} MB", "<= 2 MB"),
         (f"speedup_vs_torch (streaming, {k} hop/call)", f"{res['speedup_vs_torch']:.2f}x",
          f">= {t['speedup_vs_torch']} (the paper's frame-by-frame setting)"),
-        ("  ... at 1 hop/call", f"{res['speedup_vs_torch_streaming_k1']:.2f}x", ""),
+        (f"  ... at {res['body_stride']} hop(s)/call", f"{res['speedup_vs_torch_streaming_k1']:.2f}x", ""),
         ("speedup_vs_torch_offline (whole clip)", f"{res['speedup_vs_torch_offline']:.2f}x",
          "(compute-bound on both sides)"),
         ("rtf_onnx (offline, 1 thread)", f"{res['rtf_onnx']:.0f}", f">= {t['rtf_onnx']}"),
@@ -284,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
         (f"streaming ms per 10 ms hop ({k} hop/call)", f"{res['streaming_ms_per_hop']:.4f}",
          f"<= {t['streaming_ms_per_hop']}"),
         ("  ... torch eager", f"{res['streaming_ms_per_hop_torch']:.4f}", ""),
-        ("  ... at 1 hop/call: onnx / torch",
+        (f"  ... at {res['body_stride']} hop(s)/call: onnx / torch",
          f"{res['streaming_ms_per_hop_k1']:.4f} / {res['streaming_ms_per_hop_torch_k1']:.4f}", ""),
         ("streamed vs offline weights, max diff", f"{res['streaming_max_abs_diff']:.1e}", "float rounding"),
         ("input resampler, µs per 10 ms (48k / 44.1k)",

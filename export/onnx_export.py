@@ -91,7 +91,7 @@ def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> M
         receptive_field_ms=cfg.receptive_field_ms, history_samples=cfg.history_samples,
         shape_names=list(cfg.shape_names), rig_id=cfg.rig_id,
         states={k: list(v) for k, v in streaming.state_shapes().items()},
-        output_rate=cfg.frame_rate, frames_per_call=FRAMES_PER_CALL,
+        output_rate=cfg.frame_rate, frames_per_call=FRAMES_PER_CALL, body_stride=cfg.body_stride,
         feature_std=None if cfg.feat_std is None else list(cfg.feat_std),
         training_commit=str(extra.get("commit", "unknown")), export_commit=git_commit(),
         opset=OPSET, int8=int8, n_parameters=model.n_parameters(),
@@ -135,21 +135,22 @@ def _session(model_bytes: bytes):
 
 
 def stream_onnx(session, card: ModelCard, audio: np.ndarray, chunk_frames: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Run a graph over ``audio`` (+ flush zeros) in the given chunk sizes (frames, cycled).
+    """Run a graph over ``audio`` (+ flush zeros) in the given chunk sizes (frames, cycled;
+    each rounded down to whole body steps, at least one).
 
     Returns (feat (F,14,2), weights (F,N)) for ``F = len(audio) // hop`` frames, the
     frames offline ``Student.forward`` returns. Independent of the runtime engine on purpose.
     """
-    hop = card.hop
+    hop, step = card.hop, card.body_stride
     n_out = len(audio) // hop
-    total = n_out + card.output_delay_frames
+    total = -(-(n_out + card.output_delay_frames) // step) * step  # whole body steps
     x = np.zeros(total * hop, np.float32)
     m = min(len(audio), len(x))
     x[:m] = audio[:m]
     states = {k: np.zeros(v, np.float32) for k, v in card.states.items()}
     feats, weights, pos, i = [], [], 0, 0
     while pos < total:
-        k = min(chunk_frames[i % len(chunk_frames)], total - pos)
+        k = min(max(step, chunk_frames[i % len(chunk_frames)] // step * step), total - pos)
         i += 1
         feeds = {"pcm": x[None, pos * hop:(pos + k) * hop], **states}
         out = session.run(None, feeds)

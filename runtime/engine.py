@@ -162,6 +162,7 @@ class _GraphStream:
         self.session = session
         self.card = card
         self.hop = card.hop
+        self.step = card.body_stride  # every call runs whole body steps of this many hops
         self.k = min(MAX_CALL_FRAMES, max(1, int(call_frames)))
         self.out_names = ["feat", "weights", *card.state_output_names]
         self.state_names = list(card.states)
@@ -264,7 +265,7 @@ class _GraphStream:
         if limit is None:
             self.n_in += len(x)
         total = self.fill + len(x)
-        n_full = total // hop
+        n_full = total // (hop * self.step) * self.step  # whole body steps only
         if n_full < max(1, min_frames):
             self._append(x)
             return _empty(card)
@@ -281,7 +282,7 @@ class _GraphStream:
             feats.append(f)
             weights.append(w)
             pos += n
-        if rest is None:  # keep the tail (< one hop) at the front of the buffer
+        if rest is None:  # keep the tail (< one body step) at the front of the buffer
             r = total - used
             self._buf[:r] = self._buf[used:total]
             self.fill = r
@@ -303,7 +304,9 @@ class _GraphStream:
         """Feed the flush zeros and return the stream's last frames (up to ceil(n_in / hop))."""
         hop = self.hop
         n_frames = -(-self.n_in // hop)
-        need = (n_frames + self.card.output_delay_frames) * hop  # samples the last frame needs
+        step = self.step
+        body = -(-(n_frames + self.card.output_delay_frames) // step) * step
+        need = body * hop  # samples the last frame's body step needs
         have = self.n_body * hop + self.fill
         return self.feed(np.zeros(max(0, need - have), np.float32), 1, limit=n_frames)
 
@@ -358,6 +361,10 @@ class StreamingEngine:
         if frames_per_call is not None:
             if int(frames_per_call) != frames_per_call or int(frames_per_call) < 1:
                 raise ModelError(f"frames_per_call must be an integer >= 1, got {frames_per_call}")
+            step = self.card.body_stride
+            if int(frames_per_call) % step:
+                raise ModelError(f"frames_per_call must be a multiple of {step} for this model (its body "
+                                 f"runs one step per {step} hops), got {frames_per_call}")
             self.frames_per_call = int(frames_per_call)
         if resampler is not None:
             if resampler not in RESAMPLERS:
@@ -388,7 +395,7 @@ class StreamingEngine:
     @property
     def latency_ms(self) -> float:
         """Engine-side buffering beyond the model's lookahead: batching + resampler delay."""
-        batch = (self.frames_per_call - 1) * 1000.0 * self.card.hop / self.card.sample_rate
+        batch = (self.frames_per_call - self.card.body_stride) * 1000.0 * self.card.hop / self.card.sample_rate
         res = self._resampler.latency_s * 1000.0 if self._resampler is not None else 0.0
         return batch + res
 
@@ -452,7 +459,8 @@ class StreamingEngine:
         # (a 10 s clip is a single call), no IO bindings, no concatenation of parts.
         card = self.card
         n_frames = -(-len(x) // card.hop)
-        padded = np.zeros((n_frames + card.output_delay_frames) * card.hop, np.float32)
+        step = card.body_stride
+        padded = np.zeros(-(-(n_frames + card.output_delay_frames) // step) * step * card.hop, np.float32)
         padded[:len(x)] = x
         stream = _GraphStream(self.session, card, bind=False)
         return stream.feed(padded, 1, limit=n_frames)

@@ -367,13 +367,14 @@ def plan_cost(card, frames_per_call: int, block_ms: float) -> float:
     every whole hop in one call (keeping the part-hop rest), so it never wakes more
     often than blocks arrive; the call rate is counted over 100 blocks."""
     hop = card.hop
+    step = hop * int(getattr(card, "body_stride", 1))
     block = float(block_ms) * card.sample_rate / 1000.0  # model-rate samples per block
     pending, calls, n = 0.0, 0, 100
     for _ in range(n):
         pending += block
         if pending >= int(frames_per_call) * hop - 1e-6:
             calls += 1
-            pending -= math.floor(pending / hop + 1e-9) * hop
+            pending -= math.floor(pending / step + 1e-9) * step  # whole body steps run
     blocks_per_s = 1000.0 / float(block_ms)
     return CALL_COST * blocks_per_s * calls / n + BLOCK_COST * blocks_per_s
 
@@ -414,7 +415,8 @@ def blocks_align(card, sample_rate: int, frames_per_call: int, block_ms: float) 
 def latency_ms_for(card, sample_rate: int, frames_per_call: int, block_ms: float,
                    resampler: str = "standard", sampling: str = "linear", aligned: bool = False) -> float:
     """Algorithmic latency, ms, of a model card with these live settings: lookahead +
-    ``(frames_per_call - 1)`` hops of batching + one source block (none for blocks on
+    ``(frames_per_call - body_stride)`` hops of batching (a call's first body step is
+    complete when its last hop arrives) + one source block (none for blocks on
     the call grid, ``aligned``: see :func:`blocks_align`) + the input resampler's
     look-ahead at ``sample_rate`` + one engine hop with ``linear`` frame sampling (an
     output frame waits for the engine frame after its time; ``hold`` frames do not
@@ -427,7 +429,7 @@ def _latency_ms(card, frames_per_call: int, block_ms: float, resampler_ms: float
     """:func:`latency_ms_for` with the resampler's delay given (the planner computes it once)."""
     hop_ms = 1000.0 * card.hop / card.sample_rate
     wait_ms = hop_ms if sampling == "linear" else 0.0
-    batch_ms = (int(frames_per_call) - 1) * hop_ms
+    batch_ms = (int(frames_per_call) - int(getattr(card, "body_stride", 1))) * hop_ms
     return float(card.lookahead_ms) + batch_ms + float(block_ms) + wait_ms + resampler_ms
 
 
@@ -507,12 +509,14 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     lowest-latency choice is returned (its :attr:`LivePlan.fits` is False).
     """
     budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
-    if frames_per_call is not None and int(frames_per_call) < 1:
-        raise AnyTalkError(f"frames per call must be >= 1, got {frames_per_call}")
+    stride = int(getattr(card, "body_stride", 1))
+    if frames_per_call is not None and (int(frames_per_call) < 1 or int(frames_per_call) % stride):
+        raise AnyTalkError(f"frames per call must be a positive multiple of {stride} for this model, "
+                           f"got {frames_per_call}")
     if sampling is not None:
         _check_sampling(sampling)
     most = max(int(card.frames_per_call), PLAN_MAX_FRAMES_PER_CALL)
-    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(1, most + 1))
+    ks = [int(frames_per_call)] if frames_per_call is not None else list(range(stride, most + 1, stride))
     top = max(1, int(min(max_block_ms, PLAN_MAX_BLOCK_MS)))
     blocks = [float(block_ms)] if block_ms is not None else [float(b) for b in range(top, 0, -1)]
     samplings = [sampling] if sampling is not None else list(SAMPLINGS)

@@ -51,3 +51,22 @@ def exported_model(random_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("student_onnx") / "model.onnx"
     export_run(random_run, out)
     return out
+
+
+@pytest.fixture(scope="session")
+def exported_stride2_model(tmp_path_factory):
+    """A random-init student whose body runs once per two hops (``body_stride=2``,
+    60 ms lookahead, the shipped layout's FIRs and gate), exported to ONNX."""
+    from anytalk_rt.export.onnx_export import export_run
+    from anytalk_rt.train_distill.model import save_checkpoint
+
+    run = tmp_path_factory.mktemp("student_run_stride2")
+    model = make_random_student(5, body_stride=2, lookahead_ms=60, dilations=[1, 2, 4, 8, 16, 16],
+                                smooth_on="features", speech_gate=True, gate_weights=True,
+                                smooth_sigma_frames=2.0, smooth_half_width=4,
+                                smooth_weights_sigma=0.7, smooth_weights_half_width=1)
+    save_checkpoint(run / "checkpoint.pt", model, {"note": "random init, stride 2 (tests)"})
+    (run / "config.json").write_text(json.dumps(model.cfg.to_dict(), indent=2))
+    out = run / "model.onnx"
+    export_run(run, out)
+    return out

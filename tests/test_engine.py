@@ -241,3 +241,51 @@ def test_configure_rejects_bad_values(exported_model):
     assert eng.frames_per_call == 2 and eng.resampler == "low-delay"
     assert eng.resampler_latency_ms(48000) < 1.5  # low-delay design
     assert eng.resampler_latency_ms(16000) == 0.0
+
+
+def test_stride_two_model_streams_like_offline_and_pytorch(exported_stride2_model):
+    """A model whose body runs once per two hops: offline equals PyTorch, and any push size
+    (a single sample, odd hop counts) gives the offline frames, pairs of hops per call."""
+    torch = pytest.importorskip("torch")
+    from anytalk_rt.train_distill.model import load_checkpoint
+
+    eng = StreamingEngine(exported_stride2_model)
+    assert eng.card.body_stride == 2 and eng.card.output_delay_frames == eng.card.lookahead_frames - 2
+    x = _clip()
+    ref = eng.frames(x, 16000)
+    model, _, _ = load_checkpoint(exported_stride2_model.parent / "checkpoint.pt")
+    with torch.no_grad():
+        _, w = model(torch.from_numpy(x)[None], n_frames=math.ceil(len(x) / 160))
+    assert len(ref) == math.ceil(len(x) / 160) and np.abs(ref.weights - w[0].numpy()).max() <= 1e-5
+    for k in (2, 4, 6):
+        eng.configure(frames_per_call=k)
+        for chunk in (1, 160, 333, 1000, 16000):
+            idx, wk, fk, _ = _stream(eng, x, chunk)
+            assert np.array_equal(idx, np.arange(len(ref)))
+            assert np.abs(wk - ref.weights).max() <= 1e-5 and np.abs(fk - ref.feat).max() <= 1e-5
+
+
+def test_stride_two_model_needs_whole_steps_per_call(exported_stride2_model):
+    eng = StreamingEngine(exported_stride2_model)
+    for bad in (1, 3):
+        with pytest.raises(ModelError, match="multiple of 2 for this model"):
+            eng.configure(frames_per_call=bad)
+    with pytest.raises(ModelError, match="multiple of 2 for this model"):
+        StreamingEngine(exported_stride2_model, frames_per_call=1)
+    eng.configure(frames_per_call=2)
+    x = _clip(0.5)
+    assert len(eng.push(x[:eng.samples_needed() - 1])) == 0  # 2 hops minus one sample: no call
+    assert eng._stream.n_body == 0
+    eng.push(x[319:320])
+    assert eng._stream.n_body == 2  # one body step = two hops
+
+
+def test_card_rejects_an_inconsistent_stride(exported_stride2_model):
+    from anytalk_rt.modelcard import ModelCard
+
+    card = ModelCard.load(exported_stride2_model.with_suffix(".json")).to_dict()
+    for change, match in (({"frames_per_call": 3}, "multiple of body_stride"),
+                          ({"output_delay_frames": card["lookahead_frames"] - 1}, "inconsistent"),
+                          ({"body_stride": 4}, "body_stride must be 1 or 2")):
+        with pytest.raises(ModelError, match=match):
+            ModelCard.from_dict({**card, **change})

@@ -31,6 +31,17 @@ _OPTIONS = {"data": "data", "out": "out", "epochs": "epochs", "max_minutes": "ma
             "feat2bs_fit_epochs": "feat2bs_fit_epochs"}
 
 
+def _int_list(text: str) -> list[int]:
+    """``"1,2,4"`` -> ``[1, 2, 4]`` (an argparse type: a bad value is a usage error)."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``anytalk-rt train``."""
     parser.add_argument("--data", metavar="DIR", help="teacher set directory (anytalk-rt teacher build)")
@@ -94,6 +105,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "sigma in 10 ms frames (default 0 = off)")
     parser.add_argument("--smooth-weights-half-width", type=int, metavar="FRAMES",
                         help="half-width of the weight smoothing kernel in frames (taps = 2*W+1; default 0)")
+    parser.add_argument("--body-stride", type=int, choices=(1, 2),
+                        help="output frames per body step: 1 (the body at 100 Hz) or 2 (at 50 Hz, "
+                             "half its cost; needs --lookahead-ms >= 20; default 1)")
+    parser.add_argument("--dilations", type=_int_list, metavar="D,D,...",
+                        help="dilation of each residual block in body steps, e.g. 1,2,4,8,16,16 "
+                             "(default 1,2,4,8,16,32)")
     parser.add_argument("--speech-gate", action="store_true",
                         help="add the speech-presence gate (features x gate; still in silence)")
     parser.add_argument("--gate-weights", action="store_true",
@@ -158,7 +175,8 @@ def resolve_config(args: argparse.Namespace):
         base["progress"] = False
     for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width"),
                      ("smooth_on", "smooth_on"), ("smooth_weights_sigma", "smooth_weights_sigma"),
-                     ("smooth_weights_half_width", "smooth_weights_half_width")):
+                     ("smooth_weights_half_width", "smooth_weights_half_width"),
+                     ("body_stride", "body_stride"), ("dilations", "dilations")):
         v = getattr(args, opt, None)
         if v is not None:
             base["model"] = {**base.get("model", {}), key: v}

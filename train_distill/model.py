@@ -9,7 +9,9 @@ Design (streaming-exact by construction):
   the original samples ``[j*hop - (n_fft - hop), (j+1)*hop)``; samples before 0 are zeros.
 * **Body:** a causal dilated TCN at 100 Hz (depthwise causal conv -> BatchNorm ->
   pointwise expand -> ReLU -> pointwise project, residual). Every convolution is
-  strictly causal, so the network only ever looks backwards in time.
+  strictly causal, so the network only ever looks backwards in time. With
+  ``body_stride=2`` it runs at 50 Hz on pairs of log-mel frames and the heads emit both
+  frames of a pair per step (half the body's cost; see :attr:`StudentConfig.body_stride`).
 * **Lookahead as a fixed output delay.** The output for frame ``i`` (time ``i*hop/sr``) is
   the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
   audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
@@ -90,8 +92,15 @@ class StudentConfig:
     kernel_size: int = 5
     """Kernel size of the depthwise causal convolutions."""
     dilations: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
-    """Dilation of each residual block (one block per entry). The default body (6 blocks,
-    ~120k parameters, 2.5 s receptive field) is sized for rtf >= 2000 on one CPU thread."""
+    """Dilation of each residual block (one block per entry), in body steps. The default
+    body (6 blocks, ~120k parameters, 2.5 s receptive field at 100 Hz)."""
+    body_stride: int = 1
+    """Output frames per body step: 1 (the body runs at the output rate, 100 Hz) or 2 (it
+    runs at 50 Hz on pairs of log-mel frames, and its heads emit both frames of a pair
+    from one step: a 2-tap transposed conv). 2 halves the body's cost, the largest part of
+    the graph (47% at 1). The earlier frame of a pair sees one hop more audio than the
+    later one; ``lookahead_ms`` is the most any frame sees, so the output delay is
+    ``lookahead_frames - body_stride``. Streaming calls then take whole pairs of hops."""
     lookahead_ms: int = 60
     """Audio after a frame's time that its output may use; a multiple of hop (10 ms).
     60 ms keeps the live algorithmic latency (lookahead + 3 more hops per model call + one
@@ -150,13 +159,15 @@ class StudentConfig:
 
     @property
     def output_delay(self) -> int:
-        """Frames the body runs ahead of the emitted frame (``lookahead_frames - 1``)."""
-        return self.lookahead_frames - 1
+        """Frames the body's output sequence runs ahead of the emitted frame
+        (``lookahead_frames - body_stride``: the last frame of a body step sees its own hop)."""
+        return self.lookahead_frames - self.body_stride
 
     @property
     def body_receptive_field(self) -> int:
-        """Receptive field of the causal body in frames (including the current one)."""
-        return 1 + sum((self.kernel_size - 1) * d for d in self.dilations)
+        """Receptive field of the causal body in output frames (including the current
+        step's ``body_stride`` frames)."""
+        return self.body_stride * (1 + sum((self.kernel_size - 1) * d for d in self.dilations))
 
     @property
     def smooth_taps(self) -> int:
@@ -197,8 +208,8 @@ class StudentConfig:
 
         if self.sample_rate <= 0 or self.hop <= 0 or self.n_fft <= self.hop:
             bad(f"need sample_rate > 0, hop > 0 and n_fft > hop (got {self.sample_rate}, {self.hop}, {self.n_fft})")
-        if self.n_fft % 2:
-            bad(f"n_fft must be even, got {self.n_fft}")
+        if self.n_fft % 4:
+            bad(f"n_fft must be a multiple of 4, got {self.n_fft}")
         if not 0 <= self.fmin < self.fmax <= self.sample_rate / 2:
             bad(f"need 0 <= fmin < fmax <= sample_rate/2 (got {self.fmin}, {self.fmax})")
         la = self.lookahead_ms * self.sample_rate / 1000 / self.hop
@@ -207,6 +218,11 @@ class StudentConfig:
                 f"({1000 * self.hop / self.sample_rate:g} ms)")
         if not self.dilations or any(int(d) < 1 for d in self.dilations) or self.kernel_size < 1:
             bad("dilations must be a non-empty list of positive ints and kernel_size >= 1")
+        if self.body_stride not in (1, 2):
+            bad(f"body_stride must be 1 or 2, got {self.body_stride!r}")
+        if la < self.body_stride:
+            bad(f"lookahead_ms={self.lookahead_ms} is shorter than one body step "
+                f"({self.body_stride} hops): use at least {self.body_stride * 1000 * self.hop / self.sample_rate:g} ms")
         sigma = self.smooth_sigma_frames
         if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma >= 0):
             bad(f"smooth_sigma_frames must be a finite number >= 0 (0 = off), got {sigma!r}")
@@ -218,6 +234,8 @@ class StudentConfig:
         if not isinstance(self.smooth_weights_half_width, int) or not 0 <= self.smooth_weights_half_width <= 50:
             bad("smooth_weights_half_width must be an int in 0..50 (0 = off), got "
                 f"{self.smooth_weights_half_width!r}")
+        if self.feat2bs_skip and self.body_stride != 1:
+            bad("feat2bs_skip needs body_stride 1 (the hidden state runs at the body's rate)")
         if self.gate_weights and not self.speech_gate:
             bad("gate_weights needs speech_gate")
         if self.smooth_on not in ("hidden", "features"):
@@ -265,25 +283,41 @@ def mel_bin_range(cfg: StudentConfig) -> tuple[int, int]:
     return max(lo, 0), min(hi, cfg.n_fft // 2 + 1)
 
 
-def dft_bases(cfg: StudentConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Hann-windowed real-DFT bases folded by the window's symmetry, mel-weighted bins only.
+def dft_plan(cfg: StudentConfig) -> tuple[list[np.ndarray], np.ndarray]:
+    """Hann-windowed real DFT of the mel-weighted bins, split twice by decimation in
+    frequency so that it needs no index reversal and ~25% fewer multiplies.
 
-    With a periodic Hann window ``w[0] = 0`` and ``w[n] = w[N-n]``, so for
-    ``s[n] = x[n] + x[N-n]`` (n = 1..N/2-1, plus ``x[N/2]``) and ``d[n] = x[n] - x[N-n]``:
-    ``Re X_k = s @ cos_basis`` and ``-Im X_k = d @ sin_basis`` -- half the multiplies of
-    the plain DFT matrix. Only the K bins of :func:`mel_bin_range` are kept (the
-    filterbank gives DC and Nyquist zero weight). Returns ``(cos (N/2, K), sin (N/2-1, K))``.
+    A frame ``x`` (N samples, periodic Hann ``w``) is split in halves, ``P = w[:N/2] x[:N/2]``
+    and ``R = w[N/2:] x[N/2:]``. Bins ``k = 2m + 1`` are the DFT of ``u- = P - R`` (a real
+    sequence, the twiddle folded into its basis); bins ``k = 2m`` the N/2-point DFT of
+    ``u+ = P + R``, split once more over the quarters ``e+-`` of ``u+``: bins ``4p`` from
+    ``e+``, bins ``4p + 2`` from ``e-``. Every split pairs sample ``n`` with ``n + N/2``
+    (or ``n + N/4``), contiguous slices, where the symmetric fold of a real DFT pairs ``n``
+    with ``N - n`` and needs a reversal (one of the slowest operations of the graph).
+
+    Returns ``(bases, order)``: three bases ``(N/4, 2 K0)``, ``(N/4, 2 K2)``, ``(N/2, 2 K1)``
+    for ``e+``, ``e-`` and ``u-``, columns the cosine then the sine part of their ``K`` bins,
+    and ``order`` (K,), the DFT bin of each column of their concatenated power spectrum.
+    Only the bins of :func:`mel_bin_range` are kept (the filterbank weights no others).
     """
-    half = cfg.n_fft // 2
+    n_fft = cfg.n_fft
+    half, quarter = n_fft // 2, n_fft // 4
+    lo, hi = mel_bin_range(cfg)
+    bins = np.arange(lo, hi)
+    plans = ((bins[bins % 4 == 0], quarter), (bins[bins % 4 == 2], quarter), (bins[bins % 2 == 1], half))
+    bases = []
+    for k, length in plans:
+        theta = 2 * np.pi * np.arange(length, dtype=np.float64)[:, None] * k[None, :].astype(np.float64) / n_fft
+        bases.append(np.concatenate([np.cos(theta), np.sin(theta)], axis=1).astype(np.float32))
+    return bases, np.concatenate([k for k, _ in plans])
+
+
+def hann_halves(cfg: StudentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The periodic Hann window's first and second halves, (N/2,) each."""
     n = np.arange(cfg.n_fft, dtype=np.float64)
     window = 0.5 - 0.5 * np.cos(2 * np.pi * n / cfg.n_fft)
-    lo, hi = mel_bin_range(cfg)
-    k = np.arange(lo, hi, dtype=np.float64)[None, :]
-    ns = np.arange(1, half + 1, dtype=np.float64)[:, None]  # 1..N/2
-    cos_b = window[1:half + 1, None] * np.cos(2 * np.pi * ns * k / cfg.n_fft)
-    nd = np.arange(1, half, dtype=np.float64)[:, None]  # 1..N/2-1
-    sin_b = window[1:half, None] * np.sin(2 * np.pi * nd * k / cfg.n_fft)
-    return cos_b.astype(np.float32), sin_b.astype(np.float32)
+    half = cfg.n_fft // 2
+    return window[:half].astype(np.float32), window[half:].astype(np.float32)
 
 
 def mel_filterbank(cfg: StudentConfig) -> np.ndarray:
@@ -307,10 +341,18 @@ class FrontEnd(nn.Module):
         self.log_eps = float(cfg.log_eps)
         self.lo, self.hi = mel_bin_range(cfg)
         self.half = cfg.n_fft // 2
-        cos_b, sin_b = dft_bases(cfg)
+        bases, order = dft_plan(cfg)
+        win_lo, win_hi = hann_halves(cfg)
         # Deterministic from the config: not saved in checkpoints.
-        self.register_buffer("cos_t", torch.from_numpy(cos_b), persistent=False)
-        self.register_buffer("sin_t", torch.from_numpy(sin_b), persistent=False)
+        self.bases = []  # (cosine, sine) basis names per part: e+, e-, u-
+        for part, value in zip(("e0", "e2", "odd"), bases):
+            k = value.shape[1] // 2
+            for kind, cols in (("cos", value[:, :k]), ("sin", value[:, k:])):
+                self.register_buffer(f"{kind}_{part}", torch.from_numpy(cols.copy()), persistent=False)
+            self.bases.append((f"cos_{part}", f"sin_{part}"))
+        self.register_buffer("win_lo", torch.from_numpy(win_lo), persistent=False)
+        self.register_buffer("win_hi", torch.from_numpy(win_hi), persistent=False)
+        self.register_buffer("order", torch.from_numpy(order - self.lo), persistent=False)
         # The mel filterbank is saved so a librosa upgrade cannot silently change a model.
         fb = mel_filterbank(cfg)
         outside = np.delete(fb, np.arange(self.lo, self.hi), axis=1)
@@ -329,24 +371,27 @@ class FrontEnd(nn.Module):
         ``filterbanks`` (B, K, n_mels), training only, replaces the mel filterbank per
         item (see :meth:`warped_filterbanks`).
         """
-        h = self.half
-        return self.log_mel_folded(frames[..., 1:h], frames[..., h + 1:], frames[..., h:h + 1], filterbanks)
+        return self.log_mel_halves(frames[..., :self.half], frames[..., self.half:], filterbanks)
 
-    def log_mel_folded(self, a: torch.Tensor, c: torch.Tensor, mid: torch.Tensor,
+    def log_mel_halves(self, first: torch.Tensor, second: torch.Tensor,
                        filterbanks: torch.Tensor | None = None) -> torch.Tensor:
-        """:meth:`log_mel` from a frame's pieces: samples ``1..N/2-1`` (``a``), ``N/2+1..N-1``
-        (``c``) and ``N/2`` (``mid``), each (B, T, .).
+        """:meth:`log_mel` from a frame's two halves (B, T, n_fft/2) each (see :func:`dft_plan`).
 
-        The streaming step slices these straight out of its PCM blocks when
-        ``n_fft == 2 * hop``, so no (T, n_fft) frame matrix is ever copied together.
+        The streaming step passes two views of its PCM blocks when ``n_fft == 2 * hop``,
+        so no (T, n_fft) frame matrix is ever copied together.
         """
-        b = torch.flip(c, dims=[-1])
-        s = torch.cat([a + b, mid], dim=-1)
-        re = s @ self.cos_t
-        im = (a - b) @ self.sin_t
-        # the slice of the saved filterbank is constant-folded on export
+        p, r = first * self.win_lo, second * self.win_hi
+        up, um = p + r, p - r
+        q = self.half // 2
+        ep, em = up[..., :q] + up[..., q:], up[..., :q] - up[..., q:]
+        powers = []
+        for x, (cos_name, sin_name) in zip((ep, em, um), self.bases):
+            re, im = x @ getattr(self, cos_name), x @ getattr(self, sin_name)
+            powers.append(re * re + im * im)
+        power = torch.cat(powers, dim=-1)  # bins in ``order``
+        # the row reordering of the saved filterbank is constant-folded on export
         fb = self.mel_t[self.lo:self.hi] if filterbanks is None else filterbanks
-        return torch.log((re * re + im * im) @ fb + self.log_eps)
+        return torch.log(power @ fb[..., self.order, :] + self.log_eps)
 
     def warped_filterbanks(self, factors: np.ndarray) -> torch.Tensor:
         """Per-item mel filterbanks (B, K, n_mels) that read a spectrum whose frequency
@@ -454,7 +499,9 @@ class Student(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.frontend = FrontEnd(cfg)
-        self.in_proj = nn.Conv1d(cfg.n_mels, cfg.channels, 1)
+        self.stride = int(cfg.body_stride)
+        # At stride 2 a body step reads the log-mel of both frames of its pair.
+        self.in_proj = nn.Conv1d(cfg.n_mels * self.stride, cfg.channels, 1)
         self.blocks = nn.ModuleList(
             ResBlock(cfg.channels, cfg.expand, cfg.kernel_size, int(d)) for d in cfg.dilations)
         taps = smoothing_taps(cfg.smooth_sigma_frames, cfg.smooth_half_width)
@@ -465,13 +512,20 @@ class Student(nn.Module):
         self.smooth_features = self.smooth is not None and cfg.smooth_on == "features"
         w_taps = smoothing_taps(cfg.smooth_weights_sigma, cfg.smooth_weights_half_width)
         self.smooth_weights = CausalSmoother(cfg.n_shapes, w_taps) if len(w_taps) > 1 else None
-        self.feat_head = nn.Conv1d(cfg.channels, N_TALK * 2, 1)
-        self.gate_head = nn.Conv1d(cfg.channels, 1, 1) if cfg.speech_gate else None
+        self.feat_head = self._head(cfg.channels, N_TALK * 2)
+        self.gate_head = self._head(cfg.channels, 1) if cfg.speech_gate else None
         f2b_in = N_TALK * 2 + (cfg.channels if cfg.feat2bs_skip else 0)
         self.feat2bs = nn.Sequential(
             nn.Linear(f2b_in, cfg.feat2bs_hidden), nn.ReLU(), nn.Linear(cfg.feat2bs_hidden, cfg.n_shapes))
         std = np.ones(N_TALK * 2, np.float32) if cfg.feat_std is None else np.asarray(cfg.feat_std, np.float32)
         self.register_buffer("feat_std", torch.from_numpy(std.copy()), persistent=False)
+
+    def _head(self, channels: int, out: int) -> nn.Module:
+        """Per-step head: a 1x1 conv (stride 1), else a transposed conv giving ``stride``
+        output frames per body step (each frame its own weights; steps never overlap)."""
+        if self.stride == 1:
+            return nn.Conv1d(channels, out, 1)
+        return nn.ConvTranspose1d(channels, out, self.stride, stride=self.stride)
 
     # ----------------------------------------------------------------- helpers
     def set_normalisation(self, mel_mean=None, mel_std=None, feat_std=None) -> None:
@@ -501,12 +555,14 @@ class Student(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
     def frames(self, pcm: torch.Tensor, n_frames: int | None = None) -> torch.Tensor:
-        """Causal analysis frames (B, n_frames + D, n_fft) of a clip, zero-padded at both ends."""
+        """Causal analysis frames (B, n_frames + D rounded up to whole body steps, n_fft) of
+        a clip, zero-padded at both ends."""
         cfg = self.cfg
         if pcm.dim() != 2:
             raise ModelError(f"student input must be (batch, samples), got shape {tuple(pcm.shape)}")
         f = pcm.shape[1] // cfg.hop if n_frames is None else int(n_frames)
-        total = f + cfg.output_delay  # body frames needed
+        total = f + cfg.output_delay  # frames of the body's output sequence needed
+        total = -(-total // self.stride) * self.stride  # whole body steps
         need = total * cfg.hop  # samples consumed by those frames
         left = cfg.n_fft - cfg.hop
         x = pcm[:, :need]
@@ -518,15 +574,19 @@ class Student(nn.Module):
         return self.trunk(self.in_proj(logmel))
 
     def project_in(self, log_mel: torch.Tensor) -> torch.Tensor:
-        """Un-normalised log-mel (B, T, n_mels) -> in_proj of the normalised log-mel (B, C, T).
+        """Un-normalised log-mel (B, T, n_mels) -> in_proj of the normalised log-mel
+        (B, C, T / body_stride); T must be a multiple of ``body_stride``.
 
         The mel normalisation is folded into ``in_proj``'s weight and bias (the same
         function as ``in_proj(frontend(frames))``, up to float rounding): the exported
         graph then has no separate subtract/scale/transpose of the 80-band input.
         """
         fe = self.frontend
-        w = self.in_proj.weight[:, :, 0] * fe.mel_inv_std.view(1, -1)
-        b = self.in_proj.bias - w @ fe.mel_mean.view(-1)
+        s = self.stride
+        w = self.in_proj.weight[:, :, 0] * fe.mel_inv_std.view(1, -1).repeat(1, s)
+        b = self.in_proj.bias - w @ fe.mel_mean.view(-1).repeat(s)
+        if s > 1:  # frames 2t, 2t+1 side by side: (B, T/2, 2 * n_mels)
+            log_mel = log_mel.reshape(log_mel.shape[0], -1, s * log_mel.shape[2])
         return nn.functional.linear(log_mel, w, b).transpose(1, 2)
 
     def trunk(self, h: torch.Tensor) -> torch.Tensor:
@@ -536,7 +596,8 @@ class Student(nn.Module):
         return self.smooth(h) if self.smooth is not None and not self.smooth_features else h
 
     def features(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Hidden (B, C, F) -> (normalised features z (B, 28, F), gate logits (B, 1, F) or None).
+        """Hidden (B, C, S) -> (normalised features z (B, 28, F), gate logits (B, 1, F) or
+        None), ``F = S * body_stride`` frames.
 
         The gate is *not* applied here (see :meth:`gated`): it comes after the feature
         smoothing, so a closing gate stills the mouth at once instead of being smeared.
@@ -612,9 +673,14 @@ class Student(nn.Module):
         output frames, (B, C, F), for auxiliary heads.
         """
         fr = self.frames(pcm, n_frames)
+        f = pcm.shape[1] // self.cfg.hop if n_frames is None else int(n_frames)
+        d = self.cfg.output_delay
         h = self.trunk(self.project_in(self.frontend.log_mel(fr, filterbanks)))
-        out = self.heads(h, return_gate=return_gate, skip=self.cfg.output_delay)
-        return (*out, h[:, :, self.cfg.output_delay:]) if return_hidden else out
+        out = self.heads(h, return_gate=return_gate, skip=d)
+        if self.stride > 1:  # the last body step may run past the clip's frames
+            out = tuple(o[:, :f] if o is not None else None for o in out)
+            h = h.repeat_interleave(self.stride, dim=2)  # each frame gets its step's state
+        return (*out, h[:, :, d:d + f]) if return_hidden else out
 
 
 # --------------------------------------------------------------------------- streaming
@@ -673,7 +739,7 @@ class StreamingStudent(nn.Module):
         blocks = buf.reshape(1, -1, self.hop)  # (1, k + n_parts - 1, hop)
         new_pcm = buf[:, -self.hist:]
         if self.n_parts == 2 and self.offset == 0:  # n_fft == 2 * hop: frame j = blocks j, j+1
-            lm = s.frontend.log_mel_folded(blocks[:, :-1, 1:], blocks[:, 1:, 1:], blocks[:, 1:, :1])
+            lm = s.frontend.log_mel_halves(blocks[:, :-1], blocks[:, 1:])
         else:
             lm = s.frontend.log_mel(self._frames(blocks))
         h = s.project_in(lm)
