@@ -411,6 +411,8 @@ START=${START:-0.5}
 SETTLE=${SETTLE:-300}  # settling hinge in at-rest frames (--settle-weight)
 VOWEL_OPEN=${VOWEL_OPEN:-10}  # opening hinge at open-vowel middles (--vowel-open-weight)
 CLOSE=${CLOSE:-10}  # closure hinge at P/B/M middles (--close-weight)
+BODY_STRIDE=${BODY_STRIDE:-1}  # output frames per body step (--body-stride; 2 = the body at 50 Hz)
+DILATIONS=${DILATIONS:-}  # residual blocks' dilations (--dilations D,D,...; empty = the model default)
 CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
@@ -431,6 +433,8 @@ LOW_SETTLE=${LOW_SETTLE:-0}
 LOW_VOWEL_OPEN=${LOW_VOWEL_OPEN:-0}
 LOW_CLOSE=${LOW_CLOSE:-0}
 LOW_CONFIG=${LOW_CONFIG:-}
+LOW_BODY_STRIDE=${LOW_BODY_STRIDE:-1}
+LOW_DILATIONS=${LOW_DILATIONS:-}
 LOW_GATE_WEIGHTS=${LOW_GATE_WEIGHTS:-0}
 LOW_FOCUS_ROUNDED=${LOW_FOCUS_ROUNDED:-0}
 LOW_SEED=${LOW_SEED:-1}
@@ -445,8 +449,9 @@ mkdir -p "$RUNS"
 train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma
                   # half_width focus open focus_radius rest start gate_weights(0|1) focus_rounded(0|1)
                   # config_json (may be empty) settle vowel_open close (0 = flag left out)
+                  # body_stride (1 = flag left out) dilations (empty = flag left out)
     local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
-    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} close=${23} resume=()
+    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} close=${23} stride=${24} dil=${25} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -459,6 +464,8 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
     if [[ "$settle" != 0 ]]; then cmd+=(--settle-weight "$settle"); fi
     if [[ "$vopen" != 0 ]]; then cmd+=(--vowel-open-weight "$vopen"); fi
     if [[ "$close" != 0 ]]; then cmd+=(--close-weight "$close"); fi
+    if [[ "$stride" != 1 ]]; then cmd+=(--body-stride "$stride"); fi
+    if [[ -n "$dil" ]]; then cmd+=(--dilations "$dil"); fi
     if [[ "$frounded" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ "$gweights" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
@@ -474,12 +481,12 @@ run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
             "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS" "$OPEN" "$FOCUS_RADIUS" "$REST" "$START" \
-            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN" "$CLOSE"
+            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN" "$CLOSE" "$BODY_STRIDE" "$DILATIONS"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
             "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS" \
             "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED" \
-            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN" "$LOW_CLOSE"
+            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN" "$LOW_CLOSE" "$LOW_BODY_STRIDE" "$LOW_DILATIONS"
     fi
 }
 
