@@ -167,8 +167,8 @@ class ModelCard:
 
         if self.sample_rate <= 0 or self.hop <= 0:
             bad(f"sample_rate and hop must be positive (got {self.sample_rate}, {self.hop})")
-        if self.body_stride not in (1, 2):
-            bad(f"body_stride must be 1 or 2, got {self.body_stride!r}")
+        if self.body_stride not in (1, 2, 3, 4):
+            bad(f"body_stride must be one of 1..4, got {self.body_stride!r}")
         if self.lookahead_frames < self.body_stride or \
                 self.output_delay_frames != self.lookahead_frames - self.body_stride:
             bad(f"lookahead_frames={self.lookahead_frames} / output_delay_frames={self.output_delay_frames} "

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 50 ms, seed 1, phone head 0.3, feature FIR sigma 2 / hw 4)
+#   anytalk_rt/models/default.onnx     (lookahead 60 ms, body at 50 Hz, seed 1, phone head 0.3, feature FIR sigma 2 / hw 4)
 #   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed LOW_SEED)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
@@ -13,6 +13,7 @@
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
+#   BODY_STRIDE (output frames per body step: 2 = the body at 50 Hz), DILATIONS (the blocks' dilations),
 #   SEED / LOW_SEED (the two variants' seeds), ONLY (default|lowlatency: train one variant),
 #   JERK_MODE (absolute|excess: all of the student's jerk, or only its excess over the teacher's),
 #   SMOOTH_W_SIGMA / SMOOTH_W_HW (a second fixed causal Gaussian, on the output weights; 0 = off),
@@ -32,10 +33,10 @@
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE, LOW_OPEN,
 #   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_SETTLE, LOW_VOWEL_OPEN, LOW_CLOSE, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
-#   wider feature FIR): the default one (session 16's JERK 22 run below: round 21's 50 ms,
-#   seed 1, PHONE 0.3, SMOOTH_SIGMA 2 SMOOTH_HW 4, plus OPEN 3, FOCUS 2 / FOCUS_RADIUS 30,
-#   the weight FIR 0.7/1, REST 4, GATE_WEIGHTS, START 0.5, STILL 50 and the three hinges
-#   SETTLE 300, VOWEL_OPEN 10, CLOSE 10 with JERK 22) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   wider feature FIR): the default one (session 17's 50 Hz body below: seed 1, PHONE 0.3,
+#   SMOOTH_SIGMA 2 SMOOTH_HW 4, OPEN 3, FOCUS 2 / FOCUS_RADIUS 30, the weight FIR 0.7/1,
+#   REST 4, GATE_WEIGHTS, START 0.5, STILL 50, the three hinges SETTLE 300, VOWEL_OPEN 10,
+#   CLOSE 10, JERK 26, BODY_STRIDE 2, DILATIONS 1,2,4,8,16,16, LOOKAHEAD 60) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
 #   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
@@ -372,6 +373,23 @@
 #   jerk target but misses silence by 0.1. Remaining costs of the hinge family: lip-gap
 #   correlation 0.68 held out against round 21's 0.77, and rounding narrowing under half of
 #   round 21's)
+#   Session 17, the same recipe (START 0.5, STILL 50, SETTLE 300, VOWEL_OPEN 10, CLOSE 10):
+#     JERK 23:                           97.5 / 96.6 / 97.8 / 1.045x; 0.674
+#     JERK 24:                           98.5 / 96.5 / 97.9 / 1.031x; 0.663
+#   (silence 0.1-0.2 short: the knife edge of the 100 Hz body.) Then the body at 50 Hz
+#   (BODY_STRIDE 2: pairs of log-mel frames in, transposed-conv heads emit both frames of a
+#   step; half the body's cost), LOOKAHEAD 60 (the earlier frame of a pair sees 60 ms, the
+#   later 50 ms as before), DILATIONS 1,2,4,8,16,16 (the same spans in seconds):
+#     JERK 22:                           96.8 / 96.7 / 98.6 / 1.074x; 0.670
+#     JERK 26 (shipped default from 2026-12-21, late; 15.3 minutes beside another run):
+#                                         97.4 / 96.2 / 98.8 / 1.008x; 98.6/95.5, 96.2/97.0; 0.688;
+#                                         real voice 99.9%, corr 0.779, jerk 1.66x, 8 of 8 still;
+#                                         rounding narrowing 3.8%; first 300 training clips:
+#                                         piper 96.5/92.0; bench student rtf_onnx 2042-2160 idle
+#     5 blocks (DILATIONS 1,2,4,8,16), JERK 26: 97.2 / 96.0 / 98.1 / 1.060x
+#     5 blocks, JERK 24:                 97.5 / 96.5 / 98.6 / 1.096x
+#   (every target met at once for the first time, by the 50 Hz body with JERK 26; the
+#   5-block body is jerkier)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -390,13 +408,13 @@ VEL=${VEL:-0}
 SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
 OPEN=${OPEN:-3}
-LOOKAHEAD=${LOOKAHEAD:-50}
+LOOKAHEAD=${LOOKAHEAD:-60}
 SEED=${SEED:-1}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-2.0}
 SMOOTH_HW=${SMOOTH_HW:-4}
 # The default variant's recipe (round 9) ...
 SEAL=${SEAL:-6}
-JERK=${JERK:-22}
+JERK=${JERK:-26}
 JERK_MODE=${JERK_MODE:-absolute}
 STILL=${STILL:-50}
 SMOOTH_W_SIGMA=${SMOOTH_W_SIGMA:-0.7}
@@ -411,8 +429,8 @@ START=${START:-0.5}
 SETTLE=${SETTLE:-300}  # settling hinge in at-rest frames (--settle-weight)
 VOWEL_OPEN=${VOWEL_OPEN:-10}  # opening hinge at open-vowel middles (--vowel-open-weight)
 CLOSE=${CLOSE:-10}  # closure hinge at P/B/M middles (--close-weight)
-BODY_STRIDE=${BODY_STRIDE:-1}  # output frames per body step (--body-stride; 2 = the body at 50 Hz)
-DILATIONS=${DILATIONS:-}  # residual blocks' dilations (--dilations D,D,...; empty = the model default)
+BODY_STRIDE=${BODY_STRIDE:-2}  # output frames per body step (--body-stride; 2 = the body at 50 Hz)
+DILATIONS=${DILATIONS:-1,2,4,8,16,16}  # residual blocks' dilations (--dilations D,D,...; empty = the model default)
 CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:

@@ -286,6 +286,6 @@ def test_card_rejects_an_inconsistent_stride(exported_stride2_model):
     card = ModelCard.load(exported_stride2_model.with_suffix(".json")).to_dict()
     for change, match in (({"frames_per_call": 3}, "multiple of body_stride"),
                           ({"output_delay_frames": card["lookahead_frames"] - 1}, "inconsistent"),
-                          ({"body_stride": 4}, "body_stride must be 1 or 2")):
+                          ({"body_stride": 5}, "body_stride must be one of")):
         with pytest.raises(ModelError, match=match):
             ModelCard.from_dict({**card, **change})

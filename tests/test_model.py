@@ -342,8 +342,8 @@ def test_stride_two_body_streams_in_whole_steps_like_offline(overrides):
 
 
 def test_stride_config_validation():
-    with pytest.raises(ModelError, match="body_stride must be 1 or 2"):
-        StudentConfig(body_stride=3).validate()
+    with pytest.raises(ModelError, match="body_stride must be one of"):
+        StudentConfig(body_stride=5).validate()
     with pytest.raises(ModelError, match="shorter than one body step"):
         StudentConfig(body_stride=2, lookahead_ms=10).validate()
     with pytest.raises(ModelError, match="feat2bs_skip needs body_stride 1"):

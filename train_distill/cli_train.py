@@ -105,9 +105,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "sigma in 10 ms frames (default 0 = off)")
     parser.add_argument("--smooth-weights-half-width", type=int, metavar="FRAMES",
                         help="half-width of the weight smoothing kernel in frames (taps = 2*W+1; default 0)")
-    parser.add_argument("--body-stride", type=int, choices=(1, 2),
-                        help="output frames per body step: 1 (the body at 100 Hz) or 2 (at 50 Hz, "
-                             "half its cost; needs --lookahead-ms >= 20; default 1)")
+    parser.add_argument("--body-stride", type=int, choices=(1, 2, 3, 4),
+                        help="output frames per body step: 1 (the body at 100 Hz), 2 (at 50 Hz, half "
+                             "its cost), 3 or 4; needs --lookahead-ms >= 10 x stride (default 1)")
     parser.add_argument("--dilations", type=_int_list, metavar="D,D,...",
                         help="dilation of each residual block in body steps, e.g. 1,2,4,8,16,16 "
                              "(default 1,2,4,8,16,32)")

@@ -10,8 +10,9 @@ Design (streaming-exact by construction):
 * **Body:** a causal dilated TCN at 100 Hz (depthwise causal conv -> BatchNorm ->
   pointwise expand -> ReLU -> pointwise project, residual). Every convolution is
   strictly causal, so the network only ever looks backwards in time. With
-  ``body_stride=2`` it runs at 50 Hz on pairs of log-mel frames and the heads emit both
-  frames of a pair per step (half the body's cost; see :attr:`StudentConfig.body_stride`).
+  ``body_stride`` s > 1 it runs at 100/s Hz on groups of s log-mel frames and the heads
+  emit all s frames of a group per step (1/s of the body's cost; see
+  :attr:`StudentConfig.body_stride`).
 * **Lookahead as a fixed output delay.** The output for frame ``i`` (time ``i*hop/sr``) is
   the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
   audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
@@ -59,6 +60,8 @@ from ..config import check_config_keys, config_to_dict
 CHECKPOINT_FORMAT = "anytalk-student"
 CHECKPOINT_VERSION = 2  # 2: the smoothing stage (version-1 checkpoints load with it off)
 N_TALK = 14  # talk landmarks (iBUG 48..59 + 7, 9)
+#: Output frames per body step a student may use (see :attr:`StudentConfig.body_stride`).
+BODY_STRIDES = (1, 2, 3, 4)
 
 
 @dataclass
@@ -95,12 +98,13 @@ class StudentConfig:
     """Dilation of each residual block (one block per entry), in body steps. The default
     body (6 blocks, ~120k parameters, 2.5 s receptive field at 100 Hz)."""
     body_stride: int = 1
-    """Output frames per body step: 1 (the body runs at the output rate, 100 Hz) or 2 (it
-    runs at 50 Hz on pairs of log-mel frames, and its heads emit both frames of a pair
-    from one step: a 2-tap transposed conv). 2 halves the body's cost, the largest part of
-    the graph (47% at 1). The earlier frame of a pair sees one hop more audio than the
-    later one; ``lookahead_ms`` is the most any frame sees, so the output delay is
-    ``lookahead_frames - body_stride``. Streaming calls then take whole pairs of hops."""
+    """Output frames per body step, one of :data:`BODY_STRIDES`: 1 (the body runs at the
+    output rate, 100 Hz) or s > 1 (it runs at 100/s Hz on groups of s log-mel frames, and
+    its heads emit all s frames of a group from one step: an s-tap transposed conv). s
+    divides the body's cost, the largest part of the graph (47% at 1), by s. The first
+    frame of a group sees s - 1 hops more audio than the last one; ``lookahead_ms`` is the
+    most any frame sees, so the output delay is ``lookahead_frames - body_stride``.
+    Streaming calls then take whole groups of hops."""
     lookahead_ms: int = 60
     """Audio after a frame's time that its output may use; a multiple of hop (10 ms).
     60 ms keeps the live algorithmic latency (lookahead + 3 more hops per model call + one
@@ -218,8 +222,8 @@ class StudentConfig:
                 f"({1000 * self.hop / self.sample_rate:g} ms)")
         if not self.dilations or any(int(d) < 1 for d in self.dilations) or self.kernel_size < 1:
             bad("dilations must be a non-empty list of positive ints and kernel_size >= 1")
-        if self.body_stride not in (1, 2):
-            bad(f"body_stride must be 1 or 2, got {self.body_stride!r}")
+        if self.body_stride not in BODY_STRIDES:
+            bad(f"body_stride must be one of {BODY_STRIDES}, got {self.body_stride!r}")
         if la < self.body_stride:
             bad(f"lookahead_ms={self.lookahead_ms} is shorter than one body step "
                 f"({self.body_stride} hops): use at least {self.body_stride * 1000 * self.hop / self.sample_rate:g} ms")
@@ -500,7 +504,7 @@ class Student(nn.Module):
         self.cfg = cfg
         self.frontend = FrontEnd(cfg)
         self.stride = int(cfg.body_stride)
-        # At stride 2 a body step reads the log-mel of both frames of its pair.
+        # At stride s a body step reads the log-mel of all s frames of its group.
         self.in_proj = nn.Conv1d(cfg.n_mels * self.stride, cfg.channels, 1)
         self.blocks = nn.ModuleList(
             ResBlock(cfg.channels, cfg.expand, cfg.kernel_size, int(d)) for d in cfg.dilations)
@@ -585,7 +589,7 @@ class Student(nn.Module):
         s = self.stride
         w = self.in_proj.weight[:, :, 0] * fe.mel_inv_std.view(1, -1).repeat(1, s)
         b = self.in_proj.bias - w @ fe.mel_mean.view(-1).repeat(s)
-        if s > 1:  # frames 2t, 2t+1 side by side: (B, T/2, 2 * n_mels)
+        if s > 1:  # frames st .. st+s-1 side by side: (B, T/s, s * n_mels)
             log_mel = log_mel.reshape(log_mel.shape[0], -1, s * log_mel.shape[2])
         return nn.functional.linear(log_mel, w, b).transpose(1, 2)
 
@@ -707,6 +711,12 @@ class StreamingStudent(nn.Module):
         self.hist = cfg.history_samples
         self.offset = self.hist + cfg.hop - cfg.n_fft  # unused samples at a window's start
         self.n_parts = self.hist // cfg.hop + 1
+        # Frames within two blocks (hop < n_fft <= 2 hop): the first half of frame j is the
+        # tail of block j from ``offset`` plus the first ``spill`` samples of block j + 1,
+        # the second half the next n_fft/2 samples of block j + 1 (see :meth:`_halves`).
+        half = cfg.n_fft // 2
+        self.spill = half - (cfg.hop - self.offset)
+        self.two_blocks = self.n_parts == 2 and self.spill >= 0 and self.spill + half <= cfg.hop
 
     def state_shapes(self) -> dict[str, tuple[int, ...]]:
         """Name -> shape of every state input (all float32, all zeros initially)."""
@@ -732,14 +742,23 @@ class StreamingStudent(nn.Module):
         frames = torch.cat(parts, dim=2)  # (1, k, hist + hop)
         return frames[:, :, self.offset:] if self.offset else frames
 
+    def _halves(self, blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """PCM blocks (1, k + 1, hop) -> the analysis frames' halves (1, k, n_fft/2) each,
+        sliced straight from the blocks (for n_fft == 2 hop, two views: no copy at all)."""
+        off, spill, half = self.offset, self.spill, self.student.cfg.n_fft // 2
+        first = blocks[:, :-1, off:] if off else blocks[:, :-1]
+        if spill:
+            first = torch.cat([first, blocks[:, 1:, :spill]], dim=2)
+        return first, blocks[:, 1:, spill:spill + half]
+
     def forward(self, pcm: torch.Tensor, state_pcm: torch.Tensor, *states: torch.Tensor):
         """One streaming step over ``k = pcm.shape[1] // hop`` frames (see class doc)."""
         s = self.student
         buf = torch.cat([state_pcm, pcm], dim=1)  # (1, hist + k*hop)
         blocks = buf.reshape(1, -1, self.hop)  # (1, k + n_parts - 1, hop)
         new_pcm = buf[:, -self.hist:]
-        if self.n_parts == 2 and self.offset == 0:  # n_fft == 2 * hop: frame j = blocks j, j+1
-            lm = s.frontend.log_mel_halves(blocks[:, :-1], blocks[:, 1:])
+        if self.two_blocks:
+            lm = s.frontend.log_mel_halves(*self._halves(blocks))
         else:
             lm = s.frontend.log_mel(self._frames(blocks))
         h = s.project_in(lm)
