@@ -70,10 +70,10 @@ def test_front_end_matches_librosa_power_mel(n_fft):
     np.testing.assert_allclose(lm[:n], ref[:n], atol=2e-3)
 
 
-@pytest.mark.parametrize("lookahead_ms,stride", [(70, 1), (20, 1), (60, 2), (20, 2)])
+@pytest.mark.parametrize("lookahead_ms,stride", [(70, 1), (20, 1), (60, 2), (20, 2), (80, 4)])
 def test_lookahead_is_exact(lookahead_ms, stride):
     """Frame i changes when audio at i*hop + lookahead - 1 changes, never for later audio
-    (at stride 2, frame 40 is the earlier frame of its body step: it sees the most)."""
+    (at stride s, frame 40 is the first frame of its body step: it sees the most)."""
     m = make_random_student(1, lookahead_ms=lookahead_ms, body_stride=stride)
     assert m.cfg.output_delay == m.cfg.lookahead_frames - stride
     hop, la = m.cfg.hop, m.cfg.lookahead_frames * m.cfg.hop
@@ -108,7 +108,7 @@ def test_gate_weights_multiplies_the_weights_by_the_speech_gate():
 
 
 @pytest.mark.parametrize("overrides", [
-    {}, {"n_fft": 400, "lookahead_ms": 20},
+    {}, {"n_fft": 400, "lookahead_ms": 20}, {"n_fft": 256}, {"n_fft": 240, "lookahead_ms": 20},
     {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4},
     {"smooth_on": "features", "speech_gate": True, "smooth_sigma_frames": 1.5, "smooth_half_width": 3,
      "smooth_weights_sigma": 1.0, "smooth_weights_half_width": 2},
@@ -304,15 +304,18 @@ def test_warped_filterbanks_move_a_tone_up_by_the_factor():
     assert torch.equal(fe.warped_filterbanks(np.ones(1))[0], fe.mel_t[fe.lo:fe.hi])
 
 
-@pytest.mark.parametrize("overrides", [
-    {"lookahead_ms": 60, "dilations": [1, 2, 4, 8, 16, 16]},
-    {"lookahead_ms": 20, "smooth_on": "features", "speech_gate": True, "gate_weights": True,
-     "smooth_sigma_frames": 2.0, "smooth_half_width": 4, "smooth_weights_sigma": 0.7,
-     "smooth_weights_half_width": 1}])
-def test_stride_two_body_streams_in_whole_steps_like_offline(overrides):
-    """At body_stride 2 the body runs once per pair of hops: streaming calls of any even
-    size give the offline frames, for an odd number of frames too (the last step is padded)."""
-    m = make_random_student(4, body_stride=2, **overrides)
+@pytest.mark.parametrize("stride,overrides", [
+    (2, {"lookahead_ms": 60, "dilations": [1, 2, 4, 8, 16, 16]}),
+    (2, {"lookahead_ms": 20, "smooth_on": "features", "speech_gate": True, "gate_weights": True,
+         "smooth_sigma_frames": 2.0, "smooth_half_width": 4, "smooth_weights_sigma": 0.7,
+         "smooth_weights_half_width": 1}),
+    (4, {"lookahead_ms": 80, "n_fft": 256, "dilations": [1, 2, 4, 8], "smooth_on": "features",
+         "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4})])
+def test_strided_body_streams_in_whole_steps_like_offline(stride, overrides):
+    """At body_stride s the body runs once per s hops: streaming calls of any multiple of s
+    give the offline frames, for a frame count that is not a multiple of s too (the last
+    step is padded)."""
+    m = make_random_student(4, body_stride=stride, **overrides)
     cfg = m.cfg
     x = torch.from_numpy(speechlike(1.27, seed=6))[None]
     n = x.shape[1] // cfg.hop  # 127 frames: odd
@@ -320,12 +323,12 @@ def test_stride_two_body_streams_in_whole_steps_like_offline(overrides):
         f_ref, w_ref, g_ref, h_ref = m(x, return_gate=True, return_hidden=True)
         s = StreamingStudent(m)
         st = s.initial_state()
-        total = -(-(n + cfg.output_delay) // 2) * 2
+        total = -(-(n + cfg.output_delay) // stride) * stride
         xp = torch.cat([x, torch.zeros(1, total * cfg.hop)], 1)[:, :total * cfg.hop]
         rng = np.random.default_rng(1)
         pos, ws = 0, []
         while pos < total:
-            k = int(min(2 * rng.integers(1, 6), total - pos))
+            k = int(min(stride * rng.integers(1, 6), total - pos))
             out = s(xp[:, pos * cfg.hop:(pos + k) * cfg.hop], *st)
             ws.append(out[1])
             st = list(out[2:])
@@ -334,11 +337,12 @@ def test_stride_two_body_streams_in_whole_steps_like_offline(overrides):
     w = torch.cat(ws, 1)[:, d:d + n]
     assert w_ref.shape == (1, n, cfg.n_shapes) and f_ref.shape == (1, n, 14, 2)
     assert (g_ref is None or g_ref.shape == (1, n)) and h_ref.shape == (1, cfg.channels, n)
-    pairs = n // 2 * 2  # d is even here, so frames (0, 1), (2, 3), ... share a body step
-    assert d % 2 == 0 and torch.equal(h_ref[:, :, 0:pairs:2], h_ref[:, :, 1:pairs:2])
+    whole = n // stride * stride  # d is a multiple of s here: frames 0..s-1, ... share a step
+    assert d % stride == 0 and all(torch.equal(h_ref[:, :, 0:whole:stride], h_ref[:, :, p:whole:stride])
+                                   for p in range(1, stride))
     assert float((w - w_ref).abs().max()) < 1e-5
-    assert m.in_proj.in_channels == 2 * cfg.n_mels
-    assert cfg.body_receptive_field == 2 * (1 + sum((cfg.kernel_size - 1) * d for d in cfg.dilations))
+    assert m.in_proj.in_channels == stride * cfg.n_mels
+    assert cfg.body_receptive_field == stride * (1 + sum((cfg.kernel_size - 1) * d for d in cfg.dilations))
 
 
 def test_stride_config_validation():
