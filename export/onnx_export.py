@@ -91,7 +91,8 @@ def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> M
         receptive_field_ms=cfg.receptive_field_ms, history_samples=cfg.history_samples,
         shape_names=list(cfg.shape_names), rig_id=cfg.rig_id,
         states={k: list(v) for k, v in streaming.state_shapes().items()},
-        output_rate=cfg.frame_rate, frames_per_call=FRAMES_PER_CALL, body_stride=cfg.body_stride,
+        output_rate=cfg.frame_rate, body_stride=cfg.body_stride,
+        frames_per_call=-(-FRAMES_PER_CALL // cfg.body_stride) * cfg.body_stride,  # whole body steps
         feature_std=None if cfg.feat_std is None else list(cfg.feat_std),
         training_commit=str(extra.get("commit", "unknown")), export_commit=git_commit(),
         opset=OPSET, int8=int8, n_parameters=model.n_parameters(),
