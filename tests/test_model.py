@@ -310,7 +310,10 @@ def test_warped_filterbanks_move_a_tone_up_by_the_factor():
          "smooth_sigma_frames": 2.0, "smooth_half_width": 4, "smooth_weights_sigma": 0.7,
          "smooth_weights_half_width": 1}),
     (4, {"lookahead_ms": 80, "n_fft": 256, "dilations": [1, 2, 4, 8], "smooth_on": "features",
-         "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4})])
+         "speech_gate": True, "smooth_sigma_frames": 2.0, "smooth_half_width": 4}),
+    (3, {"lookahead_ms": 70, "dilations": [1, 2, 4, 8, 10, 10], "smooth_on": "features",
+         "speech_gate": True, "gate_weights": True, "smooth_weights_sigma": 0.7,
+         "smooth_weights_half_width": 1})])
 def test_strided_body_streams_in_whole_steps_like_offline(stride, overrides):
     """At body_stride s the body runs once per s hops: streaming calls of any multiple of s
     give the offline frames, for a frame count that is not a multiple of s too (the last
@@ -337,9 +340,9 @@ def test_strided_body_streams_in_whole_steps_like_offline(stride, overrides):
     w = torch.cat(ws, 1)[:, d:d + n]
     assert w_ref.shape == (1, n, cfg.n_shapes) and f_ref.shape == (1, n, 14, 2)
     assert (g_ref is None or g_ref.shape == (1, n)) and h_ref.shape == (1, cfg.channels, n)
-    whole = n // stride * stride  # d is a multiple of s here: frames 0..s-1, ... share a step
-    assert d % stride == 0 and all(torch.equal(h_ref[:, :, 0:whole:stride], h_ref[:, :, p:whole:stride])
-                                   for p in range(1, stride))
+    step = (np.arange(n) + d) // stride  # output frame i comes from body step (i + d) // s
+    same = np.flatnonzero(step[1:] == step[:-1])
+    assert len(same) >= (n - stride) * (stride - 1) // stride and torch.equal(h_ref[:, :, same], h_ref[:, :, same + 1])
     assert float((w - w_ref).abs().max()) < 1e-5
     assert m.in_proj.in_channels == stride * cfg.n_mels
     assert cfg.body_receptive_field == stride * (1 + sum((cfg.kernel_size - 1) * d for d in cfg.dilations))
