@@ -19,7 +19,8 @@ Streaming graph layout (format version 1):
 Calls produce the body's frame sequence; its first ``output_delay_frames`` frames lie
 before time 0 and are dropped, frame ``n`` after that is the frame at ``n * hop /
 sample_rate`` seconds. The last frames are obtained by pushing ``lookahead_frames * hop``
-zeros at the end of the audio.
+zeros at the end of the audio (and more, to complete the last body step of ``body_stride``
+hops).
 """
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the built-in student models from a teacher set:
-#   anytalk_rt/models/default.onnx     (lookahead 60 ms, body at 50 Hz, seed 1, phone head 0.3, feature FIR sigma 2 / hw 4)
+#   anytalk_rt/models/default.onnx     (lookahead 70 ms, body once per 3 hops, 16 ms window, seed 1, phone head 0.3,
+#                                       feature FIR sigma 2 / hw 4)
 #   anytalk_rt/models/lowlatency.onnx  (lookahead 20 ms, seed LOW_SEED)
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR]
@@ -13,7 +14,8 @@
 #   from 8% to 74% at equal steps, at some cost to vowel opening; 0 = the paper's loss),
 #   OPEN (opening cue where the teacher's mouth is clearly open), JERK (L1 jerk penalty),
 #   GATE (speech gate cross-entropy), STILL (stillness cue), SMOOTH_ON (hidden|features), LOOKAHEAD (default model),
-#   BODY_STRIDE (output frames per body step: 2 = the body at 50 Hz), DILATIONS (the blocks' dilations),
+#   BODY_STRIDE (output frames per body step: 3 = the body at 33 Hz), DILATIONS (the blocks' dilations),
+#   N_FFT (analysis window in samples),
 #   SEED / LOW_SEED (the two variants' seeds), ONLY (default|lowlatency: train one variant),
 #   JERK_MODE (absolute|excess: all of the student's jerk, or only its excess over the teacher's),
 #   SMOOTH_W_SIGMA / SMOOTH_W_HW (a second fixed causal Gaussian, on the output weights; 0 = off),
@@ -33,10 +35,10 @@
 #   LOW_SMOOTH_W_SIGMA / LOW_SMOOTH_W_HW, LOW_SMOOTH_SIGMA / LOW_SMOOTH_HW, LOW_PHONE, LOW_OPEN,
 #   LOW_FOCUS_RADIUS, LOW_REST, LOW_START, LOW_SETTLE, LOW_VOWEL_OPEN, LOW_CLOSE, LOW_GATE_WEIGHTS, LOW_FOCUS_ROUNDED the same for the low-latency variant. The defaults
 #   reproduce the shipped models (round 9's recipe; the default one with the phone head and a
-#   wider feature FIR): the default one (session 17's 50 Hz body below: seed 1, PHONE 0.3,
+#   wider feature FIR): the default one (session 17's 33 Hz body below: seed 1, PHONE 0.3,
 #   SMOOTH_SIGMA 2 SMOOTH_HW 4, OPEN 3, FOCUS 2 / FOCUS_RADIUS 30, the weight FIR 0.7/1,
 #   REST 4, GATE_WEIGHTS, START 0.5, STILL 50, the three hinges SETTLE 300, VOWEL_OPEN 10,
-#   CLOSE 10, JERK 26, BODY_STRIDE 2, DILATIONS 1,2,4,8,16,16, LOOKAHEAD 60) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
+#   CLOSE 10, JERK 26, BODY_STRIDE 3, DILATIONS 1,2,4,8,10,10, N_FFT 256, LOOKAHEAD 70) with ONLY=default on the per-engine set, the low-latency one (seed 1) with
 #   ONLY=lowlatency on a set built with the default --val-speakers gender (README shows
 #   both). DRY_RUN=1 prints the training commands instead of running them.
 #   Rounds measured on the held-out voices, default model (closure / opening / silence /
@@ -381,7 +383,7 @@
 #   step; half the body's cost), LOOKAHEAD 60 (the earlier frame of a pair sees 60 ms, the
 #   later 50 ms as before), DILATIONS 1,2,4,8,16,16 (the same spans in seconds):
 #     JERK 22:                           96.8 / 96.7 / 98.6 / 1.074x; 0.670
-#     JERK 26 (shipped default from 2026-12-21, late; 15.3 minutes beside another run):
+#     JERK 26 (shipped for an hour on 2026-12-21; 15.3 minutes beside another run):
 #                                         97.4 / 96.2 / 98.8 / 1.008x; 98.6/95.5, 96.2/97.0; 0.688;
 #                                         real voice 99.9%, corr 0.779, jerk 1.66x, 8 of 8 still;
 #                                         rounding narrowing 3.8%; first 300 training clips:
@@ -389,7 +391,23 @@
 #     5 blocks (DILATIONS 1,2,4,8,16), JERK 26: 97.2 / 96.0 / 98.1 / 1.060x
 #     5 blocks, JERK 24:                 97.5 / 96.5 / 98.6 / 1.096x
 #   (every target met at once for the first time, by the 50 Hz body with JERK 26; the
-#   5-block body is jerkier)
+#   5-block body is jerkier. But bench student on this shared VM gave that graph 1,920-2,290x
+#   real time over 7 runs, 2 under the 2,000 target, so coarser bodies, all with JERK 26:)
+#     N_FFT 256 (16 ms window, 1.11x the graph's speed): 97.1 / 97.0 / 98.7 / 0.98x; 98.2/97.5,
+#                                         96.0/96.5; 0.678; real voice 99.7%, corr 0.767, 8 of 8 still
+#     BODY_STRIDE 4, LOOKAHEAD 80, DILATIONS 1,2,4,8,8,8 (1.20x):
+#                                         95.2 / 97.1 / 98.2 / 1.007x; 0.651; real voice corr 0.818, 8 of 8
+#       the same with CLOSE 14:           97.5 / 96.4 / 98.3 / 1.029x; 96.9/98.7, 98.2/93.8; 0.639;
+#                                         real voice corr 0.763, 7 of 8 still
+#     BODY_STRIDE 3, LOOKAHEAD 70, DILATIONS 1,2,4,8,10,10, N_FFT 256 (1.28x; shipped default
+#       from 2026-12-22; 14.5 minutes beside another run):
+#                                         96.7 / 97.4 / 98.3 / 1.018x; 96.3/98.7, 97.2/96.0; 0.660;
+#                                         real voice 99.5%, corr 0.776, jerk 1.72x, 8 of 8 still;
+#                                         rounding narrowing 2.0%; first 300 training clips: piper
+#                                         95.2/91.8; bench student rtf_onnx 2,560-2,640 (3 runs);
+#                                         live 83 ms algorithmic (the 60 ms models: 93 ms)
+#   (the 33 Hz body gives up 0.7 points of closure and 0.03 of lip-gap correlation held out
+#   against the 50 Hz one, for a graph that meets the speed target with 28% to spare)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
@@ -408,7 +426,7 @@ VEL=${VEL:-0}
 SMOOTH_ON=${SMOOTH_ON:-features}
 GATE=${GATE:-1.0}
 OPEN=${OPEN:-3}
-LOOKAHEAD=${LOOKAHEAD:-60}
+LOOKAHEAD=${LOOKAHEAD:-70}
 SEED=${SEED:-1}
 SMOOTH_SIGMA=${SMOOTH_SIGMA:-2.0}
 SMOOTH_HW=${SMOOTH_HW:-4}
@@ -429,8 +447,9 @@ START=${START:-0.5}
 SETTLE=${SETTLE:-300}  # settling hinge in at-rest frames (--settle-weight)
 VOWEL_OPEN=${VOWEL_OPEN:-10}  # opening hinge at open-vowel middles (--vowel-open-weight)
 CLOSE=${CLOSE:-10}  # closure hinge at P/B/M middles (--close-weight)
-BODY_STRIDE=${BODY_STRIDE:-2}  # output frames per body step (--body-stride; 2 = the body at 50 Hz)
-DILATIONS=${DILATIONS:-1,2,4,8,16,16}  # residual blocks' dilations (--dilations D,D,...; empty = the model default)
+BODY_STRIDE=${BODY_STRIDE:-3}  # output frames per body step (--body-stride; 2 = the body at 50 Hz)
+DILATIONS=${DILATIONS:-1,2,4,8,10,10}  # residual blocks' dilations (--dilations D,D,...; empty = the model default)
+N_FFT=${N_FFT:-256}  # analysis window in samples (--n-fft; 320 = the model default)
 CONFIG=${CONFIG:-}  # TrainConfig JSON (model overrides, e.g. the body width); CLI options win; CONFIG= for none
 # ... and the low-latency one's (round 9 too). Set apart because a 20 ms lookahead cannot
 # learn away the weight FIR's delay on top of the feature FIR's (round 14's recipe at 20 ms:
@@ -453,6 +472,7 @@ LOW_CLOSE=${LOW_CLOSE:-0}
 LOW_CONFIG=${LOW_CONFIG:-}
 LOW_BODY_STRIDE=${LOW_BODY_STRIDE:-1}
 LOW_DILATIONS=${LOW_DILATIONS:-}
+LOW_N_FFT=${LOW_N_FFT:-320}
 LOW_GATE_WEIGHTS=${LOW_GATE_WEIGHTS:-0}
 LOW_FOCUS_ROUNDED=${LOW_FOCUS_ROUNDED:-0}
 LOW_SEED=${LOW_SEED:-1}
@@ -467,9 +487,9 @@ mkdir -p "$RUNS"
 train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sigma weight_half_width phone sigma
                   # half_width focus open focus_radius rest start gate_weights(0|1) focus_rounded(0|1)
                   # config_json (may be empty) settle vowel_open close (0 = flag left out)
-                  # body_stride (1 = flag left out) dilations (empty = flag left out)
+                  # body_stride (1 = flag left out) dilations (empty = flag left out) n_fft (320 = left out)
     local name=$1 la=$2 seed=$3 seal=$4 jerk=$5 jmode=$6 still=$7 wsig=$8 whw=$9 phone=${10} sig=${11} hw=${12}
-    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} close=${23} stride=${24} dil=${25} resume=()
+    local focus=${13} open=${14} fradius=${15} rest=${16} start=${17} gweights=${18} frounded=${19} config=${20} settle=${21} vopen=${22} close=${23} stride=${24} dil=${25} nfft=${26} resume=()
     if [[ -f "$RUNS/$name/train_state.pt" ]]; then resume=(--resume); fi
     local cmd=(anytalk-rt train --data "$DATA" --out "$RUNS/$name" --lookahead-ms "$la" --seed "$seed"
         --threads 1 --epochs "$EPOCHS" --max-minutes "$MINUTES" --seal-weight "$seal" --gap-weight "$GAP"
@@ -484,6 +504,7 @@ train_variant() {  # name lookahead_ms seed seal jerk jerk_mode still weight_sig
     if [[ "$close" != 0 ]]; then cmd+=(--close-weight "$close"); fi
     if [[ "$stride" != 1 ]]; then cmd+=(--body-stride "$stride"); fi
     if [[ -n "$dil" ]]; then cmd+=(--dilations "$dil"); fi
+    if [[ "$nfft" != 320 ]]; then cmd+=(--n-fft "$nfft"); fi
     if [[ "$frounded" == 1 ]]; then cmd+=(--focus-rounded); fi
     if [[ "$gweights" == 1 ]]; then cmd+=(--gate-weights); fi
     if [[ -n "${DRY_RUN:-}" ]]; then echo "${cmd[*]}"; return 0; fi
@@ -499,12 +520,12 @@ run_variant() {  # name: its recipe
     if [[ $1 == default ]]; then
         train_variant default "$LOOKAHEAD" "$SEED" "$SEAL" "$JERK" "$JERK_MODE" "$STILL" "$SMOOTH_W_SIGMA" \
             "$SMOOTH_W_HW" "$PHONE" "$SMOOTH_SIGMA" "$SMOOTH_HW" "$FOCUS" "$OPEN" "$FOCUS_RADIUS" "$REST" "$START" \
-            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN" "$CLOSE" "$BODY_STRIDE" "$DILATIONS"
+            "$GATE_WEIGHTS" "$FOCUS_ROUNDED" "$CONFIG" "$SETTLE" "$VOWEL_OPEN" "$CLOSE" "$BODY_STRIDE" "$DILATIONS" "$N_FFT"
     else
         train_variant lowlatency 20 "$LOW_SEED" "$LOW_SEAL" "$LOW_JERK" "$LOW_JERK_MODE" "$LOW_STILL" \
             "$LOW_SMOOTH_W_SIGMA" "$LOW_SMOOTH_W_HW" "$LOW_PHONE" "$LOW_SMOOTH_SIGMA" "$LOW_SMOOTH_HW" "$LOW_FOCUS" \
             "$LOW_OPEN" "$LOW_FOCUS_RADIUS" "$LOW_REST" "$LOW_START" "$LOW_GATE_WEIGHTS" "$LOW_FOCUS_ROUNDED" \
-            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN" "$LOW_CLOSE" "$LOW_BODY_STRIDE" "$LOW_DILATIONS"
+            "$LOW_CONFIG" "$LOW_SETTLE" "$LOW_VOWEL_OPEN" "$LOW_CLOSE" "$LOW_BODY_STRIDE" "$LOW_DILATIONS" "$LOW_N_FFT"
     fi
 }
 

@@ -108,6 +108,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--body-stride", type=int, choices=(1, 2, 3, 4),
                         help="output frames per body step: 1 (the body at 100 Hz), 2 (at 50 Hz, half "
                              "its cost), 3 or 4; needs --lookahead-ms >= 10 x stride (default 1)")
+    parser.add_argument("--n-fft", type=int, metavar="N",
+                        help="analysis window and DFT length in samples, a multiple of 4 "
+                             "(default 320 = 20 ms; 256 costs ~25%% less in the front end)")
     parser.add_argument("--dilations", type=_int_list, metavar="D,D,...",
                         help="dilation of each residual block in body steps, e.g. 1,2,4,8,16,16 "
                              "(default 1,2,4,8,16,32)")
@@ -176,7 +179,7 @@ def resolve_config(args: argparse.Namespace):
     for opt, key in (("smooth_sigma", "smooth_sigma_frames"), ("smooth_half_width", "smooth_half_width"),
                      ("smooth_on", "smooth_on"), ("smooth_weights_sigma", "smooth_weights_sigma"),
                      ("smooth_weights_half_width", "smooth_weights_half_width"),
-                     ("body_stride", "body_stride"), ("dilations", "dilations")):
+                     ("body_stride", "body_stride"), ("dilations", "dilations"), ("n_fft", "n_fft")):
         v = getattr(args, opt, None)
         if v is not None:
             base["model"] = {**base.get("model", {}), key: v}
