@@ -27,12 +27,16 @@ OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)
 CARD_JSON = Path(__file__).resolve().parents[1] / "anytalk_rt" / "models" / "default.json"
 
 
-def _card(lookahead_ms: int, frames_per_call: int = 4) -> ModelCard:
-    """The shipped card with another lookahead (the planner reads nothing else from it)."""
+def _card(lookahead_ms: int, frames_per_call: int = 4, body_stride: int = 1) -> ModelCard:
+    """The shipped card with another lookahead and body step (the planner reads nothing
+    else from it); validated, so the combination is one a graph could have."""
     base = ModelCard.load(CARD_JSON)
     la = lookahead_ms // 10
-    return dataclasses.replace(base, lookahead_ms=float(lookahead_ms), lookahead_frames=la,
-                               output_delay_frames=la - 1, frames_per_call=frames_per_call)
+    card = dataclasses.replace(base, lookahead_ms=float(lookahead_ms), lookahead_frames=la,
+                               output_delay_frames=la - body_stride, frames_per_call=frames_per_call,
+                               body_stride=body_stride)
+    card.validate()
+    return card
 
 
 # The planner minimises wake-ups: one graph call per audio block, with the longest block
@@ -381,3 +385,21 @@ def test_a_live_run_on_the_grid_calls_the_graph_once_per_call_and_matches_the_ol
     assert len(out[True][1]) > 10 and set(out[True][1][:-1]) == {3 * 480}
     assert len(set(out[False][1])) > 1  # 8 ms blocks end anywhere in a hop
     np.testing.assert_allclose(out[True][0], out[False][0], atol=1e-6)  # blocks change no frame
+
+
+@pytest.mark.parametrize("sr,max_block,align,k,block,sampling,alg", [
+    (48000, 10, True, 3, 10.0, "linear", 83.17),  # a 48 kHz microphone on the call grid
+    (22050, 10, False, 3, 10.0, "linear", 93.2),  # no whole-sample hop: the block counts
+    (48000, 40, True, 3, 30.0, "linear", 83.17),  # a file: one 30 ms block per call
+])
+def test_plan_for_a_body_of_three_hops(sr, max_block, align, k, block, sampling, alg):
+    """The shipped default's layout (70 ms lookahead, body once per 3 hops): calls take whole
+    body steps, and a call's batching costs only the hops beyond its first step."""
+    card = _card(70, frames_per_call=6, body_stride=3)
+    plan = plan_live(card, sr, max_block_ms=max_block, can_align=align)
+    assert (plan.frames_per_call, plan.block_ms, plan.sampling) == (k, block, sampling)
+    assert plan.algorithmic_ms == pytest.approx(alg, abs=0.05) and plan.fits
+    assert latency_ms_for(card, sr, 6, 10.0, "standard", "hold") == pytest.approx(
+        latency_ms_for(card, sr, 3, 10.0, "standard", "hold") + 30.0)
+    with pytest.raises(AnyTalkError, match="multiple of 3"):
+        plan_live(card, sr, frames_per_call=4)
