@@ -277,7 +277,7 @@ class _GraphStream:
             src, rest = self._buf, None
         feats, weights, pos = [], [], 0
         while pos < n_full:  # one call for a streaming push; offline, calls as large as allowed
-            n = min(MAX_CALL_FRAMES, n_full - pos)
+            n = min(MAX_CALL_FRAMES // self.step * self.step, n_full - pos)
             f, w = self._run(src[pos * hop:(pos + n) * hop])
             feats.append(f)
             weights.append(w)

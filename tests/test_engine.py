@@ -289,3 +289,18 @@ def test_card_rejects_an_inconsistent_stride(exported_stride2_model):
                           ({"body_stride": 5}, "body_stride must be one of")):
         with pytest.raises(ModelError, match=match):
             ModelCard.from_dict({**card, **change})
+
+
+def test_long_clip_through_the_builtin_default_runs_whole_body_steps_per_call():
+    """A clip longer than one offline call (MAX_CALL_FRAMES hops) through the shipped
+    default model (whose body step is 3 hops): every call is whole steps, and offline
+    equals a stream pushed in 0.5 s blocks."""
+    from anytalk_rt.export.onnx_export import speech_like_signal
+    from anytalk_rt.runtime.engine import MAX_CALL_FRAMES
+
+    eng = StreamingEngine()
+    x = speech_like_signal(MAX_CALL_FRAMES / 100.0 + 1.37, seed=8)
+    ref = eng.frames(x, 16000)
+    assert len(ref) == math.ceil(len(x) / 160)
+    idx, w, _, _ = _stream(eng, x, 8000)
+    assert np.array_equal(idx, np.arange(len(ref))) and np.abs(w - ref.weights).max() <= 1e-5
