@@ -14,9 +14,10 @@ Design (streaming-exact by construction):
   emit all s frames of a group per step (1/s of the body's cost; see
   :attr:`StudentConfig.body_stride`).
 * **Lookahead as a fixed output delay.** The output for frame ``i`` (time ``i*hop/sr``) is
-  the body's output at analysis frame ``i + D`` with ``D = lookahead_frames - 1``; it uses
-  audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive), i.e. exactly
-  ``lookahead_ms`` after the frame's time, and nothing later.
+  frame ``i + D`` of the network's output sequence with ``D = lookahead_frames -
+  body_stride``; it uses audio up to sample ``i*hop + lookahead_frames*hop`` (exclusive),
+  i.e. at most ``lookahead_ms`` after the frame's time (exactly that for the first frame of
+  a body step), and nothing later.
 * **Fixed causal smoothing.** A frozen depthwise FIR: a Gaussian (``smooth_sigma_frames``)
   truncated to ``2*smooth_half_width + 1`` taps that only reach back in time. It runs on
   the body's hidden sequence (``smooth_on="hidden"``, older models) or on the
