@@ -97,7 +97,7 @@ class StudentConfig:
     """Kernel size of the depthwise causal convolutions."""
     dilations: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
     """Dilation of each residual block (one block per entry), in body steps. The default
-    body (6 blocks, ~120k parameters, 2.5 s receptive field at 100 Hz)."""
+    body has 6 blocks, ~120k parameters and a 2.5 s receptive field at 100 Hz."""
     body_stride: int = 1
     """Output frames per body step, one of :data:`BODY_STRIDES`: 1 (the body runs at the
     output rate, 100 Hz) or s > 1 (it runs at 100/s Hz on groups of s log-mel frames, and
@@ -300,9 +300,9 @@ def dft_plan(cfg: StudentConfig) -> tuple[list[np.ndarray], np.ndarray]:
     (or ``n + N/4``), contiguous slices, where the symmetric fold of a real DFT pairs ``n``
     with ``N - n`` and needs a reversal (one of the slowest operations of the graph).
 
-    Returns ``(bases, order)``: three bases ``(N/4, 2 K0)``, ``(N/4, 2 K2)``, ``(N/2, 2 K1)``
-    for ``e+``, ``e-`` and ``u-``, columns the cosine then the sine part of their ``K`` bins,
-    and ``order`` (K,), the DFT bin of each column of their concatenated power spectrum.
+    Returns ``(bases, order)``: a ``(cosine, sine)`` pair of bases for each of ``e+``,
+    ``e-`` and ``u-``, shaped ``(N/4, K0)``, ``(N/4, K2)`` and ``(N/2, K1)``, and ``order``
+    (K,), the DFT bin of each column of their concatenated power spectrum.
     Only the bins of :func:`mel_bin_range` are kept (the filterbank weights no others).
     """
     n_fft = cfg.n_fft
@@ -313,7 +313,7 @@ def dft_plan(cfg: StudentConfig) -> tuple[list[np.ndarray], np.ndarray]:
     bases = []
     for k, length in plans:
         theta = 2 * np.pi * np.arange(length, dtype=np.float64)[:, None] * k[None, :].astype(np.float64) / n_fft
-        bases.append(np.concatenate([np.cos(theta), np.sin(theta)], axis=1).astype(np.float32))
+        bases.append((np.cos(theta).astype(np.float32), np.sin(theta).astype(np.float32)))
     return bases, np.concatenate([k for k, _ in plans])
 
 
@@ -350,10 +350,9 @@ class FrontEnd(nn.Module):
         win_lo, win_hi = hann_halves(cfg)
         # Deterministic from the config: not saved in checkpoints.
         self.bases = []  # (cosine, sine) basis names per part: e+, e-, u-
-        for part, value in zip(("e0", "e2", "odd"), bases):
-            k = value.shape[1] // 2
-            for kind, cols in (("cos", value[:, :k]), ("sin", value[:, k:])):
-                self.register_buffer(f"{kind}_{part}", torch.from_numpy(cols.copy()), persistent=False)
+        for part, (cos_b, sin_b) in zip(("e0", "e2", "odd"), bases):
+            self.register_buffer(f"cos_{part}", torch.from_numpy(cos_b), persistent=False)
+            self.register_buffer(f"sin_{part}", torch.from_numpy(sin_b), persistent=False)
             self.bases.append((f"cos_{part}", f"sin_{part}"))
         self.register_buffer("win_lo", torch.from_numpy(win_lo), persistent=False)
         self.register_buffer("win_hi", torch.from_numpy(win_hi), persistent=False)
@@ -382,8 +381,8 @@ class FrontEnd(nn.Module):
                        filterbanks: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`log_mel` from a frame's two halves (B, T, n_fft/2) each (see :func:`dft_plan`).
 
-        The streaming step passes two views of its PCM blocks when ``n_fft == 2 * hop``,
-        so no (T, n_fft) frame matrix is ever copied together.
+        The streaming step slices both straight out of its PCM blocks when ``n_fft <= 2 hop``
+        (two views at ``n_fft == 2 hop``), so no (T, n_fft) frame matrix is copied together.
         """
         p, r = first * self.win_lo, second * self.win_hi
         up, um = p + r, p - r
