@@ -49,8 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "latency plan", "By default chosen from the model card: the cheapest settings whose "
         "algorithmic latency fits min(100 ms, 2 x lookahead); printed at start-up.")
     lat.add_argument("--frames-per-call", type=int, default=None, metavar="K",
-                     help="least model frames per inference call (default: planned, e.g. 5 from a "
-                          "microphone, 3 from a file); adds (K-1) x 10 ms, saves calls with short blocks")
+                     help="least model frames per inference call, a multiple of the model's body step "
+                          "(3 for the default model; default: planned, e.g. 3); adds (K - step) x 10 ms, "
+                          "saves calls with short blocks")
     lat.add_argument("--block-ms", type=float, default=None, metavar="MS",
                      help="audio block length in ms (default: planned, e.g. 10 ms from a microphone, "
                           "25 ms from a file; whole 10 ms hops go on the model's call grid and "
