@@ -406,8 +406,11 @@
 #                                         rounding narrowing 2.0%; first 300 training clips: piper
 #                                         95.2/91.8; bench student rtf_onnx 2,560-2,640 (3 runs);
 #                                         live 83 ms algorithmic (the 60 ms models: 93 ms)
+#       the same recipe, SEED 2:          95.9 / 97.4 / 98.6 / 0.955x; 0.668
+#       SEED 3:                           96.8 / 97.6 / 98.9 / 1.024x; 0.667
 #   (the 33 Hz body gives up 0.7 points of closure and 0.03 of lip-gap correlation held out
-#   against the 50 Hz one, for a graph that meets the speed target with 28% to spare)
+#   against the 50 Hz one, for a graph that meets the speed target with 28% to spare; all
+#   three seeds meet every target)
 #
 # The two variants train in parallel, one torch thread each (a 2-core machine). 22 epochs
 # of ~3 h of audio take about 20 minutes per run at the ~100 crops/s one thread manages;
