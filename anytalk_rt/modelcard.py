@@ -103,6 +103,12 @@ class ModelCard:
         """Number of output weights."""
         return len(self.shape_names)
 
+    def body_frames(self, n_frames: int) -> int:
+        """Frames of the graph's output sequence a stream must compute to emit its first
+        ``n_frames`` frames: those plus the output delay, rounded up to whole body steps."""
+        step = self.body_stride
+        return -(-(int(n_frames) + self.output_delay_frames) // step) * step
+
     @property
     def state_output_names(self) -> list[str]:
         """Names of the state outputs, in :attr:`states` order."""

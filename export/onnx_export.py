@@ -144,7 +144,7 @@ def stream_onnx(session, card: ModelCard, audio: np.ndarray, chunk_frames: list[
     """
     hop, step = card.hop, card.body_stride
     n_out = len(audio) // hop
-    total = -(-(n_out + card.output_delay_frames) // step) * step  # whole body steps
+    total = card.body_frames(n_out)
     x = np.zeros(total * hop, np.float32)
     m = min(len(audio), len(x))
     x[:m] = audio[:m]

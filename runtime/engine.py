@@ -304,9 +304,7 @@ class _GraphStream:
         """Feed the flush zeros and return the stream's last frames (up to ceil(n_in / hop))."""
         hop = self.hop
         n_frames = -(-self.n_in // hop)
-        step = self.step
-        body = -(-(n_frames + self.card.output_delay_frames) // step) * step
-        need = body * hop  # samples the last frame's body step needs
+        need = self.card.body_frames(n_frames) * hop  # samples the last frame's body step needs
         have = self.n_body * hop + self.fill
         return self.feed(np.zeros(max(0, need - have), np.float32), 1, limit=n_frames)
 
@@ -459,8 +457,7 @@ class StreamingEngine:
         # (a 10 s clip is a single call), no IO bindings, no concatenation of parts.
         card = self.card
         n_frames = -(-len(x) // card.hop)
-        step = card.body_stride
-        padded = np.zeros(-(-(n_frames + card.output_delay_frames) // step) * step * card.hop, np.float32)
+        padded = np.zeros(card.body_frames(n_frames) * card.hop, np.float32)
         padded[:len(x)] = x
         stream = _GraphStream(self.session, card, bind=False)
         return stream.feed(padded, 1, limit=n_frames)

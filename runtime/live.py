@@ -367,7 +367,7 @@ def plan_cost(card, frames_per_call: int, block_ms: float) -> float:
     every whole hop in one call (keeping the part-hop rest), so it never wakes more
     often than blocks arrive; the call rate is counted over 100 blocks."""
     hop = card.hop
-    step = hop * int(getattr(card, "body_stride", 1))
+    step = hop * card.body_stride
     block = float(block_ms) * card.sample_rate / 1000.0  # model-rate samples per block
     pending, calls, n = 0.0, 0, 100
     for _ in range(n):
@@ -429,7 +429,7 @@ def _latency_ms(card, frames_per_call: int, block_ms: float, resampler_ms: float
     """:func:`latency_ms_for` with the resampler's delay given (the planner computes it once)."""
     hop_ms = 1000.0 * card.hop / card.sample_rate
     wait_ms = hop_ms if sampling == "linear" else 0.0
-    batch_ms = (int(frames_per_call) - int(getattr(card, "body_stride", 1))) * hop_ms
+    batch_ms = (int(frames_per_call) - card.body_stride) * hop_ms
     return float(card.lookahead_ms) + batch_ms + float(block_ms) + wait_ms + resampler_ms
 
 
@@ -509,7 +509,7 @@ def plan_live(card, sample_rate: int, frames_per_call: int | None = None, block_
     lowest-latency choice is returned (its :attr:`LivePlan.fits` is False).
     """
     budget = latency_budget_ms(card) if budget_ms is None else float(budget_ms)
-    stride = int(getattr(card, "body_stride", 1))
+    stride = card.body_stride
     if frames_per_call is not None and (int(frames_per_call) < 1 or int(frames_per_call) % stride):
         raise AnyTalkError(f"frames per call must be a positive multiple of {stride} for this model, "
                            f"got {frames_per_call}")
