@@ -1,6 +1,6 @@
 """``python -m anytalk_rt`` runs the CLI."""
 import sys
 
-from .cli import main
+from anytalk_rt.cli import main
 
 sys.exit(main())

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .arkit import ARKIT_52, arkit_name
-from .errors import MissingDependency, RigError
-from .rig import Rig
+from anytalk_rt.arkit import ARKIT_52, arkit_name
+from anytalk_rt.errors import MissingDependency, RigError
+from anytalk_rt.rig import Rig
 
 RIG_ID = "facecap"
 #: Bump when the decoded/cached content changes meaning.
@@ -65,7 +65,7 @@ def _arkit_order(names: list[str]) -> list[int]:
 
 def decode_builtin(path: Path | None = None) -> Rig:
     """Decode facecap.glb (no cache, no landmarks): ARKit names in Apple's order."""
-    from .rig_io import gltf_rig, read_gltf
+    from anytalk_rt.gltf_read import gltf_rig, read_gltf
 
     path = path or glb_path()
     rig, _ = gltf_rig(read_gltf(path))
@@ -126,7 +126,7 @@ def builtin_rig() -> Rig:
 
 @lru_cache(maxsize=1)
 def _capture() -> tuple[np.ndarray, float]:
-    from .rig_io import gltf_rig, gltf_weight_animation, read_gltf
+    from anytalk_rt.gltf_read import gltf_rig, gltf_weight_animation, read_gltf
 
     doc = read_gltf(glb_path())
     rig, node = gltf_rig(doc)

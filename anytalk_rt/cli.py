@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-from .errors import AnyTalkError
+from anytalk_rt.errors import AnyTalkError
 
 #: (command, module, one-line help)
 COMMANDS: list[tuple[str, str, str]] = [
@@ -20,21 +20,21 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("live", "anytalk_rt.runtime.cli_live", "microphone/WAV -> blendshapes over VMC, OSC or Live Link"),
     ("devices", "anytalk_rt.runtime.cli_devices", "list audio input devices"),
     ("rig", "anytalk_rt.cli_rig", "inspect rigs (glTF/GLB, OBJ folder, .npz, 'builtin')"),
-    ("teacher", "anytalk_rt.train_distill.cli_teacher", "build, inspect, verify and plot teacher data sets"),
-    ("train", "anytalk_rt.train_distill.cli_train", "distil a teacher set into the Audio2Feat/Feat2BS student"),
-    ("soft-targets", "anytalk_rt.train_distill.cli_soft_targets",
+    ("teacher", "anytalk_rt.train_distill.teacher.cli_teacher", "build, inspect, verify and plot teacher data sets"),
+    ("train", "anytalk_rt.train_distill.student.cli_train", "distil a teacher set into the Audio2Feat/Feat2BS student"),
+    ("soft-targets", "anytalk_rt.train_distill.student.cli_soft_targets",
      "average trained students' outputs on a teacher set (smoother training targets)"),
-    ("eval", "anytalk_rt.train_distill.cli_eval", "measure an exported model on a teacher set (runtime path)"),
+    ("eval", "anytalk_rt.train_distill.student.cli_eval", "measure an exported model on a teacher set (runtime path)"),
     ("export", "anytalk_rt.export.cli_export", "export a trained run to ONNX with its model card"),
-    ("render", "anytalk_rt.train_distill.cli_render", "render a rig animation to video"),
-    ("retarget", "anytalk_rt.train_distill.cli_retarget", "retarget the student to a new rig"),
+    ("render", "anytalk_rt.train_distill.teacher.video.cli_render", "render a rig animation to video"),
+    ("retarget", "anytalk_rt.export.cli_retarget", "retarget the student to a new rig"),
     ("bench", "anytalk_rt.bench.cli", "benchmarks: solver, student, live"),
 ]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every installed sub-command."""
-    from . import __version__
+    from anytalk_rt import __version__
 
     parser = argparse.ArgumentParser(
         prog="anytalk-rt",

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .errors import RigError
+from anytalk_rt.errors import RigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def rig_summary(rig) -> dict:
     """Machine-readable description of a rig (what ``rig info --json`` prints)."""
-    from .arkit import ARKIT_52
+    from anytalk_rt.arkit import ARKIT_52
 
     cov = rig.arkit_coverage()
     lo, hi = rig.neutral.min(0), rig.neutral.max(0)
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``rig info``; user errors raise :class:`RigError` (the CLI prints one line, exit 2)."""
     if getattr(args, "rig_command", None) != "info":
         raise RigError("missing action: use 'anytalk-rt rig info PATH'")
-    from .rig_io import load_rig
+    from anytalk_rt.rig_io import load_rig
 
     rig = load_rig(args.rig, landmark_vertices=args.landmark_vertices)
     s = rig_summary(rig)

@@ -9,7 +9,7 @@ import dataclasses
 import json
 from typing import Any
 
-from .errors import AnyTalkError
+from anytalk_rt.errors import AnyTalkError
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

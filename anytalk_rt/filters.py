@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import AnyTalkError
+from anytalk_rt.errors import AnyTalkError
 
 
 def clip_unit(x: np.ndarray, out: np.ndarray) -> np.ndarray:

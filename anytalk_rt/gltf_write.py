@@ -1,6 +1,6 @@
 """Write a :class:`~anytalk_rt.rig.Rig` as an uncompressed glTF 2.0 (``.glb`` or ``.gltf``).
 
-The counterpart of :func:`anytalk_rt.rig_io.load_gltf`: the face becomes one mesh whose
+The counterpart of :func:`anytalk_rt.gltf_read.load_gltf`: the face becomes one mesh whose
 morph targets are the rig's blendshapes (names in ``mesh.extras.targetNames``, the
 Blender/three.js convention), the 68 landmark vertex ids go in
 ``mesh.extras.landmark_vertices``, and every ``extra_mesh`` becomes a static named node.
@@ -21,9 +21,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .atomic import atomic_write_bytes, atomic_write_text
-from .errors import RigError
-from .rig import Rig
+from anytalk_rt.atomic import atomic_write_bytes, atomic_write_text
+from anytalk_rt.errors import RigError
+from anytalk_rt.rig import Rig
 
 _GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
 _FLOAT, _UINT = 5126, 5125

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import AnyTalkError, require
-from .landmarks import N_LANDMARKS
+from anytalk_rt.errors import AnyTalkError, require
+from anytalk_rt.landmarks import N_LANDMARKS
 
 
 @dataclass

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
-from .errors import RigError
+from anytalk_rt.camera import Camera
+from anytalk_rt.errors import RigError
 
 N_LANDMARKS = 68
 #: iBUG-68 ranges (0-based, the convention of dlib and X-Pose).

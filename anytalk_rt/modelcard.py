@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_write_text
-from .errors import ModelError
+from anytalk_rt.atomic import atomic_write_text
+from anytalk_rt.errors import ModelError
 
 CARD_FORMAT = "anytalk-rt-student"
 CARD_VERSION = 2  # 2: body_stride (version-1 cards are read as body_stride 1)

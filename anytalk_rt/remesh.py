@@ -10,8 +10,8 @@ import dataclasses
 
 import numpy as np
 
-from .errors import RigError
-from .rig import Rig
+from anytalk_rt.errors import RigError
+from anytalk_rt.rig import Rig
 
 
 def subdivide(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_target
-from .arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name, match_arkit
-from .errors import RigError
+from anytalk_rt.atomic import atomic_target
+from anytalk_rt.arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name, match_arkit
+from anytalk_rt.errors import RigError
 
 RIG_FORMAT_VERSION = 1
 

@@ -57,9 +57,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import check_config_keys, config_to_dict
-from .errors import AnyTalkError
-from .landmarks import N_TALK, OPEN_PAIR_TALK, TALK_LANDMARKS
+from anytalk_rt.config import check_config_keys, config_to_dict
+from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.landmarks import N_TALK, OPEN_PAIR_TALK, TALK_LANDMARKS
 
 METHODS = ("fast", "adam")
 KERNELS = ("auto", "numba", "numpy")
@@ -780,7 +780,7 @@ def _select_kernel(choice: str):
         return None
     fn = _compiled_kernel()
     if fn is None and choice == "numba":
-        from .errors import MissingDependency
+        from anytalk_rt.errors import MissingDependency
 
         raise MissingDependency(f"solver kernel 'numba' is unavailable: {_KERNEL.get('error')}; "
                                 "pip install numba (or use kernel='auto' / 'numpy')")
@@ -922,7 +922,7 @@ def solve(rl, target_talk_px: np.ndarray, config: SolverConfig | None = None,
     obj = _objective(m, w, r, d)
     full = np.zeros((F, m.n_all), dtype=np.float32)
     full[:, m.idx] = w
-    from .filters import gaussian_filter_time
+    from anytalk_rt.filters import gaussian_filter_time
 
     smoothed = gaussian_filter_time(full, cfg.sigma) if cfg.sigma > 0 else full.copy()
     return SolveResult(weights=smoothed.astype(np.float32), objective=obj, iterations=int(its),

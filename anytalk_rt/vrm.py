@@ -33,9 +33,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name
-from .errors import RigError
-from .rig import Rig
+from anytalk_rt.arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name
+from anytalk_rt.errors import RigError
+from anytalk_rt.rig import Rig
 
 #: VRM 1.0 preset name -> the VRM 0.x preset vocabulary used here (lower case).
 _V1_TO_V0 = {"aa": "a", "ih": "i", "ou": "u", "ee": "e", "oh": "o", "blink": "blink",
@@ -178,7 +178,8 @@ def load_vrm(path: str | os.PathLike, landmark_vertices: str | os.PathLike | Seq
     targets as shapes. Expressions that bind no morph of the face mesh are dropped;
     binds to other meshes (teeth, tongue) are ignored because the rig has one face mesh.
     """
-    from .rig_io import _with_landmarks, gltf_rig, read_gltf
+    from anytalk_rt.gltf_read import gltf_rig, read_gltf
+    from anytalk_rt.landmark_ids import with_landmark_ids
 
     path = Path(path)
     doc = read_gltf(path)
@@ -188,7 +189,7 @@ def load_vrm(path: str | os.PathLike, landmark_vertices: str | os.PathLike | Seq
                        "or export it as VRM")
     base, face_node = gltf_rig(doc)
     if landmark_vertices is not None:
-        base = _with_landmarks(base, landmark_vertices)
+        base = with_landmark_ids(base, landmark_vertices)
     neutral, deltas = base.neutral, base.deltas
     extras = dict(base.extra_meshes)
     if version == "0.x":

@@ -76,7 +76,7 @@ def _run_solver(args: argparse.Namespace) -> int:
     from anytalk_rt.rig_io import load_rig
     from anytalk_rt.solver import SolverConfig
 
-    from .solver import format_table, run_bench
+    from anytalk_rt.bench.solver import format_table, run_bench
 
     if args.clips < 1 or args.frames < 2:
         raise AnyTalkError("--clips must be >= 1 and --frames >= 2")

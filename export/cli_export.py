@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Export, verify and report; errors are ModelError (one line, exit 2)."""
-    from .onnx_export import export_run
+    from anytalk_rt.export.onnx_export import export_run
 
     res = export_run(args.run, args.output, int8=args.int8, data_dir=args.data)
     c = res.card

@@ -1,7 +1,7 @@
 """Export a trained student run to a streaming ONNX graph plus its model card, verified.
 
 ``export_run(RUN, out.onnx)`` loads ``RUN/checkpoint.pt``, exports
-:class:`~anytalk_rt.train_distill.model.StreamingStudent` (explicit paired state
+:class:`~anytalk_rt.train_distill.student.model.StreamingStudent` (explicit paired state
 inputs/outputs, layout in :mod:`anytalk_rt.modelcard`), embeds the card in
 ``metadata_props`` and writes it next to the graph as ``out.json``. Before anything is
 kept the graph must pass ``onnx.checker`` and a parity check: onnxruntime streaming the
@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic import atomic_write_bytes
-from ..errors import ModelError
-from ..modelcard import METADATA_KEY, ModelCard
+from anytalk_rt.atomic import atomic_write_bytes
+from anytalk_rt.errors import ModelError
+from anytalk_rt.modelcard import METADATA_KEY, ModelCard
 
 OPSET = 17
 PARITY_ATOL = 1e-4
@@ -81,7 +81,7 @@ def _run_metrics(run_dir: Path) -> dict[str, Any]:
 
 def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> ModelCard:
     """The :class:`ModelCard` for a student and its streaming wrapper."""
-    from ..train_distill.model import git_commit
+    from anytalk_rt.train_distill.student.model import git_commit
 
     cfg = model.cfg
     return ModelCard(
@@ -190,7 +190,7 @@ def export_run(run_dir: str | os.PathLike, out_path: str | os.PathLike, int8: bo
     """
     import onnx
 
-    from ..train_distill.model import StreamingStudent, load_checkpoint
+    from anytalk_rt.train_distill.student.model import StreamingStudent, load_checkpoint
 
     run_dir = Path(run_dir)
     out_path = Path(out_path)
@@ -260,9 +260,9 @@ def _try_int8(model_bytes: bytes, card: ModelCard, out_path: Path, data_dir: Pat
 
 def _phonetic_rates(session, card: ModelCard, data_dir: Path, progress: bool) -> dict[str, float]:
     """Pass rates (closure, opening, silence) and mean jerk over a teacher set's val clips."""
-    from ..rig_io import load_rig
-    from ..train_distill.metrics import merge_reports, phonetic_report
-    from ..train_distill.store import TeacherSet
+    from anytalk_rt.rig_io import load_rig
+    from anytalk_rt.train_distill.teacher.metrics import merge_reports, phonetic_report
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     ts = TeacherSet(data_dir)
     if ts.rig_id != "facecap":

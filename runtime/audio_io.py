@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from anytalk_rt.errors import AudioError
-from .resample import resample
+from anytalk_rt.runtime.resample import resample
 
 #: Sample rates accepted from files (Hz), inclusive.
 MIN_SAMPLE_RATE = 8000

@@ -14,7 +14,7 @@ import json
 import signal
 import sys
 
-from ..errors import AnyTalkError
+from anytalk_rt.errors import AnyTalkError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -121,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _targets(args: argparse.Namespace) -> list[tuple[str, str]]:
     """(protocol, target) pairs from the repeatable --osc / --protocol options."""
-    from .sinks import DEFAULT_PORTS
+    from anytalk_rt.runtime.sinks import DEFAULT_PORTS
 
     osc, proto = list(args.osc), list(args.protocol)
     if not osc and not proto:
@@ -145,13 +145,13 @@ def _model_path(args: argparse.Namespace):
         if args.lookahead is not None:
             raise AnyTalkError("--lookahead picks a built-in model; leave it out when giving --model")
         return Path(args.model)
-    from .models import builtin_model_path
+    from anytalk_rt.runtime.models import builtin_model_path
 
     return Path(builtin_model_path("lowlatency" if args.lookahead == "low" else "default"))
 
 
 def _source(args: argparse.Namespace):
-    from .sources import MicSource, StdinSource, WavSource
+    from anytalk_rt.runtime.sources import MicSource, StdinSource, WavSource
 
     chosen = [n for n, v in (("--input-wav", args.input_wav), ("--stdin-rate", args.stdin_rate),
                              ("--device", args.device)) if v is not None]
@@ -167,7 +167,7 @@ def _source(args: argparse.Namespace):
 
 
 def _post_config(args: argparse.Namespace):
-    from .postprocess import GateConfig, PostConfig, parse_gains
+    from anytalk_rt.runtime.postprocess import GateConfig, PostConfig, parse_gains
 
     gate = None
     if not args.no_gate:
@@ -187,10 +187,10 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
 
 def run(args: argparse.Namespace) -> int:
     """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
-    from .engine import StreamingEngine
-    from .latency_probe import LatencyProbe
-    from .live import LivePipeline, plan_live
-    from .sinks import CsvRecorder, LiveLinkSink, make_network_sink
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.latency_probe import LatencyProbe
+    from anytalk_rt.runtime.live import LivePipeline, plan_live
+    from anytalk_rt.runtime.sinks import CsvRecorder, LiveLinkSink, make_network_sink
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
@@ -203,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     if args.block_ms is not None and not (0 < args.block_ms <= 100):
         raise AnyTalkError(f"--block-ms must be in (0, 100], got {args.block_ms:g}")
     engine = StreamingEngine(_model_path(args))
-    from .writers import is_arkit_model
+    from anytalk_rt.runtime.writers import is_arkit_model
 
     if args.measure_latency and not is_arkit_model(engine.card.shape_names):
         raise AnyTalkError("--measure-latency listens with a Live Link probe, which needs an "
@@ -233,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
         pipe = LivePipeline(source, engine, sinks, fps=args.fps, post=post, reconnect=args.reconnect,
                             reconnect_timeout=args.reconnect_timeout,
                             on_frame=probe.on_frame if probe else None, sampling=plan.sampling)
-    except BaseException as exc:
+    except BaseException:
         for s in sinks:
             s.close()
         if probe:

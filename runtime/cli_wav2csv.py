@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _collect_inputs(specs: list[str]) -> tuple[list[Path], list[str], bool]:
     """(files, problems, folder_given): folders expand to their audio files, sorted."""
-    from .audio_io import list_audio_files
+    from anytalk_rt.runtime.audio_io import list_audio_files
 
     files: list[Path] = []
     problems: list[str] = []
@@ -97,7 +97,7 @@ def _model_path(args: argparse.Namespace) -> Path:
     """The ONNX model to use: ``--model`` or the built-in variant picked by ``--lookahead``."""
     from anytalk_rt.errors import AnyTalkError
 
-    from .models import builtin_model_path, resolve_model
+    from anytalk_rt.runtime.models import builtin_model_path, resolve_model
 
     if args.model is not None:
         if args.lookahead is not None:
@@ -110,7 +110,7 @@ def _format_for(requested: str | None, names: list[str]) -> str:
     """The output format: as requested, else llf for ARKit names and plain for a rig's own."""
     from anytalk_rt.errors import AnyTalkError
 
-    from .writers import is_arkit_model
+    from anytalk_rt.runtime.writers import is_arkit_model
 
     arkit = is_arkit_model(names)
     if requested is None:
@@ -127,10 +127,10 @@ def run(args: argparse.Namespace) -> int:
 
     from anytalk_rt.errors import AnyTalkError
 
-    from .audio_io import read_audio, to_mono
-    from .engine import StreamingEngine
-    from .namemap import apply_name_map
-    from .writers import FORMATS, write_curves
+    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+    from anytalk_rt.runtime.engine import StreamingEngine
+    from anytalk_rt.runtime.namemap import apply_name_map
+    from anytalk_rt.runtime.writers import FORMATS, write_curves
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     names = list(engine.card.shape_names)
     mapping = None
     if args.map is not None:
-        from .namemap import load_name_map, map_matrix
+        from anytalk_rt.runtime.namemap import load_name_map, map_matrix
 
         mapping = load_name_map(args.map)
         map_matrix(mapping, names)  # a map naming shapes the model lacks fails before any output

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import AudioError, ModelError
-from ..modelcard import METADATA_KEY, ModelCard
-from .models import resolve_model
+from anytalk_rt.errors import AudioError, ModelError
+from anytalk_rt.modelcard import METADATA_KEY, ModelCard
+from anytalk_rt.runtime.models import resolve_model
 
 #: Most frames one graph call processes (bounds memory on long offline files).
 MAX_CALL_FRAMES = 2048
@@ -381,7 +381,7 @@ class StreamingEngine:
         """Signal the input resampler holds back at ``sample_rate`` Hz, ms (0 at the model's rate)."""
         if int(sample_rate) == self.card.sample_rate:
             return 0.0
-        from .resample import StreamResampler
+        from anytalk_rt.runtime.resample import StreamResampler
 
         return 1000.0 * StreamResampler(int(sample_rate), self.card.sample_rate, self.resampler).latency_s
 
@@ -407,7 +407,7 @@ class StreamingEngine:
             return need
         res = self._resampler
         if res is None:
-            from .resample import StreamResampler
+            from anytalk_rt.runtime.resample import StreamResampler
 
             res = StreamResampler(sr, card.sample_rate, self.resampler)
         return res.inputs_needed(need)
@@ -416,7 +416,7 @@ class StreamingEngine:
         if self._sr is None:
             self._sr = int(sample_rate)
             if self._sr != self.card.sample_rate:
-                from .resample import StreamResampler
+                from anytalk_rt.runtime.resample import StreamResampler
 
                 self._resampler = StreamResampler(self._sr, self.card.sample_rate, self.resampler)
         elif int(sample_rate) != self._sr:
@@ -450,7 +450,7 @@ class StreamingEngine:
         if x.size == 0:
             raise AudioError("audio is empty (0 samples)")
         if int(sr) != self.card.sample_rate:
-            from .resample import resample
+            from anytalk_rt.runtime.resample import resample
 
             x = np.asarray(resample(x, int(sr), self.card.sample_rate, self.resampler), dtype=np.float32)
         # The clip and its flush zeros in one buffer: one graph call per MAX_CALL_FRAMES

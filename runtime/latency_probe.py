@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-from ..errors import AnyTalkError
+from anytalk_rt.errors import AnyTalkError
 
 #: Seconds to wait for the child to report its port, and for its results at the end.
 START_TIMEOUT_S = 20.0

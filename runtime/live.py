@@ -79,12 +79,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..arkit import ARKIT_52, reorder_to
-from ..errors import AnyTalkError, ModelError
-from .latency_probe import LatencyProbe
-from .postprocess import LevelMeter, PostConfig, PostProcessor
-from .sinks import Frame, Sink
-from .sources import DeviceLost, Source, _block_samples
+from anytalk_rt.arkit import ARKIT_52, reorder_to
+from anytalk_rt.errors import AnyTalkError, ModelError
+from anytalk_rt.runtime.latency_probe import LatencyProbe
+from anytalk_rt.runtime.postprocess import LevelMeter, PostConfig, PostProcessor
+from anytalk_rt.runtime.sinks import Frame, Sink
+from anytalk_rt.runtime.sources import DeviceLost, Source, _block_samples
 
 Warn = Callable[[str], None]
 
@@ -333,7 +333,7 @@ def frame_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray | No
 
     ARKit models (every name an ARKit shape in any spelling) -> :data:`ARKIT_52` and
     the column of each (-1 where the model lacks it); other models -> their own names."""
-    from .writers import is_arkit_model
+    from anytalk_rt.runtime.writers import is_arkit_model
 
     names = list(shape_names)
     if not is_arkit_model(names):
@@ -387,7 +387,7 @@ def latency_budget_ms(card) -> float:
 def _resampler_ms(card, sample_rate: int, resampler: str) -> float:
     if int(sample_rate) == card.sample_rate:
         return 0.0
-    from .resample import StreamResampler
+    from anytalk_rt.runtime.resample import StreamResampler
 
     return 1000.0 * StreamResampler(int(sample_rate), card.sample_rate, resampler).latency_s
 
@@ -764,7 +764,7 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
     in a child process, as a receiving app would, and its own CPU is
     ``cpu_percent_probe``) and ``drift_frames``.
     """
-    from .sinks import LiveLinkSink
+    from anytalk_rt.runtime.sinks import LiveLinkSink
 
     probe = LatencyProbe()
     try:

@@ -9,7 +9,7 @@ import os
 from importlib import resources
 from pathlib import Path
 
-from ..errors import ModelError
+from anytalk_rt.errors import ModelError
 
 #: Built-in model name -> file name inside ``anytalk_rt/models``.
 BUILTIN_MODELS = {"default": "default.onnx", "lowlatency": "lowlatency.onnx"}

@@ -28,9 +28,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..arkit import arkit_name
-from ..errors import AnyTalkError
-from ..filters import blink_ramp, clip_unit
+from anytalk_rt.arkit import arkit_name
+from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.filters import blink_ramp, clip_unit
 
 
 def _group_of(name: str) -> str | None:

@@ -28,8 +28,8 @@ from typing import BinaryIO
 
 import numpy as np
 
-from ..errors import AudioError, MissingDependency
-from .ringbuffer import RingBuffer
+from anytalk_rt.errors import AudioError, MissingDependency
+from anytalk_rt.runtime.ringbuffer import RingBuffer
 
 #: Audio the ring can hold before the oldest is overwritten (and counted as overrun).
 RING_SECONDS = 4.0
@@ -338,7 +338,7 @@ class MicSource(Source):
 def read_audio_file(path: str | Path) -> tuple[np.ndarray, int]:
     """Read any supported audio file as float32 (n, channels) and its rate
     (:func:`anytalk_rt.runtime.audio_io.read_audio`: clear errors for bad files)."""
-    from .audio_io import read_audio
+    from anytalk_rt.runtime.audio_io import read_audio
 
     return read_audio(path)
 

@@ -76,8 +76,8 @@ import sys
 import numpy as np
 import soundfile as sf
 
-from anytalk_rt.train_distill.augment import colored_noise
-from anytalk_rt.train_distill.evaluate import stillness
+from anytalk_rt.train_distill.student.augment import colored_noise
+from anytalk_rt.train_distill.student.evaluate import stillness
 
 noise, sr = sf.read(sys.argv[1], dtype="float32")
 inputs = {"Noise.wav": (noise, sr), "silence 2 s": (np.zeros(32000, np.float32), 16000)}

@@ -17,7 +17,7 @@ import pytest
 @pytest.fixture(scope="session")
 def renderer_256(builtin_rig):
     """The built-in rig rendered at 256x256 (no supersampling)."""
-    from anytalk_rt.train_distill.render import Renderer
+    from anytalk_rt.train_distill.teacher.video.render import Renderer
 
     return Renderer(builtin_rig, size=256)
 
@@ -40,7 +40,7 @@ def talking_weights(rig, n_frames: int, fps: float, seed: int = 0) -> np.ndarray
 
 def head_motion(n_frames: int, fps: float, amount: float = 1.0):
     """Per-frame :class:`HeadPose` list: slow roll/yaw/pitch, drift and scale breathing."""
-    from anytalk_rt.train_distill.render import HeadPose
+    from anytalk_rt.train_distill.teacher.video.render import HeadPose
 
     t = np.arange(n_frames) / fps
     return [HeadPose(pitch=amount * 2.0 * np.sin(2 * np.pi * 0.3 * x),
@@ -65,7 +65,7 @@ def write_tone(path: Path, duration: float, sr: int = 16000) -> Path:
 def render_talking_video(renderer, path: Path, weights: np.ndarray, fps: float = 25.0,
                          poses=None, audio: Path | None = None) -> Path:
     """Render ``weights`` (F, N) at ``fps`` to ``path`` (MP4), with ``audio`` when given."""
-    from anytalk_rt.train_distill.render import write_mp4
+    from anytalk_rt.train_distill.teacher.video.render import write_mp4
 
     frames = (renderer.render(w, None if poses is None else poses[i]) for i, w in enumerate(weights))
     write_mp4(path, frames, fps, (renderer.size, renderer.size), audio=audio, n_frames=len(weights))
@@ -77,7 +77,7 @@ def dlib_detector():
     """The dlib 68-point detector; skips when dlib-bin or libdlib-data is not installed."""
     pytest.importorskip("dlib", reason="pip install dlib-bin (teacher extra)")
     from anytalk_rt.errors import MissingDependency
-    from anytalk_rt.train_distill.landmark_detect import DlibDetector
+    from anytalk_rt.train_distill.teacher.video.landmark_detect import DlibDetector
 
     try:
         return DlibDetector()

@@ -39,7 +39,8 @@ def make_second_rig(base, folder: Path, seed: int = 0):
     """Build the ``second_rig`` OBJ folder from the built-in rig and load it back."""
     from anytalk_rt.remesh import permute_vertices, subdivide
     from anytalk_rt.rig import Rig
-    from anytalk_rt.rig_io import load_rig, save_obj_folder
+    from anytalk_rt.obj_io import save_obj_folder
+    from anytalk_rt.rig_io import load_rig
 
     rng = np.random.default_rng(seed)
     names = list(SECOND_RIG_SHAPES)

@@ -8,12 +8,12 @@ UTTERANCE_TEXTS = ("Bob made a map.", "Who would move the blue boat?")
 
 @pytest.fixture(scope="session")
 def utterances():
-    """A few short :class:`~anytalk_rt.train_distill.speech.engines.Utterance` objects
+    """A few short :class:`~anytalk_rt.train_distill.teacher.speech.engines.Utterance` objects
     from two engines (espeak-ng male + female, and piper or else flite/festival).
 
     Skips if fewer than two TTS engines are installed.
     """
-    from anytalk_rt.train_distill.speech.engines import available_engines
+    from anytalk_rt.train_distill.teacher.speech.engines import available_engines
 
     engines = {e.name: e for e in available_engines(quiet=True)}
     first = engines.get("espeak")

@@ -38,7 +38,7 @@ FAST_ENGINES = ("espeak", "flite")
 def fast_engines_available() -> list[str]:
     """The fast TTS engines installed here."""
     try:
-        from anytalk_rt.train_distill.speech.engines import available_engines
+        from anytalk_rt.train_distill.teacher.speech.engines import available_engines
 
         return [e.name for e in available_engines(list(FAST_ENGINES), quiet=True)]
     except Exception:  # speech package missing or broken: tests needing TTS skip
@@ -57,7 +57,7 @@ def tiny_teacher_set(tmp_path_factory) -> Path:
     engines = fast_engines_available()
     if len(engines) < 1:
         pytest.skip("no fast TTS engine (espeak-ng, flite) installed")
-    from anytalk_rt.train_distill.build import build_phonetic_set
+    from anytalk_rt.train_distill.teacher.build import build_phonetic_set
 
     root = tmp_path_factory.mktemp("teacher")
     text = write_test_sentences(root / "sentences.txt")

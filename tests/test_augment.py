@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill import augment as A
-from anytalk_rt.train_distill.augment import AugmentConfig, AugmentConfigError, Augmenter
+from anytalk_rt.train_distill.student import augment as A
+from anytalk_rt.train_distill.student.augment import AugmentConfig, AugmentConfigError, Augmenter
 
 SR = A.SR
 

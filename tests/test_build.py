@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.build import BuildError, load_text_file, plan_phonetic
-from anytalk_rt.train_distill.speech.engines import Voice
-from anytalk_rt.train_distill.store import TeacherSet
+from anytalk_rt.train_distill.teacher.build import BuildError, load_text_file, plan_phonetic
+from anytalk_rt.train_distill.teacher.speech.engine_base import Voice
+from anytalk_rt.train_distill.teacher.store import TeacherSet
 
 from fixtures_teacher import fast_engines_available, write_test_sentences
 
@@ -151,7 +151,7 @@ def test_resume_after_sigkill_matches_uninterrupted_build(tmp_path):
 
 def test_info_plot_and_verify_on_tiny_set(tiny_teacher_set, tmp_path):
     from anytalk_rt.cli import main
-    from anytalk_rt.train_distill.cli_teacher import set_info
+    from anytalk_rt.train_distill.teacher.cli_teacher import set_info
 
     ts = TeacherSet(tiny_teacher_set)
     assert len(ts) == 20 and ts.ids("val") and ts.ids("train")
@@ -178,7 +178,7 @@ def test_info_plot_and_verify_on_tiny_set(tiny_teacher_set, tmp_path):
 
 def _align_available() -> bool:
     try:
-        from anytalk_rt.train_distill.speech import align  # noqa: F401
+        from anytalk_rt.train_distill.teacher.speech import align  # noqa: F401
     except ImportError:
         return False
     return True
@@ -188,8 +188,8 @@ def _align_available() -> bool:
 def test_align_corpus_reports_bad_files_and_continues(tmp_path):
     import soundfile as sf
 
-    from anytalk_rt.train_distill.build import build_aligned_set
-    from anytalk_rt.train_distill.speech.engines import available_engines
+    from anytalk_rt.train_distill.teacher.build import build_aligned_set
+    from anytalk_rt.train_distill.teacher.speech.engines import available_engines
 
     engines = available_engines(["espeak"], quiet=True)
     if not engines:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from anytalk_rt.errors import AnyTalkError, RigError
-from anytalk_rt.train_distill.bundle import (MOUTH_COPIES, Bundle, BundleError, SpeechFile,
+from anytalk_rt.train_distill.teacher.video.bundle import (MOUTH_COPIES, Bundle, BundleError, SpeechFile,
                                              mouth_shapes, resolve_inside, scan_speech, select_clips,
                                              sha256_path, write_bundle)
 
@@ -213,7 +213,7 @@ def test_preflight_failure_names_the_shape_and_writes_nothing(tmp_path, builtin_
         def detect(self, image):
             return None if np.array_equal(image, self.bad) else np.zeros((68, 2))
 
-    from anytalk_rt.train_distill.render import Renderer
+    from anytalk_rt.train_distill.teacher.video.render import Renderer
 
     det = PickyDetector(builtin_rig, Renderer(builtin_rig, size=128))
     with pytest.raises(RigError, match="jawOpen"):

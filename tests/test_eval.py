@@ -9,9 +9,9 @@ import pytest
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.cli import main
-from anytalk_rt.train_distill.evaluate import (best_lag, evaluate_model, match_shapes, pearson,
+from anytalk_rt.train_distill.student.evaluate import (best_lag, evaluate_model, match_shapes, pearson,
                                                report_lines, stillness)
-from anytalk_rt.train_distill.store import TeacherSet, TeacherSetWriter
+from anytalk_rt.train_distill.teacher.store import TeacherSet, TeacherSetWriter
 
 
 def _write_set(out: Path, shape_names: list[str], rig_id: str, n_clips: int, split: str = "train") -> Path:
@@ -232,7 +232,7 @@ def _engine_gaps(model, data, rig):
     from anytalk_rt.landmarks import RigLandmarks
     from anytalk_rt.rig_io import load_rig
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.train_distill import metrics as M
+    from anytalk_rt.train_distill.teacher import metrics as M
 
     ts = TeacherSet(data)
     eng = StreamingEngine(model)
@@ -325,7 +325,7 @@ def test_model_rig_on_the_sets_own_rig_changes_nothing(val_report, tiny_teacher_
 
 def test_model_rig_whose_shapes_are_not_the_models_is_a_one_line_error(retargeted_pair, tiny_teacher_set,
                                                                        exported_model, second_rig, capsys):
-    from anytalk_rt.train_distill.evaluate import EvalError
+    from anytalk_rt.train_distill.student.evaluate import EvalError
 
     with pytest.raises(EvalError, match="the model's shapes are not this rig's"):
         evaluate_model(retargeted_pair[1], tiny_teacher_set, model_rig="builtin")

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.bundle import Bundle, BundleError
-from anytalk_rt.train_distill.fanout import (RunConfig, check_template, format_command, generate_clip,
+from anytalk_rt.train_distill.teacher.video.bundle import Bundle, BundleError
+from anytalk_rt.train_distill.teacher.video.fanout import (RunConfig, check_template, format_command, generate_clip,
                                              ingest_bundle, pending_clips, run_bundle)
 from test_bundle import build_small_bundle, make_corpus
 
@@ -42,7 +42,7 @@ if os.environ.get("FAIL_ONCE") == clip_id and not (state / f"{clip_id}.failed").
     print("stand-in: failing on purpose")
     sys.exit(3)
 from anytalk_rt.rig_io import load_rig
-from anytalk_rt.train_distill.render import Renderer, write_mp4
+from anytalk_rt.train_distill.teacher.video.render import Renderer, write_mp4
 rig = load_rig(Path(bundle) / "rig.npz")
 w = known_weights(rig, n_frames, zlib.crc32(clip_id.encode()))
 if os.environ.get("SHORT") == clip_id:
@@ -140,7 +140,7 @@ def test_generate_clip_renames_only_valid_output_and_logs(bundle):
 
 
 def test_ingest_stand_in_videos_into_a_teacher_set(with_videos, builtin_rig, dlib_detector):
-    from anytalk_rt.train_distill.store import TeacherSet, resample_frames
+    from anytalk_rt.train_distill.teacher.store import TeacherSet, resample_frames
 
     b = with_videos
     bd = Bundle(b)  # the third clip has no video yet: reported, not fatal
@@ -167,7 +167,7 @@ def test_ingest_stand_in_videos_into_a_teacher_set(with_videos, builtin_rig, dli
 
 def test_cli_build_from_a_folder_of_videos(with_videos, capsys):
     from anytalk_rt.cli import main
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     b = with_videos
     c = Bundle(b).clips[0]
@@ -263,7 +263,7 @@ def test_ray_kill_mid_run_then_resume_loses_and_repeats_nothing(local_ray, bundl
 
 
 def test_ray_ingest_writes_the_set_from_worker_results(local_ray, with_videos):
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     b = with_videos
     clips = Bundle(b).clips

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from pythonosc.osc_bundle import OscBundle
 
-from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.runtime.live import FrameResampler, LivePipeline, measure_latency
 from anytalk_rt.runtime.postprocess import PostConfig
@@ -364,7 +363,7 @@ def own_names_model(tmp_path_factory):
     import json as _json
 
     from anytalk_rt.export.onnx_export import export_run
-    from anytalk_rt.train_distill.model import save_checkpoint
+    from anytalk_rt.train_distill.student.model import save_checkpoint
     from fixtures_model import make_random_student
 
     run = tmp_path_factory.mktemp("own_names_run")

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
+from anytalk_rt.train_distill.student.prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
 
 pytestmark = pytest.mark.skipif(not prefetch_supported(), reason="needs fork()")
 

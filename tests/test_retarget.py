@@ -18,7 +18,7 @@ NO_OPENING = ["Smile", "Frown", "Wide", "LipsPress", "Jaw_Fwd", "CheekBlow", "Bl
 
 # ------------------------------------------------------------------ rig checks
 def test_rig_without_mouth_opening_is_refused(second_rig, tiny_teacher_set, random_run, tmp_path):
-    from anytalk_rt.train_distill.retarget import retarget
+    from anytalk_rt.export.retarget import retarget
 
     rig = rig_subset(second_rig, NO_OPENING, rig_id="noopen")
     with pytest.raises(RigError, match="no mouth-opening shape.*lower lip") as exc:
@@ -28,8 +28,9 @@ def test_rig_without_mouth_opening_is_refused(second_rig, tiny_teacher_set, rand
 
 
 def test_rig_that_cannot_close_lips_is_flagged(second_rig, tiny_teacher_set):
-    from anytalk_rt.train_distill.retarget import solve_mask, solve_report, solve_set
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.export.retarget import solve_report, solve_set
+    from anytalk_rt.train_distill.teacher.rig_checks import solve_mask
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     keep = [n for n in second_rig.names if n not in ("lipsClosed", "LipsRollIn", "ChinRaise")]
     rig = rig_subset(second_rig, keep, neutral_offset={"Mouth_Open": 0.5}, rig_id="agape")
@@ -69,7 +70,7 @@ def test_lip_gap_on_new_rig_tracks_reference_on_held_out_audio(retargeted_pair, 
                                                                 builtin_rig, second_rig):
     """Both models share Audio2Feat; each Feat2BS was fitted on its own rig's solve."""
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     ref, tgt, _rr, _tr = retargeted_pair
     ts = TeacherSet(tiny_teacher_set)
@@ -93,7 +94,7 @@ def test_retarget_source_defaults_to_the_shipped_checkpoint(tmp_path):
     run is a one-line ModelError naming it."""
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.models import builtin_model_path
-    from anytalk_rt.train_distill.retarget import load_source_run
+    from anytalk_rt.export.retarget import load_source_run
 
     model, _ = load_source_run(None)
     card = StreamingEngine(builtin_model_path("default")).card
@@ -105,8 +106,9 @@ def test_retarget_source_defaults_to_the_shipped_checkpoint(tmp_path):
 
 def test_retarget_a_vrm_solves_over_its_groups(second_rig, tiny_teacher_set, tmp_path):
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.train_distill.retarget import check_rig, solve_mask, solve_report, solve_set
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.export.retarget import solve_report, solve_set
+    from anytalk_rt.train_distill.teacher.rig_checks import check_rig, solve_mask
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     rig = load_rig(write_vrm(tmp_path / "av.vrm", second_rig, "1.0"))
     rl = RigLandmarks(rig)
@@ -127,7 +129,7 @@ def _cli(*args):
 def test_wav2csv_with_model_dir_writes_rig_names(retargeted_pair, tiny_teacher_set, tmp_path, second_rig):
     import soundfile as sf
 
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     _ref, tgt, _rr, _tr = retargeted_pair
     ts = TeacherSet(tiny_teacher_set)
@@ -199,7 +201,7 @@ def test_cli_write_map(tmp_path, second_rig):
 def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):
     import dataclasses
 
-    from anytalk_rt.train_distill.retarget import ensure_landmarks
+    from anytalk_rt.train_distill.teacher.rig_checks import ensure_landmarks
 
     bare = dataclasses.replace(second_rig, landmark_vertices=None)
     try:
@@ -217,8 +219,8 @@ def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):
 
 def test_unnamed_rig_gets_geometric_opening_for_the_checks(second_rig):
     from anytalk_rt.rig import Rig
-    from anytalk_rt.train_distill.metrics import jaw_gap
-    from anytalk_rt.train_distill.retarget import measurement_rig
+    from anytalk_rt.train_distill.teacher.metrics import jaw_gap
+    from anytalk_rt.train_distill.teacher.rig_checks import measurement_rig
 
     anon = Rig(neutral=second_rig.neutral, deltas=second_rig.deltas,
                names=[f"k{i:02d}" for i in range(second_rig.n_shapes)], faces=second_rig.faces,
@@ -231,14 +233,14 @@ def test_unnamed_rig_gets_geometric_opening_for_the_checks(second_rig):
 
 
 def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set, random_run, tmp_path):
-    from anytalk_rt.train_distill.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import RetargetConfig, retarget
 
     cfg = RetargetConfig(minutes=0.0, min_steps=100, max_steps=100, max_clips=6)
     res = retarget(second_rig, tiny_teacher_set, tmp_path / "m", random_run, cfg, progress=False)
     fit = res.report["fit"]
     assert fit["audio_pass"] and "audio_s" in res.report["timings"]
     # both feature sources (teacher's and Audio2Feat's) feed the fit
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     ts = TeacherSet(tiny_teacher_set)
     train_frames = sum(ts.entry(c)["n_frames"] for c in ts.ids()[:6] if ts.entry(c)["split"] != "val")
@@ -249,8 +251,8 @@ def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set,
 def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path, monkeypatch):
     """`retarget --rig X --out M` (no --data) needs its teacher set: built once, resumable, reused."""
     from anytalk_rt.errors import AnyTalkError
-    from anytalk_rt.train_distill.cli_retarget import default_teacher_set
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.export.cli_retarget import default_teacher_set
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     monkeypatch.setenv("ANYTALK_CACHE", str(tmp_path / "cache"))
     first = default_teacher_set(16, 1, progress=False)
@@ -265,7 +267,7 @@ def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path,
 
 
 def test_rest_pairs_are_consecutive_frames_away_from_motion():
-    from anytalk_rt.train_distill.retarget import RetargetConfig, SolvedSet, _rest_pairs
+    from anytalk_rt.export.retarget import RetargetConfig, SolvedSet, _rest_pairs
 
     n = 30
     feat = np.zeros((n, 14, 2), np.float32)
@@ -283,7 +285,7 @@ def test_rest_pairs_are_consecutive_frames_away_from_motion():
 
 def test_fit_cues_enter_the_loss(second_rig, tiny_teacher_set, random_run, tmp_path):
     """The stillness and opening cues change the fit (and are off when their weight is 0)."""
-    from anytalk_rt.train_distill.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import RetargetConfig, retarget
 
     def fit(**kw):
         cfg = RetargetConfig(minutes=0.0, min_steps=60, max_steps=60, max_clips=6, **kw)

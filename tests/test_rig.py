@@ -13,7 +13,8 @@ from anytalk_rt import arkit, builtin
 from anytalk_rt.errors import RigError
 from anytalk_rt.landmarks import RigLandmarks
 from anytalk_rt.rig import Rig
-from anytalk_rt.rig_io import load_rig, save_obj_folder
+from anytalk_rt.obj_io import save_obj_folder
+from anytalk_rt.rig_io import load_rig
 from fixtures_rig import SECOND_RIG_SHAPES, write_glb
 
 

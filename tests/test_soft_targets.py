@@ -8,10 +8,10 @@ import pytest
 
 from anytalk_rt.cli import main
 from anytalk_rt.runtime.engine import StreamingEngine
-from anytalk_rt.train_distill import train as T
-from anytalk_rt.train_distill.dataset import load_teacher_data
-from anytalk_rt.train_distill.soft_targets import SoftTargetError, apply_soft_targets, make_soft_targets
-from anytalk_rt.train_distill.store import TeacherSet
+from anytalk_rt.train_distill.student import train as T
+from anytalk_rt.train_distill.student.dataset import load_teacher_data
+from anytalk_rt.train_distill.student.soft_targets import SoftTargetError, apply_soft_targets, make_soft_targets
+from anytalk_rt.train_distill.teacher.store import TeacherSet
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,9 @@ import pytest
 import soundfile as sf
 
 from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.train_distill.speech import phones as ph
-from anytalk_rt.train_distill.speech import engines as E
+from anytalk_rt.train_distill.teacher.speech import phones as ph
+from anytalk_rt.train_distill.teacher.speech import engine_base as EB
+from anytalk_rt.train_distill.teacher.speech import engines as E
 
 # A sentence touching every English vowel class, affricates, dentals and syllabic l/n.
 COVERAGE_TEXT = ("Bob made a map; who could view those toys? Our hair, the pure idea of air, "
@@ -18,7 +19,7 @@ COVERAGE_TEXT = ("Bob made a map; who could view those toys? Our hair, the pure 
                  "the cheese, boy, cow, kite, nurse, north, thought, bath, cloth.")
 
 
-def _engine(name: str) -> E.Engine:
+def _engine(name: str) -> EB.Engine:
     eng = E.get_engine(name)
     if not eng.available():
         pytest.skip(f"{name} not installed: {eng.unavailable_reason()}")
@@ -66,7 +67,7 @@ def test_unknown_symbols_are_counted_not_fatal():
 
 def test_finalize_phones_makes_contiguous_cover():
     segs = [("B", 0.1, 0.2), ("AA", 0.25, 0.5), ("P", 0.5, 0.9), ("sil", 0.9, 1.4)]
-    out = E.finalize_phones(segs, 1.2)
+    out = EB.finalize_phones(segs, 1.2)
     assert out[0] == ("sil", 0.0, 0.1)
     assert ("sil", 0.2, 0.25) in out
     assert out[-1] == ("sil", 0.9, 1.2)  # reported tail past the audio is clipped
@@ -77,7 +78,7 @@ def test_resample_has_antialiasing():
     sr = 22050
     t = np.arange(sr) / sr
     tone = np.sin(2 * np.pi * 10000 * t).astype(np.float32)  # above the 8 kHz Nyquist
-    y = E.to_16k(tone, sr)
+    y = EB.to_16k(tone, sr)
     assert y.dtype == np.float32 and abs(len(y) - 16000) <= 1
     assert np.sqrt(np.mean(y[200:-200] ** 2)) < 0.02
 
@@ -90,7 +91,7 @@ def test_engine_bob_made_a_map(name):
     voices = eng.voices()
     assert voices and len({v.id for v in voices}) == len(voices)
     utt = eng.synthesize("Bob made a map.", voices[0])
-    assert E.check_utterance(utt) == []
+    assert EB.check_utterance(utt) == []
     assert 0.6 < utt.duration < 3.0 and utt.sample_rate == 16000
     assert np.abs(utt.audio).max() > 0.05
     labels = [p for p, _, _ in utt.phones]
@@ -104,7 +105,7 @@ def test_engine_bob_made_a_map(name):
 def test_mapping_covers_emitted_symbols(name):
     eng = _engine(name)
     utt = eng.synthesize(COVERAGE_TEXT, eng.voices()[0])
-    assert E.check_utterance(utt) == []
+    assert EB.check_utterance(utt) == []
     emitted = set(utt.meta["raw_symbols"])
     table = ph.TABLES[utt.meta.get("phoneset") == "mrpa" and "festival_mrpa" or name]
     assert emitted - set(table) == set(), f"{name} emitted unmapped symbols"
@@ -135,7 +136,7 @@ def _matched_start_errors(ref, hyp):
 
 
 def test_alignment_matches_piper_timings():
-    from anytalk_rt.train_distill.speech.align import align
+    from anytalk_rt.train_distill.teacher.speech.align import align
 
     piper = _engine("piper")
     text = "Please bring me my blue boots before the movie begins."
@@ -148,7 +149,7 @@ def test_alignment_matches_piper_timings():
 
 
 def test_scan_corpus_reports_bad_files_and_continues(tmp_path):
-    from anytalk_rt.train_distill.speech.align import scan_corpus
+    from anytalk_rt.train_distill.teacher.speech.align import scan_corpus
 
     # piper: the neural voice is closest to real speech (formant voices align less well).
     good = "the boy made a map"
@@ -170,7 +171,7 @@ def test_scan_corpus_reports_bad_files_and_continues(tmp_path):
 
     results = {r.audio_path.split("/")[-1]: r for r in scan_corpus(tmp_path, keep_audio=True)}
     assert results["good.wav"].ok and results["19-198-0001.flac"].ok
-    assert E.check_utterance(results["good.wav"].to_utterance()) == []
+    assert EB.check_utterance(results["good.wav"].to_utterance()) == []
     assert results["19-198-0001.flac"].speaker == "19"
     bil = [p for p, _, _ in results["good.wav"].phones if p in ph.BILABIAL]
     assert bil == ["B", "M", "M", "P"]
@@ -181,7 +182,7 @@ def test_scan_corpus_reports_bad_files_and_continues(tmp_path):
 
 
 def test_align_errors_are_user_errors():
-    from anytalk_rt.train_distill.speech.align import AlignmentError, align, scan_corpus
+    from anytalk_rt.train_distill.teacher.speech.align import AlignmentError, align, scan_corpus
 
     with pytest.raises(AlignmentError, match="empty transcript"):
         align(np.zeros(16000, np.float32), "  ")
@@ -192,7 +193,7 @@ def test_align_errors_are_user_errors():
 # --- sentences ------------------------------------------------------------------------
 
 def test_generated_sentences_are_seeded_and_cover_phones():
-    from anytalk_rt.train_distill.speech import sentences as S
+    from anytalk_rt.train_distill.teacher.speech import sentences as S
 
     a = S.generate_sentences(60, seed=3)
     assert a == S.generate_sentences(60, seed=3)
@@ -210,7 +211,7 @@ def test_generated_sentences_are_seeded_and_cover_phones():
 
 
 def test_read_text_file(tmp_path):
-    from anytalk_rt.train_distill.speech.sentences import TextFileError, read_text_file
+    from anytalk_rt.train_distill.teacher.speech.sentences import TextFileError, read_text_file
 
     empty = tmp_path / "empty.txt"
     empty.write_text("\n  \n")
@@ -230,4 +231,4 @@ def test_read_text_file(tmp_path):
 def test_shared_fixture(utterances):
     assert len({u.engine for u in utterances}) == 2
     for u in utterances:
-        assert E.check_utterance(u) == []
+        assert EB.check_utterance(u) == []

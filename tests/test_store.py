@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52
-from anytalk_rt.train_distill.store import (DatasetError, TeacherSet, TeacherSetWriter, n_frames_for,
+from anytalk_rt.train_distill.teacher.store import (DatasetError, TeacherSet, TeacherSetWriter, n_frames_for,
                                             resample_frames)
 
 SR, FPS = 16000, 100

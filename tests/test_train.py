@@ -9,12 +9,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from anytalk_rt.cli import main as cli_main  # noqa: E402
-from anytalk_rt.train_distill import train as T  # noqa: E402
-from anytalk_rt.train_distill.augment import AugmentConfig, Augmenter  # noqa: E402
-from anytalk_rt.train_distill.dataset import (PHONE_CLASSES, CropSampler, load_teacher_data,  # noqa: E402
+from anytalk_rt.train_distill.student import train as T  # noqa: E402
+from anytalk_rt.train_distill.student.augment import AugmentConfig, Augmenter  # noqa: E402
+from anytalk_rt.train_distill.student.dataset import (PHONE_CLASSES, CropSampler, load_teacher_data,  # noqa: E402
                                               phone_onehot)
-from anytalk_rt.train_distill.model import load_checkpoint  # noqa: E402
-from anytalk_rt.train_distill.store import DatasetError  # noqa: E402
+from anytalk_rt.train_distill.student.model import load_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.teacher.store import DatasetError  # noqa: E402
 
 #: A small student and batch so a run takes seconds on one thread.
 TINY = dict(epochs=14, batch=16, crop_s=1.0, context_s=0.3, val_crops=16, lr_max=0.004,
@@ -227,7 +227,7 @@ def test_ema_follows_parameters_and_batchnorm_statistics():
 
 
 def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
     cfg = _cfg(train_teacher_set, "unused", phone_weight=1.0)
@@ -270,7 +270,7 @@ def test_focus_mask_with_rounded_adds_every_rounded_vowel_frame():
 
 
 def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
     off = _cfg(train_teacher_set, "unused")
@@ -291,7 +291,7 @@ def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
 
 
 def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_rest(train_teacher_set):
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set)
     off = _cfg(train_teacher_set, "unused")
@@ -321,7 +321,7 @@ def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_re
 
 
 def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     x = T.silence_inputs()
     assert x.shape == (4, 19200) and not x[0].any()
@@ -359,7 +359,7 @@ def test_seal_cue_matches_rig_gap():
     if rig is None:
         pytest.skip("built-in rig not available")
     from anytalk_rt.arkit import ARKIT_52
-    from anytalk_rt.train_distill import metrics as M
+    from anytalk_rt.train_distill.teacher import metrics as M
 
     cue = T.SealCue(rig, list(ARKIT_52))
     w = np.random.default_rng(0).uniform(0, 0.5, (6, 52)).astype(np.float32)
@@ -441,7 +441,7 @@ def test_gate_target_marks_motion_away_from_rest_widened():
 def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     """The speech gate's BCE, the opening cue and the jerk penalty add to the loss; config
     checks catch misuse."""
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set)
     rig = T.load_rig_for(data.rig_id)
@@ -503,7 +503,7 @@ def test_vowel_middle_mask_marks_the_middle_of_long_enough_open_vowels():
 def _hinge_case(train_teacher_set, on: dict):
     """An untrained student, a batch with phone tracks, the rig's lip-gap cue and the losses
     without and with the config ``on``: (batch, base, scored, student gap, teacher gap)."""
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
     rig = T.load_rig_for(data.rig_id)
@@ -556,7 +556,7 @@ def test_closure_hinge_charges_lips_apart_at_the_middle_of_a_bilabial(train_teac
             T.TrainConfig(data="x", out="y", **bad).validate()
     import argparse
 
-    from anytalk_rt.train_distill import cli_train
+    from anytalk_rt.train_distill.student import cli_train
 
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
@@ -570,7 +570,7 @@ def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(trai
     """The settling term adds settle_weight x the mean, over at-rest frames, of how far the
     fastest shape's step exceeds settle_speed (units/s at 100 Hz); a high enough speed
     charges nothing."""
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
     plain = T.TrainConfig(data="x", out="y")
@@ -598,7 +598,7 @@ def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(trai
             T.TrainConfig(data="x", out="y", **bad).validate()
     import argparse
 
-    from anytalk_rt.train_distill import cli_train
+    from anytalk_rt.train_distill.student import cli_train
 
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
@@ -610,7 +610,7 @@ def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(trai
 def test_cli_smoothing_options_reach_the_student_config(tmp_path):
     import argparse
 
-    from anytalk_rt.train_distill.cli_train import add_arguments, resolve_config
+    from anytalk_rt.train_distill.student.cli_train import add_arguments, resolve_config
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -651,8 +651,8 @@ def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
     before it existed; on, every crop gets a factor in range and the loss sees it."""
     import dataclasses
 
-    from anytalk_rt.train_distill.augment import AugmentConfig, Augmenter
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.augment import AugmentConfig, Augmenter
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set)
     off = CropSampler(data.train, 50, 10, 6, Augmenter(AugmentConfig.off()))
@@ -675,8 +675,8 @@ def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
 
 
 def test_feat2bs_fit_lowers_its_error_on_the_teachers_features_and_is_seeded(train_teacher_set):
-    from anytalk_rt.train_distill.feat2bs_fit import fit_feat2bs
-    from anytalk_rt.train_distill.model import Student
+    from anytalk_rt.train_distill.student.feat2bs_fit import fit_feat2bs
+    from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set)
     cfg = _cfg(train_teacher_set, "unused")
@@ -734,7 +734,7 @@ def test_feat2bs_fit_options_are_checked_and_reach_the_config(tmp_path):
         T.TrainConfig(feat2bs_fit_epochs=-1).validate()
     import argparse
 
-    from anytalk_rt.train_distill import cli_train
+    from anytalk_rt.train_distill.student import cli_train
 
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)
@@ -747,7 +747,7 @@ def test_feat2bs_fit_options_are_checked_and_reach_the_config(tmp_path):
 def test_focus_options_reach_the_config(tmp_path):
     import argparse
 
-    from anytalk_rt.train_distill import cli_train
+    from anytalk_rt.train_distill.student import cli_train
 
     p = argparse.ArgumentParser()
     cli_train.add_arguments(p)

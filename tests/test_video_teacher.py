@@ -7,9 +7,9 @@ import pytest
 from anytalk_rt.errors import AnyTalkError, RigError
 from anytalk_rt.landmarks import RigLandmarks
 from anytalk_rt.rig import Rig
-from anytalk_rt.train_distill.auto_landmarks import (auto_landmark_vertices, cast_rays,
+from anytalk_rt.train_distill.teacher.video.auto_landmarks import (auto_landmark_vertices, cast_rays,
                                                      compare_landmarks, preflight, with_landmarks)
-from anytalk_rt.train_distill.render import Renderer, write_mp4
+from anytalk_rt.train_distill.teacher.video.render import Renderer, write_mp4
 from fixtures_render import head_motion, render_talking_video, talking_weights, write_tone
 
 
@@ -59,15 +59,15 @@ def test_preflight_passes_speech_shapes_and_names_a_broken_one(builtin_rig, dlib
 # ---------------------------------------------------------------- video round trip
 @pytest.fixture(scope="module")
 def teacher_256(builtin_rig, dlib_detector):
-    from anytalk_rt.train_distill.video_teacher import IngestConfig, VideoTeacher
+    from anytalk_rt.train_distill.teacher.video.video_teacher import IngestConfig, VideoTeacher
 
     return VideoTeacher(builtin_rig, dlib_detector, IngestConfig(render_size=256))
 
 
 def test_round_trip_recovers_known_weights_under_head_motion(tmp_path, builtin_rig, renderer_256,
                                                              teacher_256):
-    from anytalk_rt.train_distill.store import TeacherSet, resample_frames
-    from anytalk_rt.train_distill.video_teacher import build_video_set
+    from anytalk_rt.train_distill.teacher.store import TeacherSet, resample_frames
+    from anytalk_rt.train_distill.teacher.video.video_teacher import build_video_set
 
     fps, n = 25.0, 75  # 3 s
     known = talking_weights(builtin_rig, n, fps, seed=0)
@@ -95,7 +95,7 @@ def test_round_trip_recovers_known_weights_under_head_motion(tmp_path, builtin_r
 
 def test_bad_videos_are_rejected_with_reasons_and_the_rest_continue(tmp_path, builtin_rig,
                                                                     renderer_256, teacher_256):
-    from anytalk_rt.train_distill.video_teacher import IngestConfig, VideoTeacher, build_video_set
+    from anytalk_rt.train_distill.teacher.video.video_teacher import IngestConfig, VideoTeacher, build_video_set
 
     d = tmp_path / "v"
     d.mkdir()

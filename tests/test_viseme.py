@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52
-from anytalk_rt.train_distill import metrics as M
-from anytalk_rt.train_distill.viseme import VisemeModel
+from anytalk_rt.train_distill.teacher import metrics as M
+from anytalk_rt.train_distill.teacher.viseme import VisemeModel
 
 J = ARKIT_52.index("jawOpen")
 C = ARKIT_52.index("mouthClose")
@@ -126,7 +126,7 @@ def test_metrics_on_other_rig_and_failures(rig):
 
 def test_teacher_set_checks_per_engine(tiny_teacher_set, rig):
     """On real TTS clips from >= 2 engines: closed on P/B/M, open on vowels, neutral silence."""
-    from anytalk_rt.train_distill.store import TeacherSet
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     ts = TeacherSet(tiny_teacher_set)
     by_engine: dict[str, list] = {}

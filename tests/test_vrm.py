@@ -41,7 +41,7 @@ def test_vrm_groups_become_shapes(tmp_path, second_rig, version, names):
 def test_vrm0_weights_are_percent_and_vrm1_binds_by_node(tmp_path, second_rig):
     p0 = write_vrm(tmp_path / "a0.vrm", second_rig, "0.x")
     p1 = write_vrm(tmp_path / "a1.vrm", second_rig, "1.0")
-    from anytalk_rt.rig_io import read_gltf
+    from anytalk_rt.gltf_read import read_gltf
 
     e0 = {e.name: e for e in vrm_expressions(read_gltf(p0).json)}
     e1 = {e.name: e for e in vrm_expressions(read_gltf(p1).json)}

@@ -1,0 +1,1 @@
+"""The teacher: speech and video teachers, the teacher-set store, phonetic metrics."""

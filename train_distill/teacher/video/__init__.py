@@ -1,0 +1,1 @@
+"""The full AnyTalk video teacher: renders, landmarks, the CsF bundle, fan-out, ingest."""
