@@ -36,6 +36,8 @@ from anytalk_rt.errors import ModelError
 
 CARD_FORMAT = "anytalk-rt-student"
 CARD_VERSION = 2  # 2: body_stride (version-1 cards are read as body_stride 1)
+#: Output frames per body step a student may use (``body_stride``; the one home of this fact).
+BODY_STRIDES = (1, 2, 3, 4)
 #: Key of the card's JSON in the ONNX ``metadata_props``.
 METADATA_KEY = "anytalk_rt.card"
 
@@ -174,8 +176,8 @@ class ModelCard:
 
         if self.sample_rate <= 0 or self.hop <= 0:
             bad(f"sample_rate and hop must be positive (got {self.sample_rate}, {self.hop})")
-        if self.body_stride not in (1, 2, 3, 4):
-            bad(f"body_stride must be one of 1..4, got {self.body_stride!r}")
+        if self.body_stride not in BODY_STRIDES:
+            bad(f"body_stride must be one of {min(BODY_STRIDES)}..{max(BODY_STRIDES)}, got {self.body_stride!r}")
         if self.lookahead_frames < self.body_stride or \
                 self.output_delay_frames != self.lookahead_frames - self.body_stride:
             bad(f"lookahead_frames={self.lookahead_frames} / output_delay_frames={self.output_delay_frames} "

@@ -135,7 +135,9 @@ def _models(args, tmp: Path):
     import torch
 
     from anytalk_rt.export.onnx_export import export_run
-    from anytalk_rt.train_distill.student.model import Student, StudentConfig, load_checkpoint, save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import load_checkpoint, save_checkpoint
+    from anytalk_rt.train_distill.student.config import StudentConfig
+    from anytalk_rt.train_distill.student.model import Student
 
     if args.run and not args.model:
         model, _, _ = load_checkpoint(Path(args.run) / "checkpoint.pt" if Path(args.run).is_dir() else args.run)
@@ -178,7 +180,7 @@ def measure(args) -> dict:
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.export.onnx_export import speech_like_signal
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.train_distill.student.model import StreamingStudent
+    from anytalk_rt.train_distill.student.streaming import StreamingStudent
 
     if args.frames_per_call is not None and args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")

@@ -1,7 +1,7 @@
 """Export a trained student run to a streaming ONNX graph plus its model card, verified.
 
 ``export_run(RUN, out.onnx)`` loads ``RUN/checkpoint.pt``, exports
-:class:`~anytalk_rt.train_distill.student.model.StreamingStudent` (explicit paired state
+:class:`~anytalk_rt.train_distill.student.streaming.StreamingStudent` (explicit paired state
 inputs/outputs, layout in :mod:`anytalk_rt.modelcard`), embeds the card in
 ``metadata_props`` and writes it next to the graph as ``out.json``. Before anything is
 kept the graph must pass ``onnx.checker`` and a parity check: onnxruntime streaming the
@@ -81,7 +81,7 @@ def _run_metrics(run_dir: Path) -> dict[str, Any]:
 
 def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> ModelCard:
     """The :class:`ModelCard` for a student and its streaming wrapper."""
-    from anytalk_rt.train_distill.student.model import git_commit
+    from anytalk_rt.train_distill.student.checkpoint import git_commit
 
     cfg = model.cfg
     return ModelCard(
@@ -190,7 +190,8 @@ def export_run(run_dir: str | os.PathLike, out_path: str | os.PathLike, int8: bo
     """
     import onnx
 
-    from anytalk_rt.train_distill.student.model import StreamingStudent, load_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import load_checkpoint
+    from anytalk_rt.train_distill.student.streaming import StreamingStudent
 
     run_dir = Path(run_dir)
     out_path = Path(out_path)

@@ -455,7 +455,8 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
 # ----------------------------------------------------------------------- assembling
 def retargeted_student(source, feat2bs, rig: Rig):
     """A Student with ``source``'s Audio2Feat and ``feat2bs`` for ``rig``'s shapes."""
-    from anytalk_rt.train_distill.student.model import Student, StudentConfig
+    from anytalk_rt.train_distill.student.config import StudentConfig
+    from anytalk_rt.train_distill.student.model import Student
 
     d = source.cfg.to_dict()
     d.update(n_shapes=rig.n_shapes, shape_names=list(rig.names), rig_id=rig.rig_id)
@@ -470,7 +471,7 @@ def retargeted_student(source, feat2bs, rig: Rig):
 
 def load_source_run(run: str | os.PathLike | None):
     """The run's student (checkpoint.pt in a run directory, or the file itself)."""
-    from anytalk_rt.train_distill.student.model import load_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import load_checkpoint
 
     if run is None:
         # The package ships the checkpoint the built-in default model was exported from.
@@ -496,7 +497,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
              progress: bool = True, log: Callable[[str], None] | None = None) -> RetargetResult:
     """Retarget ``run``'s student to ``rig`` using the teacher set ``data_dir`` (module doc)."""
     from anytalk_rt.export.onnx_export import export_run
-    from anytalk_rt.train_distill.student.model import save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     cfg = config or RetargetConfig()

@@ -19,7 +19,8 @@ def make_random_student(seed: int = 0, **overrides):
     import torch
 
     from anytalk_rt.export.onnx_export import speech_like_signal
-    from anytalk_rt.train_distill.student.model import Student, StudentConfig
+    from anytalk_rt.train_distill.student.config import StudentConfig
+    from anytalk_rt.train_distill.student.model import Student
 
     torch.manual_seed(seed)
     model = Student(StudentConfig(**overrides))
@@ -34,7 +35,7 @@ def make_random_student(seed: int = 0, **overrides):
 @pytest.fixture(scope="session")
 def random_run(tmp_path_factory):
     """A run directory with a random-init student checkpoint (and its config.json)."""
-    from anytalk_rt.train_distill.student.model import save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
 
     run = tmp_path_factory.mktemp("student_run")
     model = make_random_student(0)
@@ -58,7 +59,7 @@ def exported_stride2_model(tmp_path_factory):
     """A random-init student whose body runs once per two hops (``body_stride=2``,
     60 ms lookahead, the shipped layout's FIRs and gate), exported to ONNX."""
     from anytalk_rt.export.onnx_export import export_run
-    from anytalk_rt.train_distill.student.model import save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
 
     run = tmp_path_factory.mktemp("student_run_stride2")
     model = make_random_student(5, body_stride=2, lookahead_ms=60, dilations=[1, 2, 4, 8, 16, 16],

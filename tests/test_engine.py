@@ -33,7 +33,7 @@ def engine(exported_model):
 
 def test_offline_matches_pytorch(engine, random_run):
     torch = pytest.importorskip("torch")
-    from anytalk_rt.train_distill.student.model import load_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import load_checkpoint
 
     model, _, _ = load_checkpoint(random_run / "checkpoint.pt")
     x = _clip()
@@ -247,7 +247,7 @@ def test_stride_two_model_streams_like_offline_and_pytorch(exported_stride2_mode
     """A model whose body runs once per two hops: offline equals PyTorch, and any push size
     (a single sample, odd hop counts) gives the offline frames, pairs of hops per call."""
     torch = pytest.importorskip("torch")
-    from anytalk_rt.train_distill.student.model import load_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import load_checkpoint
 
     eng = StreamingEngine(exported_stride2_model)
     assert eng.card.body_stride == 2 and eng.card.output_delay_frames == eng.card.lookahead_frames - 2

@@ -13,7 +13,7 @@ from anytalk_rt.errors import ModelError  # noqa: E402
 from anytalk_rt.export.onnx_export import (  # noqa: E402
     PARITY_ATOL, _session, export_run, parity_check, stream_onnx, speech_like_signal)
 from anytalk_rt.modelcard import METADATA_KEY, ModelCard  # noqa: E402
-from anytalk_rt.train_distill.student.model import load_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.student.checkpoint import load_checkpoint  # noqa: E402
 
 
 def test_exported_graph_is_valid_small_and_carries_its_card(exported_model, random_run):
@@ -85,7 +85,7 @@ def test_weight_smoothing_layout_exports_and_streams_like_offline(tmp_path):
     """The features FIR + gate + weight FIR layout: export (its parity check runs inside),
     the extra state in the card and graph, and the runtime engine == PyTorch offline."""
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.train_distill.student.model import save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
     from fixtures_model import make_random_student
 
     model = make_random_student(7, smooth_on="features", speech_gate=True, gate_weights=True,

@@ -363,7 +363,7 @@ def own_names_model(tmp_path_factory):
     import json as _json
 
     from anytalk_rt.export.onnx_export import export_run
-    from anytalk_rt.train_distill.student.model import save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
     from fixtures_model import make_random_student
 
     run = tmp_path_factory.mktemp("own_names_run")

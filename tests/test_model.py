@@ -8,8 +8,10 @@ torch = pytest.importorskip("torch")
 
 from anytalk_rt.errors import ModelError  # noqa: E402
 from anytalk_rt.export.onnx_export import speech_like_signal as speechlike  # noqa: E402
-from anytalk_rt.train_distill.student.model import (  # noqa: E402
-    CausalSmoother, StreamingStudent, Student, StudentConfig, load_checkpoint, save_checkpoint, smoothing_taps)
+from anytalk_rt.train_distill.student.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.student.config import StudentConfig  # noqa: E402
+from anytalk_rt.train_distill.student.model import CausalSmoother, Student, smoothing_taps  # noqa: E402
+from anytalk_rt.train_distill.student.streaming import StreamingStudent  # noqa: E402
 from fixtures_model import make_random_student  # noqa: E402
 
 

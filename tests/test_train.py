@@ -13,7 +13,7 @@ from anytalk_rt.train_distill.student import train as T  # noqa: E402
 from anytalk_rt.train_distill.student.augment import AugmentConfig, Augmenter  # noqa: E402
 from anytalk_rt.train_distill.student.dataset import (PHONE_CLASSES, CropSampler, load_teacher_data,  # noqa: E402
                                               phone_onehot)
-from anytalk_rt.train_distill.student.model import load_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.student.checkpoint import load_checkpoint  # noqa: E402
 from anytalk_rt.train_distill.teacher.store import DatasetError  # noqa: E402
 
 #: A small student and batch so a run takes seconds on one thread.

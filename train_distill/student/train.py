@@ -457,7 +457,7 @@ def load_rig_for(rig_id: str):
 def student_config(data, cfg: TrainConfig):
     """Resolve the :class:`model.StudentConfig` for a data set and the training config."""
     from anytalk_rt.errors import ModelError
-    from anytalk_rt.train_distill.student.model import StudentConfig
+    from anytalk_rt.train_distill.student.config import StudentConfig
 
     d = dict(cfg.model)
     for k in ("n_shapes", "shape_names", "rig_id", "feat_std", "mel_mean", "mel_std"):
@@ -849,7 +849,8 @@ def train(config: TrainConfig, resume: bool = False,
     from tqdm import tqdm
 
     from anytalk_rt.train_distill.student.dataset import CropSampler, fixed_val_batches, load_teacher_data
-    from anytalk_rt.train_distill.student.model import Student, git_commit, save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import git_commit, save_checkpoint
+    from anytalk_rt.train_distill.student.model import Student
     from anytalk_rt.train_distill.student.prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
 
     config.validate()
