@@ -9,8 +9,9 @@ import pytest
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.cli import main
-from anytalk_rt.train_distill.student.evaluate import (best_lag, evaluate_model, match_shapes, pearson,
-                                               report_lines, stillness)
+from anytalk_rt.timebase import FPS, SAMPLE_RATE
+from anytalk_rt.train_distill.student.eval_report import best_lag, match_shapes, pearson, report_lines
+from anytalk_rt.train_distill.student.evaluate import evaluate_model, stillness
 from anytalk_rt.train_distill.teacher.store import TeacherSet, TeacherSetWriter
 
 
@@ -19,7 +20,7 @@ def _write_set(out: Path, shape_names: list[str], rig_id: str, n_clips: int, spl
     from fixtures_train import make_synthetic_clip
 
     rng = np.random.default_rng(7)
-    with TeacherSetWriter(out, rig_id=rig_id, shape_names=shape_names, fps=100, seed=0,
+    with TeacherSetWriter(out, rig_id=rig_id, shape_names=shape_names, fps=FPS, seed=0,
                           source="test") as wr:
         for i in range(n_clips):
             audio, feat, w, phones = make_synthetic_clip(rng, 140.0, duration=2.0)
@@ -85,7 +86,7 @@ def test_student_figures_by_engine(tiny_teacher_set, exported_model):
 
 
 def test_runtime_frames_are_the_teacher_grid(tiny_teacher_set, exported_model):
-    """convert(fps=100) is the model-rate output itself: frame i at i/100 s, teacher's frame count."""
+    """convert(fps=FPS) is the model-rate output itself: frame i at i/FPS s, teacher's frame count."""
     from anytalk_rt.runtime.engine import StreamingEngine
 
     ts = TeacherSet(tiny_teacher_set)
@@ -94,7 +95,7 @@ def test_runtime_frames_are_the_teacher_grid(tiny_teacher_set, exported_model):
     times, w, _ = eng.convert(c.audio, c.sample_rate, fps=c.fps)
     fr = eng.frames(c.audio, c.sample_rate)
     assert w.shape[0] == c.weights.shape[0] == len(fr)
-    np.testing.assert_allclose(times, np.arange(len(times)) / 100.0)
+    np.testing.assert_allclose(times, np.arange(len(times)) / float(FPS))
     np.testing.assert_allclose(fr.times, times, atol=1e-9)
     np.testing.assert_allclose(w, np.clip(fr.weights, 0, 1), atol=1e-6)
 
@@ -143,8 +144,8 @@ def test_other_rig_says_what_cannot_be_measured(tmp_path, exported_model):
 
 
 def test_stillness_on_silence(exported_model):
-    r = stillness(exported_model, np.zeros(16000, np.float32), 16000)
-    assert r["n_frames"] == 100
+    r = stillness(exported_model, np.zeros(SAMPLE_RATE, np.float32), SAMPLE_RATE)
+    assert r["n_frames"] == FPS  # one second
     assert 0.0 <= r["still_fraction"] <= 1.0 and np.isfinite(r["max_gap_rel"]) and r["max_speed"] >= 0
     assert r["busiest_shape"] in ARKIT_52
 

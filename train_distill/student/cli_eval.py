@@ -48,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Evaluate, print the table (or JSON), write ``--out``; returns the exit code."""
     from anytalk_rt.atomic import atomic_write_text
-    from anytalk_rt.train_distill.student.evaluate import EvalError, evaluate_model, path_for_report, report_lines
+    from anytalk_rt.train_distill.student.eval_report import report_lines
+    from anytalk_rt.train_distill.student.evaluate import EvalError, evaluate_model, path_for_report
 
     if args.threads < 1:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
