@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError("retarget needs --out MODEL_DIR (or --write-map MAP.json)")
     if args.minutes < 0:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
-    from anytalk_rt.export.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
 
     extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("open_weight", args.open_weight),
                                ("still_weight", args.still_weight)) if v is not None}

@@ -94,7 +94,8 @@ def rig_subset(rig, names: list[str], neutral_offset: dict[str, float] | None = 
 @pytest.fixture(scope="session")
 def retargeted_pair(tmp_path_factory, random_run, tiny_teacher_set, builtin_rig, second_rig):
     """(reference model folder on the built-in rig, model folder on second_rig, their reports)."""
-    from anytalk_rt.export.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
 
     root = tmp_path_factory.mktemp("retarget")
     # minutes=0: exactly min_steps steps, so the fit does not depend on the machine's speed.

@@ -28,7 +28,7 @@ def test_rig_without_mouth_opening_is_refused(second_rig, tiny_teacher_set, rand
 
 
 def test_rig_that_cannot_close_lips_is_flagged(second_rig, tiny_teacher_set):
-    from anytalk_rt.export.retarget import solve_report, solve_set
+    from anytalk_rt.export.retarget_solve import solve_report, solve_set
     from anytalk_rt.train_distill.teacher.rig_checks import solve_mask
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
@@ -106,7 +106,7 @@ def test_retarget_source_defaults_to_the_shipped_checkpoint(tmp_path):
 
 def test_retarget_a_vrm_solves_over_its_groups(second_rig, tiny_teacher_set, tmp_path):
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.export.retarget import solve_report, solve_set
+    from anytalk_rt.export.retarget_solve import solve_report, solve_set
     from anytalk_rt.train_distill.teacher.rig_checks import check_rig, solve_mask
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
@@ -233,7 +233,8 @@ def test_unnamed_rig_gets_geometric_opening_for_the_checks(second_rig):
 
 
 def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set, random_run, tmp_path):
-    from anytalk_rt.export.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
 
     cfg = RetargetConfig(minutes=0.0, min_steps=100, max_steps=100, max_clips=6)
     res = retarget(second_rig, tiny_teacher_set, tmp_path / "m", random_run, cfg, progress=False)
@@ -267,7 +268,9 @@ def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path,
 
 
 def test_rest_pairs_are_consecutive_frames_away_from_motion():
-    from anytalk_rt.export.retarget import RetargetConfig, SolvedSet, _rest_pairs
+    from anytalk_rt.export.retarget_config import RetargetConfig
+    from anytalk_rt.export.retarget_fit import _rest_pairs
+    from anytalk_rt.export.retarget_solve import SolvedSet
 
     n = 30
     feat = np.zeros((n, 14, 2), np.float32)
@@ -285,7 +288,8 @@ def test_rest_pairs_are_consecutive_frames_away_from_motion():
 
 def test_fit_cues_enter_the_loss(second_rig, tiny_teacher_set, random_run, tmp_path):
     """The stillness and opening cues change the fit (and are off when their weight is 0)."""
-    from anytalk_rt.export.retarget import RetargetConfig, retarget
+    from anytalk_rt.export.retarget import retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
 
     def fit(**kw):
         cfg = RetargetConfig(minutes=0.0, min_steps=60, max_steps=60, max_clips=6, **kw)

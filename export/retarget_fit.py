@@ -1,0 +1,203 @@
+"""Retarget step 4: fit a new Feat2BS on features -> weights solved on the new rig.
+
+The teacher's features, plus (``audio_pass``) the features the run's Audio2Feat predicts
+from the same clips' audio, are paired with the solved weights; the loss is weight MSE plus
+a landmark loss through the rig's linear landmark model and the sealing, opening and
+stillness cues of :class:`~anytalk_rt.export.retarget_config.RetargetConfig`, under a time
+budget. Overview: :mod:`anytalk_rt.export.retarget`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from anytalk_rt.errors import ModelError
+from anytalk_rt.export.retarget_config import RetargetConfig
+from anytalk_rt.export.retarget_solve import SolvedSet
+from anytalk_rt.landmarks import N_TALK, TALK_LANDMARKS, RigLandmarks
+from anytalk_rt.train_distill.teacher.rig_checks import opening_per_shape
+
+
+def _landmark_basis(rl: RigLandmarks) -> np.ndarray:
+    """(N, L*2) basis of the talk + inner-lip landmarks in mouth widths (for the fit loss)."""
+    ids = list(TALK_LANDMARKS) + list(range(60, 68))
+    return (rl.basis[:, ids, :] / rl.width_px).reshape(rl.basis.shape[0], -1)
+
+
+def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig,
+                progress: bool = True) -> tuple[Any, dict[str, Any]]:
+    """Fit a new Feat2BS MLP (source's layout) on (teacher features -> solved weights).
+
+    ``source`` is the run's :class:`~anytalk_rt.train_distill.student.model.Student`; its
+    ``feat_std`` normalises the features exactly as its Audio2Feat head does.
+    Returns ``(feat2bs nn.Sequential, fit stats)``.
+    """
+    import torch
+    from torch import nn
+    from tqdm import tqdm
+
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(int(cfg.threads), 1))
+    rng = np.random.default_rng(cfg.seed)
+    std = source.feat_std.detach().cpu().numpy().astype(np.float32).reshape(-1)
+    train = [i for i, s in enumerate(solved.splits) if s != "val"] or list(range(len(solved.ids)))
+    val = [i for i, s in enumerate(solved.splits) if s == "val"]
+    sources = [solved.feats] + ([solved.pred_feats] if solved.pred_feats else [])
+    X = np.concatenate([f[i].reshape(len(f[i]), -1) for f in sources for i in train]) / std
+    Y = np.concatenate([solved.weights[i] for _f in sources for i in train])
+    S = np.concatenate([_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps)
+                        for _f in sources for i in train])
+    if len(X) > cfg.max_frames:
+        keep = np.sort(rng.choice(len(X), cfg.max_frames, replace=False))
+        X, Y, S = X[keep], Y[keep], S[keep]
+    Xt, Yt = torch.from_numpy(X.astype(np.float32)), torch.from_numpy(Y.astype(np.float32))
+    St = torch.from_numpy(S.astype(np.float32))
+    still_a, still_b = _rest_pairs(solved, train, cfg)
+    Ra, Rb = torch.from_numpy(still_a / std), torch.from_numpy(still_b / std)
+    opening = opening_per_shape(rl)
+    gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
+    jaw = float(max(opening.max(), 1e-6))
+    Ot = torch.from_numpy(opening.astype(np.float32))
+    B = torch.from_numpy(_landmark_basis(rl).astype(np.float32))  # (N, L*2)
+    n = Y.shape[1]
+    hidden = source.cfg.feat2bs_hidden
+    net = nn.Sequential(nn.Linear(Xt.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, n))
+    with torch.no_grad():
+        # Start where the run's Feat2BS reads the features; outputs start at the mean pose.
+        net[0].load_state_dict(source.feat2bs[0].state_dict())
+        net[2].weight.mul_(0.1)
+        mean = Yt.mean(0).clamp(1e-3, 1 - 1e-3)
+        net[2].bias.copy_(torch.log(mean / (1 - mean)))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+
+    def loss_fn(xb, yb, sb, pair):
+        pred = torch.sigmoid(net(xb))
+        lw = torch.mean((pred - yb) ** 2)
+        ll = torch.mean(((pred - yb) @ B) ** 2)
+        gap_p = gap0 + pred @ Ot
+        seal = torch.mean(sb * torch.relu(gap_p - 0.05 * jaw) ** 2)
+        total = lw + cfg.landmark_weight * ll + cfg.seal_weight * seal
+        if cfg.open_weight > 0:
+            gap_t = gap0 + yb @ Ot
+            m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
+            under = torch.relu(gap_t - gap_p) / jaw
+            total = total + cfg.open_weight * (m * under ** 2).sum() / m.sum().clamp_min(1.0)
+        if pair is not None:
+            still = (torch.sigmoid(net(Rb[pair])) - torch.sigmoid(net(Ra[pair]))).abs().sum(-1).mean()
+            total = total + cfg.still_weight * still
+        return total, lw, ll
+
+    budget = max(cfg.minutes, 0.0) * 60.0
+    t0 = time.perf_counter()
+    steps, probe = cfg.max_steps, 20
+    bar = tqdm(total=steps, desc="fit Feat2BS", unit="step", disable=not progress, leave=False)
+    step, last = 0, (0.0, 0.0, 0.0)
+    while step < steps:
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = torch.from_numpy(rng.integers(0, len(Xt), cfg.batch))
+        pair = (torch.from_numpy(rng.integers(0, len(Ra), max(cfg.batch // 4, 1)))
+                if cfg.still_weight > 0 and len(Ra) else None)
+        loss, lw, ll = loss_fn(Xt[idx], Yt[idx], St[idx], pair)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        last = (loss.item(), lw.item(), ll.item())
+        if step == probe:  # size the schedule to the budget from the measured step time
+            per = (time.perf_counter() - t0) / probe
+            steps = int(min(cfg.max_steps, max(cfg.min_steps, budget / max(per, 1e-6))))
+            bar.total = steps
+            bar.refresh()
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{last[0]:.2e}", refresh=False)
+    bar.close()
+    stats: dict[str, Any] = {"steps": step, "train_frames": int(len(Xt)), "fit_seconds":
+                             round(time.perf_counter() - t0, 2), "final_loss": last[0],
+                             "final_weight_mse": last[1], "final_landmark_mse": last[2]}
+    stats["audio_pass"] = bool(solved.pred_feats)
+    with torch.no_grad():  # what the two cues act on, measured on the training frames
+        if len(Ra):
+            stats["rest_pairs"] = int(len(Ra))
+            stats["rest_motion"] = float((torch.sigmoid(net(Rb)) - torch.sigmoid(net(Ra))).abs().sum(-1).mean())
+        gap_t = gap0 + Yt @ Ot
+        m = gap_t >= cfg.open_min * jaw
+        if bool(m.any()):
+            gap_p = gap0 + torch.sigmoid(net(Xt[m])) @ Ot
+            stats["under_opening_rel"] = float(torch.relu(gap_t[m] - gap_p).mean() / jaw)
+    for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
+        if not val or not feats:
+            continue
+        Xv = np.concatenate([feats[i].reshape(len(feats[i]), -1) for i in val]) / std
+        Yv = np.concatenate([solved.weights[i] for i in val])
+        with torch.no_grad():
+            pv = torch.sigmoid(net(torch.from_numpy(Xv.astype(np.float32)))).numpy()
+        # held-out clips: weights from (teacher | predicted) features vs the solve of the teacher's
+        stats[f"val_{label}weight_mse"] = float(np.mean((pv - Yv) ** 2))
+        stats[f"val_{label}lip_gap_corr"] = _corr(rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv))
+    return net, stats
+
+
+def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Audio-pass features (flattened) of consecutive frames (t, t+1) where the teacher rests.
+
+    A frame rests when no teacher talk landmark is displaced by more than ``rest_eps`` within
+    ``rest_dilate`` frames of it: the training's speech-gate target
+    (:func:`train.gate_target`) is 0. Empty arrays without the audio pass.
+    """
+    from anytalk_rt.train_distill.student.train import gate_target
+
+    empty = np.zeros((0, N_TALK * 2), np.float32)
+    if not solved.pred_feats:
+        return empty, empty
+    a, b = [], []
+    for i in clips:
+        f, pred = solved.feats[i], solved.pred_feats[i]
+        rest = gate_target(np.asarray(f)[None], cfg.rest_eps, cfg.rest_dilate)[0] < 0.5
+        both = np.flatnonzero(rest[:-1] & rest[1:])
+        flat = pred.reshape(len(pred), -1)
+        a.append(flat[both])
+        b.append(flat[both + 1])
+    if not a:
+        return empty, empty
+    return np.concatenate(a).astype(np.float32), np.concatenate(b).astype(np.float32)
+
+
+def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
+    """(n,) 1.0 on frames inside the middle half of P/B/M segments (the closure), else 0."""
+    out = np.zeros(n, np.float32)
+    for p, s, e in phones:
+        if p in ("P", "B", "M"):
+            q = 0.25 * (e - s)
+            out[max(int(np.ceil((s + q) * fps)), 0):max(int(np.floor((e - q) * fps)) + 1, 0)] = 1.0
+    return out
+
+
+def predict_features(source, ts, ids: Sequence[str], progress: bool = True) -> list[np.ndarray]:
+    """The run's Audio2Feat features (F,14,2) of each clip's audio, F = the teacher's frames."""
+    import torch
+    from tqdm import tqdm
+
+    out = []
+    with torch.no_grad():
+        for cid in tqdm(list(ids), desc="audio", unit="clip", disable=not progress, leave=False):
+            clip = ts.clip(cid)
+            if clip.sample_rate != source.cfg.sample_rate:
+                raise ModelError(f"{ts.dir}: clip {cid} is {clip.sample_rate} Hz but the student takes "
+                                 f"{source.cfg.sample_rate} Hz")
+            pcm = torch.from_numpy(np.ascontiguousarray(clip.audio, np.float32))[None]
+            feat, _ = source(pcm, n_frames=len(clip.feat))
+            out.append(feat[0].numpy().astype(np.float32))
+    return out
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    if np.std(a) < 1e-12 or np.std(b) < 1e-12:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
