@@ -76,7 +76,7 @@ import sys
 import numpy as np
 import soundfile as sf
 
-from anytalk_rt.train_distill.student.augment import colored_noise
+from anytalk_rt.train_distill.student.augment_fx import colored_noise
 from anytalk_rt.train_distill.student.evaluate import stillness
 
 noise, sr = sf.read(sys.argv[1], dtype="float32")

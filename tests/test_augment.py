@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from anytalk_rt.train_distill.student import augment as A
+from anytalk_rt.train_distill.student import augment_fx as FX
 from anytalk_rt.train_distill.student.augment import AugmentConfig, AugmentConfigError, Augmenter
 
 SR = A.SR
@@ -26,19 +27,19 @@ def _band_energy(x: np.ndarray, lo: float, hi: float) -> float:
 def test_gain_changes_rms_by_db():
     x = _tone()
     for db in (-20.0, -6.0, 6.0):
-        y = A.apply_gain(x, db)
-        assert 20 * np.log10(A.rms(y) / A.rms(x)) == pytest.approx(db, abs=1e-3)
+        y = FX.apply_gain(x, db)
+        assert 20 * np.log10(FX.rms(y) / FX.rms(x)) == pytest.approx(db, abs=1e-3)
 
 
 def test_noise_hits_requested_snr_and_colours_differ():
     rng = np.random.default_rng(0)
     x = _tone()
     for snr in (5.0, 20.0, 40.0):
-        noise = A.colored_noise(x.size, "pink", rng)
-        y = A.add_noise(x, noise, snr)
-        n_rms = A.rms(y - x)
-        assert 20 * np.log10(A.rms(x) / n_rms) == pytest.approx(snr, abs=0.01)
-    white, brown = A.colored_noise(SR, "white", rng), A.colored_noise(SR, "brown", rng)
+        noise = FX.colored_noise(x.size, "pink", rng)
+        y = FX.add_noise(x, noise, snr)
+        n_rms = FX.rms(y - x)
+        assert 20 * np.log10(FX.rms(x) / n_rms) == pytest.approx(snr, abs=0.01)
+    white, brown = FX.colored_noise(SR, "white", rng), FX.colored_noise(SR, "brown", rng)
     # brown noise puts far more of its energy below 200 Hz than white noise
     frac = lambda z: _band_energy(z, 0, 200) / _band_energy(z, 0, 8000)  # noqa: E731
     assert frac(brown) > 10 * frac(white)
@@ -46,21 +47,21 @@ def test_noise_hits_requested_snr_and_colours_differ():
 
 def test_lowpass_removes_energy_above_cutoff_and_highpass_below():
     rng = np.random.default_rng(1)
-    x = A.colored_noise(SR, "white", rng)
-    lp = A.apply_filter(x, A.biquad("lowpass", 2000.0))
+    x = FX.colored_noise(SR, "white", rng)
+    lp = FX.apply_filter(x, FX.biquad("lowpass", 2000.0))
     assert _band_energy(lp, 6000, 8000) < 0.02 * _band_energy(x, 6000, 8000)
     assert _band_energy(lp, 0, 1000) > 0.8 * _band_energy(x, 0, 1000)
-    hp = A.apply_filter(x, A.biquad("highpass", 1000.0))
+    hp = FX.apply_filter(x, FX.biquad("highpass", 1000.0))
     assert _band_energy(hp, 0, 100) < 0.01 * _band_energy(x, 0, 100)
-    tel = A.telephone_band(x)
+    tel = FX.telephone_band(x)
     assert _band_energy(tel, 5000, 8000) < 0.01 * _band_energy(x, 5000, 8000)
     assert _band_energy(tel, 0, 150) < 0.01 * _band_energy(x, 0, 150)
 
 
 def test_peaking_boosts_its_band():
     rng = np.random.default_rng(2)
-    x = A.colored_noise(SR, "white", rng)
-    y = A.apply_filter(x, A.biquad("peaking", 1000.0, q=1.0, gain_db=10.0))
+    x = FX.colored_noise(SR, "white", rng)
+    y = FX.apply_filter(x, FX.biquad("peaking", 1000.0, q=1.0, gain_db=10.0))
     ratio = _band_energy(y, 900, 1100) / _band_energy(x, 900, 1100)
     assert 10 * np.log10(ratio) == pytest.approx(10.0, abs=1.0)
 
@@ -69,9 +70,9 @@ def test_reverb_lengthens_energy_decay_with_rt60():
     rng = np.random.default_rng(3)
     x = np.zeros(SR, np.float32)
     x[1000:1400] = rng.standard_normal(400)  # a 25 ms burst, then silence
-    dry = A.energy_decay_time(x, 1400)
-    short = A.energy_decay_time(A.reverb(x, A.synth_rir(0.2, rng, drr_db=0.0)), 1400)
-    long = A.energy_decay_time(A.reverb(x, A.synth_rir(0.7, rng, drr_db=0.0)), 1400)
+    dry = FX.energy_decay_time(x, 1400)
+    short = FX.energy_decay_time(FX.reverb(x, FX.synth_rir(0.2, rng, drr_db=0.0)), 1400)
+    long = FX.energy_decay_time(FX.reverb(x, FX.synth_rir(0.7, rng, drr_db=0.0)), 1400)
     assert dry < 0.005 < short < long
     assert long > 0.15
 
@@ -82,26 +83,26 @@ def test_speed_changes_pitch_and_keeps_targets_aligned():
     n_frames = 100
     # a target ramp: frame i has value i (in source frames)
     ramp = np.arange(200, dtype=np.float32)[:, None]
-    y, (t,) = A.speed_crop(x, [ramp], 0, n_frames, 1.25)
+    y, (t,) = FX.speed_crop(x, [ramp], 0, n_frames, 1.25)
     assert y.shape == (n_frames * A.HOP,) and t.shape == (n_frames, 1)
     f = np.fft.rfftfreq(y.size, 1 / SR)
     peak = f[np.argmax(np.abs(np.fft.rfft(y)))]
     assert peak == pytest.approx(f0 * 1.25, rel=0.02)
     # output frame j shows source frame j * factor: tempo of targets changes consistently
     assert t[40, 0] == pytest.approx(50.0, abs=0.6)
-    y2, (t2,) = A.speed_crop(x, [ramp], 0, n_frames, 0.8)
+    y2, (t2,) = FX.speed_crop(x, [ramp], 0, n_frames, 0.8)
     assert t2[50, 0] == pytest.approx(40.0, abs=0.6)
 
 
 def test_speed_crop_unit_factor_is_plain_slice():
     x = _tone(1.0)
-    y, (t,) = A.speed_crop(x, [np.arange(100, dtype=np.float32)], 10, 20, 1.0)
+    y, (t,) = FX.speed_crop(x, [np.arange(100, dtype=np.float32)], 10, 20, 1.0)
     np.testing.assert_array_equal(y, x[10 * A.HOP:30 * A.HOP])
     np.testing.assert_array_equal(t, np.arange(10, 30))
 
 
 def test_clipping_bounds_peak():
-    y = A.hard_clip(_tone() * 3, 0.5)
+    y = FX.hard_clip(_tone() * 3, 0.5)
     assert np.abs(y).max() == pytest.approx(0.5)
 
 
@@ -127,7 +128,7 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     cfg = AugmentConfig.off()
     cfg.p_nonspeech = 1.0
     y, f3, w3 = Augmenter(cfg)(_tone(1.0)[: n * A.HOP], f.copy(), w.copy(), rng)
-    assert not w3.any() and not f3.any() and A.rms(y) > 0
+    assert not w3.any() and not f3.any() and FX.rms(y) > 0
     # the room tone's level follows nonspeech_range_db (below the speech RMS)
     x = _tone(1.0)[: n * A.HOP]
     loud, quiet = AugmentConfig.off(), AugmentConfig.off()
@@ -137,7 +138,7 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     y_quiet = Augmenter(quiet)(x, f.copy(), w.copy(), np.random.default_rng(4))[0]
     # same seed, same breaths and clicks: the difference is the room tone alone, whose RMS
     # (unit-RMS noise) is the speech RMS times 10^(-5/20) - 10^(-45/20)
-    ratio = A.rms(y_loud - y_quiet) / A.rms(x)
+    ratio = FX.rms(y_loud - y_quiet) / FX.rms(x)
     assert ratio == pytest.approx(10 ** (-5 / 20) - 10 ** (-45 / 20), rel=0.02)
     with pytest.raises(A.AugmentConfigError, match="nonspeech_range_db"):
         AugmentConfig(nonspeech_range_db=(30.0, 10.0)).validate()
@@ -171,9 +172,9 @@ def test_config_roundtrip_and_errors():
 
 
 def test_vtlp_warp_positions_fix_the_ends_and_scale_below_the_knee():
-    np.testing.assert_array_equal(A.warp_positions(159, 1.0), np.arange(159.0))
+    np.testing.assert_array_equal(FX.warp_positions(159, 1.0), np.arange(159.0))
     for f in (0.8, 0.9, 1.1, 1.2):
-        pos = A.warp_positions(159, f)
+        pos = FX.warp_positions(159, f)
         assert pos[0] == 0.0 and pos[-1] == pytest.approx(158.0)
         assert np.all(np.diff(pos) > 0)  # monotone: no bin read twice, none skipped backwards
         assert pos[40] == pytest.approx(40.0 / f)  # low bins: content moves up by f

@@ -20,7 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
-from anytalk_rt.train_distill.student.augment import HOP, SR, Augmenter, speed_crop
+from anytalk_rt.train_distill.student.augment import HOP, SR, Augmenter
+from anytalk_rt.train_distill.student.augment_fx import speed_crop
 from anytalk_rt.train_distill.teacher.store import Clip, DatasetError, Phone, TeacherSet
 
 #: Phones whose frames get the closure (sealing) cue.
