@@ -22,8 +22,6 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("rig", "anytalk_rt.cli_rig", "inspect rigs (glTF/GLB, OBJ folder, .npz, 'builtin')"),
     ("teacher", "anytalk_rt.train_distill.teacher.cli_teacher", "build, inspect, verify and plot teacher data sets"),
     ("train", "anytalk_rt.train_distill.student.cli_train", "distil a teacher set into the Audio2Feat/Feat2BS student"),
-    ("soft-targets", "anytalk_rt.train_distill.student.cli_soft_targets",
-     "average trained students' outputs on a teacher set (smoother training targets)"),
     ("eval", "anytalk_rt.train_distill.student.cli_eval", "measure an exported model on a teacher set (runtime path)"),
     ("export", "anytalk_rt.export.cli_export", "export a trained run to ONNX with its model card"),
     ("render", "anytalk_rt.train_distill.teacher.video.cli_render", "render a rig animation to video"),

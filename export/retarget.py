@@ -400,7 +400,7 @@ def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) ->
     ``rest_dilate`` frames of it: the training's speech-gate target
     (:func:`train.gate_target`) is 0. Empty arrays without the audio pass.
     """
-    from anytalk_rt.train_distill.student.train import gate_target
+    from anytalk_rt.train_distill.student.loss_masks import gate_target
 
     empty = np.zeros((0, N_TALK * 2), np.float32)
     if not solved.pred_feats:

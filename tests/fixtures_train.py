@@ -13,9 +13,7 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52
-
-SR = 16000
-FPS = 100
+from anytalk_rt.timebase import FPS, SAMPLE_RATE as SR
 #: (phone, jawOpen) for the toy vowels; formant centres in Hz.
 _VOWELS = (("AA", 0.8, (800, 1200)), ("IY", 0.25, (300, 2300)), ("UW", 0.35, (320, 800)))
 _VOICES = (("v_low", 100.0), ("v_mid", 140.0), ("v_high", 190.0), ("v_val", 160.0))

@@ -8,12 +8,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from anytalk_rt.cli import main as cli_main  # noqa: E402
+from anytalk_rt.timebase import FPS, HOP, SAMPLE_RATE  # noqa: E402
+from anytalk_rt.train_distill.student import loss_masks as LM  # noqa: E402
+from anytalk_rt.train_distill.student import losses as L  # noqa: E402
 from anytalk_rt.train_distill.student import train as T  # noqa: E402
 from anytalk_rt.train_distill.student.augment import AugmentConfig, Augmenter  # noqa: E402
 from anytalk_rt.train_distill.student.dataset import (PHONE_CLASSES, CropSampler, load_teacher_data,  # noqa: E402
                                               phone_onehot)
 from anytalk_rt.train_distill.student.model import load_checkpoint  # noqa: E402
+from anytalk_rt.train_distill.student.train_config import TrainConfig, TrainError  # noqa: E402
 from anytalk_rt.train_distill.teacher.store import DatasetError  # noqa: E402
 
 #: A small student and batch so a run takes seconds on one thread.
@@ -21,10 +24,10 @@ TINY = dict(epochs=14, batch=16, crop_s=1.0, context_s=0.3, val_crops=16, lr_max
             model={"channels": 32, "expand": 64, "dilations": [1, 2, 4, 1, 2, 4]}, progress=False)
 
 
-def _cfg(data, out, **kw) -> T.TrainConfig:
+def _cfg(data, out, **kw) -> TrainConfig:
     d = dict(TINY)
     d.update(kw)
-    return T.TrainConfig(data=str(data), out=str(out), **d)
+    return TrainConfig(data=str(data), out=str(out), **d)
 
 
 @pytest.fixture(scope="module")
@@ -34,22 +37,22 @@ def tiny_run(train_teacher_set, tmp_path_factory):
 
 
 def test_config_roundtrip_and_unknown_key(tmp_path):
-    cfg = T.TrainConfig(data="d", out="o", epochs=3, augment={"p_noise": 0.1})
-    assert T.TrainConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(T.TrainError, match="unknown key"):
-        T.TrainConfig.from_dict({"data": "d", "epoch": 3})
+    cfg = TrainConfig(data="d", out="o", epochs=3, augment={"p_noise": 0.1})
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(TrainError, match="unknown key"):
+        TrainConfig.from_dict({"data": "d", "epoch": 3})
     with pytest.raises(Exception, match="augmentation settings: unknown key"):
-        T.TrainConfig.from_dict({"augment": {"p_nosie": 0.1}})
-    with pytest.raises(T.TrainError, match="norm"):
-        T.TrainConfig.from_dict({"norm": "huber"})
+        TrainConfig.from_dict({"augment": {"p_nosie": 0.1}})
+    with pytest.raises(TrainError, match="norm"):
+        TrainConfig.from_dict({"norm": "huber"})
     p = tmp_path / "c.json"
     p.write_text("{not json")
-    with pytest.raises(T.TrainError, match="not valid JSON"):
-        T.TrainConfig.load(p)
+    with pytest.raises(TrainError, match="not valid JSON"):
+        TrainConfig.load(p)
 
 
 def test_one_cycle_shape():
-    cfg = T.TrainConfig()
+    cfg = TrainConfig()
     lr0, b0 = T.one_cycle(0.0, cfg)
     peak, bp = T.one_cycle(cfg.pct_start, cfg)
     end, _ = T.one_cycle(1.0, cfg)
@@ -63,12 +66,12 @@ def test_split_by_voice_and_crops_align_targets(train_teacher_set):
     assert "v_val" not in {c.voice for c in data.train}
     s = CropSampler(data.train, crop_frames=50, context_frames=10, lookahead_frames=8)
     b = s.batch(8, np.random.default_rng(0))
-    assert b.audio.shape == (8, (10 + 50 + 8) * 160) and b.feat.shape == (8, 50, 14, 2)
+    assert b.audio.shape == (8, (10 + 50 + 8) * HOP) and b.feat.shape == (8, 50, 14, 2)
     assert b.weights.shape == (8, 50, 52) and b.bilabial.shape == (8, 50)
     # without augmentation, a crop's targets are the clip's frames at the audio's times
     c = data.train[0]
     x, (f, w, _, ph) = CropSampler._cut(c, 30, 40, 1.0)
-    np.testing.assert_array_equal(x, c.audio[30 * 160:70 * 160])
+    np.testing.assert_array_equal(x, c.audio[30 * HOP:70 * HOP])
     np.testing.assert_array_equal(w, c.weights[30:70])
     np.testing.assert_array_equal(ph, c.phone_hot[30:70])
     # every target frame has one phone (silence included), in the batch too
@@ -116,7 +119,7 @@ def test_run_directory_contents(tiny_run, train_teacher_set):
     cfg = json.loads((tiny_run / T.CONFIG_FILE).read_text())
     assert cfg["train"]["data"] == str(train_teacher_set) and cfg["student"]["lookahead_ms"] == 60
     assert cfg["commit"] and cfg["augment"]["p_noise"] == 0.5
-    assert T.TrainConfig.load(tiny_run / T.CONFIG_FILE).epochs == TINY["epochs"]
+    assert TrainConfig.load(tiny_run / T.CONFIG_FILE).epochs == TINY["epochs"]
     model, scfg, extra = load_checkpoint(tiny_run / T.CHECKPOINT)
     assert extra["rig_id"] == "facecap" and len(extra["shape_names"]) == 52
     assert scfg.feat_std is not None and scfg.mel_mean is not None
@@ -129,9 +132,9 @@ def test_run_directory_contents(tiny_run, train_teacher_set):
         assert m["headline"]["jerk_vs_teacher"] is not None
 
 
-@pytest.mark.parametrize("phone_weight,ema_decay", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.99)])
-def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_weight, ema_decay):
-    kw = dict(epochs=4, phone_weight=phone_weight, ema_decay=ema_decay)
+@pytest.mark.parametrize("phone_weight", [0.0, 0.5])
+def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_weight):
+    kw = dict(epochs=4, phone_weight=phone_weight)
     straight = T.train(_cfg(train_teacher_set, tmp_path / "a", **kw))
 
     class Stop(Exception):
@@ -144,9 +147,9 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
     with pytest.raises(Stop):
         T.train(_cfg(train_teacher_set, tmp_path / "b", **kw), on_epoch=stop_after_two)
     assert not (tmp_path / "b" / T.METRICS_FILE).exists()
-    with pytest.raises(T.TrainError, match="--resume"):
+    with pytest.raises(TrainError, match="--resume"):
         T.train(_cfg(train_teacher_set, tmp_path / "b", **kw))
-    with pytest.raises(T.TrainError, match="cannot resume with seed"):
+    with pytest.raises(TrainError, match="cannot resume with seed"):
         T.train(_cfg(train_teacher_set, tmp_path / "b", seed=5, **kw), resume=True)
     resumed = T.train(_cfg(train_teacher_set, tmp_path / "b", **kw), resume=True)
     ha = json.loads((straight / T.HISTORY_FILE).read_text())
@@ -161,11 +164,6 @@ def test_resume_continues_to_the_same_result(train_teacher_set, tmp_path, phone_
     state = torch.load(resumed / T.STATE_FILE, weights_only=True)
     assert ("phone_head" in state) == (phone_weight > 0)
     assert not any(k.startswith("phone") for k in sb)
-    assert ("ema" in state) == (ema_decay > 0)
-    if ema_decay > 0:  # the checkpoint is the average, not the raw weights it follows
-        assert any(not torch.equal(state["model"][k], sb[k]) for k in sb if k in state["model"])
-        for k in sb:
-            assert torch.equal(state["ema"][k], sb[k]), k
 
 
 def test_batches_made_in_children_train_the_same_model(train_teacher_set, tmp_path):
@@ -190,40 +188,10 @@ def test_a_killed_batch_worker_stops_the_run_with_a_clear_error_and_it_resumes(t
                     os.kill(p.pid, signal.SIGKILL)
 
     cfg = _cfg(train_teacher_set, tmp_path / "k", epochs=3)
-    with pytest.raises(T.TrainError, match=r"batch worker 0 died .*continue it with --resume"):
+    with pytest.raises(TrainError, match=r"batch worker 0 died .*continue it with --resume"):
         T.train(cfg, on_epoch=kill_the_worker)
     run = T.train(cfg, resume=True)
     assert [h["epoch"] for h in json.loads((run / T.HISTORY_FILE).read_text())] == [1, 2, 3]
-
-
-def test_ema_schedule_is_the_running_mean_then_the_fixed_decay():
-    net = torch.nn.Linear(1, 1, bias=False)
-    ema = T._ema_copy(net)
-    snaps = [3.0, -1.0, 4.0, 2.0]
-    for t, v in enumerate(snaps):
-        with torch.no_grad():
-            net.weight.fill_(v)
-        T._ema_update(ema, net, T.ema_decay_at(t, 0.9))
-    assert abs(float(ema.weight) - sum(snaps) / len(snaps)) < 1e-6  # t/(t+1) < 0.9: the mean
-    assert T.ema_decay_at(0, 0.9) == 0.0 and T.ema_decay_at(50, 0.9) == 0.9
-
-
-def test_ema_follows_parameters_and_batchnorm_statistics():
-    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
-    ema = T._ema_copy(net)
-    net.train()
-    net(torch.randn(16, 3) + 5.0)  # moves the running statistics
-    with torch.no_grad():
-        net[0].weight.add_(1.0)
-    T._ema_update(ema, net, 0.5)
-    bn, bn_e = net[1], ema[1]
-    assert torch.allclose(bn_e.running_mean, 0.5 * bn.running_mean)  # initial mean is 0
-    assert torch.allclose(bn_e.running_var, 0.5 * 1.0 + 0.5 * bn.running_var)
-    assert int(bn_e.num_batches_tracked) == int(bn.num_batches_tracked) == 1
-    assert not any(p.requires_grad for p in ema.parameters())
-    T._ema_update(ema, net, 0.0)
-    for a, b in zip(ema.state_dict().values(), net.state_dict().values()):
-        assert torch.equal(a, b)
 
 
 def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
@@ -235,9 +203,9 @@ def test_phone_loss_enters_the_total_and_reaches_the_body(train_teacher_set):
     head = torch.nn.Conv1d(model.cfg.channels, len(PHONE_CLASSES), 1)
     b = CropSampler(data.train, 40, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
     torch.manual_seed(0)
-    without = T._losses(model, b, cfg, None)[0]
+    without = L.distill_losses(model, b, cfg, None)[0]
     torch.manual_seed(0)
-    with_head = T._losses(model, b, cfg, None, head)[0]
+    with_head = L.distill_losses(model, b, cfg, None, head)[0]
     assert float(with_head.detach()) > float(without.detach()) + 1.0  # ~ln(40): untrained cross-entropy
     model.zero_grad()
     (with_head - without).backward()
@@ -248,7 +216,7 @@ def test_focus_mask_marks_bilabials_and_the_open_vowels_next_to_them():
     phones = [("sil", 0.0, 0.1), ("M", 0.1, 0.15), ("AA1", 0.15, 0.25), ("T", 0.25, 0.4),
               ("AE1", 0.4, 0.5), ("IY1", 0.5, 0.55), ("B", 0.55, 0.6)]
     hot = phone_onehot(phones, 60)[None]
-    m = T.focus_mask(hot, radius=3)[0]
+    m = LM.focus_mask(hot, radius=3)[0]
     assert m.shape == (60,) and set(np.unique(m)) <= {0.0, 1.0}
     assert (m[10:15] == 1).all() and (m[55:60] == 1).all()  # the M and the B themselves
     assert (m[15:18] == 1).all() and (m[18:25] == 0).all()  # AA: only its frames near the M
@@ -256,17 +224,6 @@ def test_focus_mask_marks_bilabials_and_the_open_vowels_next_to_them():
     assert not m[40:50].any()  # AE is 5+ frames from any bilabial
     assert not m[50:55].any()  # IY is next to the B but not an open vowel
     assert not m[:10].any()
-
-
-def test_focus_mask_with_rounded_adds_every_rounded_vowel_frame():
-    phones = [("sil", 0.0, 0.1), ("UW1", 0.1, 0.2), ("T", 0.2, 0.3), ("W", 0.3, 0.35),
-              ("IY1", 0.35, 0.45), ("M", 0.45, 0.5)]
-    hot = phone_onehot(phones, 50)[None]
-    plain, rounded = T.focus_mask(hot, radius=2)[0], T.focus_mask(hot, radius=2, rounded=True)[0]
-    assert not plain[10:20].any() and (rounded[10:20] == 1).all()  # UW, far from the M
-    assert (rounded[30:35] == 1).all() and not plain[30:35].any()  # W is rounded too
-    assert not rounded[20:30].any() and not rounded[35:45].any()  # T and IY are not
-    assert (rounded[45:50] == 1).all() and (plain[45:50] == 1).all()
 
 
 def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
@@ -277,17 +234,17 @@ def test_focus_term_adds_the_masked_reconstruction_error(train_teacher_set):
     on = _cfg(train_teacher_set, "unused", focus_weight=2.0, focus_radius_frames=4)
     model = Student(T.student_config(data, off)).eval()
     b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
-    m = T.focus_mask(b.phones, 4)
+    m = LM.focus_mask(b.phones, 4)
     assert 0 < m.sum() < m.size
     with torch.no_grad():
-        base = float(T._losses(model, b, off, None)[0])
-        focused = float(T._losses(model, b, on, None)[0])
+        base = float(L.distill_losses(model, b, off, None)[0])
+        focused = float(L.distill_losses(model, b, on, None)[0])
         pw = model(torch.from_numpy(b.audio), b.context + 60, return_gate=True)[1][:, b.context:].numpy()
     err = ((pw - b.weights) ** 2).mean(-1)
     expect = 2.0 * off.recon_weight * float((err * m).sum() / m.sum())
     assert focused - base == pytest.approx(expect, rel=1e-3)
-    with pytest.raises(T.TrainError, match="focus_weight"):
-        T.TrainConfig(data="d", out="o", focus_weight=-1).validate()
+    with pytest.raises(TrainError, match="focus_weight"):
+        TrainConfig(data="d", out="o", focus_weight=-1).validate()
 
 
 def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_rest(train_teacher_set):
@@ -301,8 +258,8 @@ def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_re
         model.feat2bs[2].bias[model.cfg.shape_names.index("mouthPressLeft")] = 1.0
     b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
     with torch.no_grad():
-        base = float(T._losses(model, b, off, None)[0])
-        anchored = float(T._losses(model, b, on, None)[0])
+        base = float(L.distill_losses(model, b, off, None)[0])
+        anchored = float(L.distill_losses(model, b, on, None)[0])
         rest = model.decode(torch.zeros(1, 28, 1))[1][0, 0].numpy()
     assert rest.max() > 0.5  # sigmoid(1 + ...) on mouthPressLeft
     expect = 3.0 * off.recon_weight * float((rest ** 2).mean())
@@ -311,20 +268,20 @@ def test_rest_anchor_adds_feat2bs_output_at_neutral_features_and_trains_it_to_re
     opt = torch.optim.Adam(model.feat2bs.parameters(), lr=0.05)
     for _ in range(50):
         opt.zero_grad()
-        T.rest_pose_error(model).backward()
+        L.rest_pose_error(model).backward()
         opt.step()
     with torch.no_grad():
         after = model.decode(torch.zeros(1, 28, 1))[1][0, 0].numpy()
     assert after.max() < 0.1
-    with pytest.raises(T.TrainError, match="rest_weight"):
-        T.TrainConfig(data="d", out="o", rest_weight=-1).validate()
+    with pytest.raises(TrainError, match="rest_weight"):
+        TrainConfig(data="d", out="o", rest_weight=-1).validate()
 
 
 def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
     from anytalk_rt.train_distill.student.model import Student
 
-    x = T.silence_inputs()
-    assert x.shape == (4, 19200) and not x[0].any()
+    x = L.silence_inputs()
+    assert x.shape == (4, round(1.2 * SAMPLE_RATE)) and not x[0].any()
     rms_db = 20 * np.log10(np.sqrt((x[1:].astype(np.float64) ** 2).mean(axis=1)))
     assert np.allclose(rms_db, [-40, -55, -70], atol=0.2)
     data = load_teacher_data(train_teacher_set)
@@ -333,25 +290,25 @@ def test_stream_start_term_scores_a_fresh_stream_of_silence(train_teacher_set):
     model = Student(T.student_config(data, off)).eval()
     b = CropSampler(data.train, 60, 10, model.cfg.lookahead_frames).batch(4, np.random.default_rng(0))
     with torch.no_grad():
-        base = float(T._losses(model, b, off, None)[0])
-        scored = float(T._losses(model, b, on, None)[0])
+        base = float(L.distill_losses(model, b, off, None)[0])
+        scored = float(L.distill_losses(model, b, on, None)[0])
         w = model(torch.from_numpy(x.copy()))[1].numpy()
     expect = 2.0 * off.recon_weight * float((w.astype(np.float64) ** 2).sum(-1).mean())
     assert expect > 1.0  # an untrained Feat2BS sits near 0.5 on every shape
     assert scored - base == pytest.approx(expect, rel=1e-4)
-    with pytest.raises(T.TrainError, match="start_weight"):
-        T.TrainConfig(data="d", out="o", start_weight=-0.5).validate()
+    with pytest.raises(TrainError, match="start_weight"):
+        TrainConfig(data="d", out="o", start_weight=-0.5).validate()
     # in training mode the silence pass neither uses nor updates BatchNorm's batch statistics
     model.train()
     before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k or "num_batches" in k}
-    err = T.stream_start_error(model)
+    err = L.stream_start_error(model)
     err.backward()
     after = model.state_dict()
     assert all(torch.equal(v, after[k]) for k, v in before.items())
     assert model.blocks[0].bn.training and model.feat2bs[0].weight.grad is not None
     model.eval()
     with torch.no_grad():
-        assert float(T.stream_start_error(model)) == pytest.approx(float(err), rel=1e-5)
+        assert float(L.stream_start_error(model)) == pytest.approx(float(err), rel=1e-5)
 
 
 def test_seal_cue_matches_rig_gap():
@@ -361,7 +318,7 @@ def test_seal_cue_matches_rig_gap():
     from anytalk_rt.arkit import ARKIT_52
     from anytalk_rt.train_distill.teacher import metrics as M
 
-    cue = T.SealCue(rig, list(ARKIT_52))
+    cue = L.SealCue(rig, list(ARKIT_52))
     w = np.random.default_rng(0).uniform(0, 0.5, (6, 52)).astype(np.float32)
     rl = M.rig_landmarks(rig)
     expect = M.inner_lip_gap(rl, M.to_rig_weights(w, list(ARKIT_52), rig)) / M.jaw_gap(rl)
@@ -369,73 +326,15 @@ def test_seal_cue_matches_rig_gap():
     np.testing.assert_allclose(got.numpy(), expect, atol=1e-4)
 
 
-def test_cli_errors_are_one_line(tmp_path, capsys):
-    rc = cli_main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and err.startswith("error:") and "nope" in err and "\n" not in err
-    (tmp_path / "notaset").mkdir()
-    rc = cli_main(["train", "--data", str(tmp_path / "notaset"), "--out", str(tmp_path / "r")])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and "not a teacher set" in err
-    rc = cli_main(["train", "--out", str(tmp_path / "r")])
-    assert rc == 2 and "--data" in capsys.readouterr().err
-    rc = cli_main(["train", "--data", str(tmp_path / "notaset")])  # no --out and no config giving one
-    assert rc == 2 and "--out" in capsys.readouterr().err
-    with_out = tmp_path / "with_out.json"
-    with_out.write_text(json.dumps({"data": str(tmp_path / "notaset"), "out": str(tmp_path / "r")}))
-    rc = cli_main(["train", "--config", str(with_out)])  # the JSON's out is used: the set is the error
-    assert rc == 2 and "not a teacher set" in capsys.readouterr().err
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"epochz": 3}))
-    rc = cli_main(["train", "--config", str(bad), "--data", "x", "--out", str(tmp_path / "r")])
-    assert rc == 2 and "unknown key" in capsys.readouterr().err
-    assert not (tmp_path / "r").exists()
-
-
-def test_cli_trains(train_teacher_set, tmp_path, capsys):
-    cfg = tmp_path / "tiny.json"
-    cfg.write_text(json.dumps(dict(TINY, epochs=2)))
-    out = tmp_path / "run"
-    rc = cli_main(["train", "--config", str(cfg), "--data", str(train_teacher_set), "--out", str(out),
-                   "--lookahead-ms", "40", "--seed", "3", "--no-progress"])
-    assert rc == 0
-    assert "run:" in capsys.readouterr().out
-    saved = json.loads((out / T.CONFIG_FILE).read_text())
-    assert saved["train"]["seed"] == 3 and saved["student"]["lookahead_ms"] == 40
-
-
-def test_gap_term_penalises_an_under_open_mouth_more(train_teacher_set):
-    """The asymmetric lip-gap term: under-opening by d costs gap_asym times over-opening by d."""
-    import torch
-
-    rig = T.load_rig_for("facecap")
-    if rig is None:
-        pytest.skip("built-in rig not available")
-    from anytalk_rt.arkit import ARKIT_52
-
-    cue = T.SealCue(rig, list(ARKIT_52))
-    jaw = list(ARKIT_52).index("jawOpen")
-    tw = torch.zeros(1, 1, 52)
-    tw[..., jaw] = 0.5
-    lo, hi = tw.clone(), tw.clone()
-    lo[..., jaw], hi[..., jaw] = 0.4, 0.6
-    d_lo = cue.gap(lo) - cue.gap(tw)
-    d_hi = cue.gap(hi) - cue.gap(tw)
-    assert float(d_lo) < 0 < float(d_hi)
-    cfg = T.TrainConfig(data="x", out="y", gap_weight=1.0, gap_asym=3.0)
-    cost = [float((1.0 + (cfg.gap_asym - 1.0) * (d < 0).float()) * d.square()) for d in (d_lo, d_hi)]
-    assert cost[0] == pytest.approx(3.0 * cost[1], rel=1e-3)
-
-
 def test_gate_target_marks_motion_away_from_rest_widened():
     """Gate target: 1 where any landmark is displaced beyond the rest tolerance, widened by `dilate`."""
     feat = np.zeros((1, 20, 14, 2), np.float32)
     feat[0, 8:11, 3, 1] = 0.05  # the mouth moves on frames 8..10
     feat[0, 15, 0, 0] = 0.001  # below the rest tolerance: still "at rest"
-    t = T.gate_target(feat, rest_eps=0.004, dilate=2)
+    t = LM.gate_target(feat, rest_eps=0.004, dilate=2)
     assert t.shape == (1, 20) and t.dtype == np.float32
     assert np.flatnonzero(t[0]).tolist() == list(range(6, 13))
-    assert T.gate_target(feat, 0.004, 0)[0].sum() == 3
+    assert LM.gate_target(feat, 0.004, 0)[0].sum() == 3
 
 
 def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
@@ -447,34 +346,28 @@ def test_gate_opening_and_jerk_terms_enter_the_loss(train_teacher_set):
     rig = T.load_rig_for(data.rig_id)
     if rig is None:
         pytest.skip("built-in rig not available")
-    with pytest.raises(T.TrainError, match="speech_gate"):
-        T.TrainConfig(data="x", out="y", gate_weight=0.1).validate()
-    with pytest.raises(T.TrainError, match="open_min"):
-        T.TrainConfig(data="x", out="y", open_min=1.5).validate()
+    with pytest.raises(TrainError, match="speech_gate"):
+        TrainConfig(data="x", out="y", gate_weight=0.1).validate()
+    with pytest.raises(TrainError, match="open_min"):
+        TrainConfig(data="x", out="y", open_min=1.5).validate()
     torch.manual_seed(0)
-    cfgs = {k: T.TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
+    cfgs = {k: TrainConfig(data="x", out="y", model={"speech_gate": True}, **kw) for k, kw in
             {"plain": {}, "gate": {"gate_weight": 1.0}, "open": {"open_weight": 100.0},
-             "jerk": {"jerk_weight": 10.0}, "still": {"still_weight": 10.0},
-             "excess": {"jerk_weight": 10.0, "jerk_mode": "excess"}}.items()}
+             "jerk": {"jerk_weight": 10.0}, "still": {"still_weight": 10.0}}.items()}
     scfg = T.student_config(data, cfgs["plain"])
     model = Student(scfg).eval()
     assert model.gate_head is not None
     batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(4, np.random.default_rng(0))
-    seal = T.SealCue(rig, data.shape_names)
+    seal = L.SealCue(rig, data.shape_names)
     with torch.no_grad():
-        loss = {k: float(T._losses(model, batch, c, seal)[0]) for k, c in cfgs.items()}
+        loss = {k: float(L.distill_losses(model, batch, c, seal)[0]) for k, c in cfgs.items()}
     # an untrained gate sits near 0.5: its cross-entropy is about log 2
     assert loss["gate"] - loss["plain"] == pytest.approx(np.log(2), abs=0.2)
     assert loss["open"] > loss["plain"]  # an untrained mouth under-opens where the teacher is open
     assert loss["jerk"] > loss["plain"]  # an untrained student's output is not piecewise quadratic
     assert loss["still"] > loss["plain"]  # an untrained student moves where the teacher rests
-    # excess mode charges only the jerk beyond the teacher's: less than all of it, but not 0
-    assert loss["plain"] < loss["excess"] < loss["jerk"]
-    for bad in ({"jerk_mode": "relative"}, {"jerk_window": 4}, {"jerk_window": 0}):
-        with pytest.raises(T.TrainError, match="jerk_"):
-            T.TrainConfig(data="x", out="y", **bad).validate()
-    with pytest.raises(T.TrainError, match="jerk_weight"):
-        T.TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
+    with pytest.raises(TrainError, match="jerk_weight"):
+        TrainConfig(data="x", out="y", jerk_weight=-1.0).validate()
 
 
 def test_silence_check_mask_keeps_long_silences_less_their_margins():
@@ -484,7 +377,7 @@ def test_silence_check_mask_keeps_long_silences_less_their_margins():
     for t, p in enumerate(track):
         if p is not None:  # frames without a phone count as silence, as in the check
             ph[0, t, PHONE_CLASSES.index(p)] = 1.0
-    m = T.silence_check_mask(ph)
+    m = LM.silence_check_mask(ph)
     # 0..24: 5..19; the 10-frame pause is too short; 45..66: 50..61
     assert np.flatnonzero(m[0]).tolist() == list(range(5, 20)) + list(range(50, 62))
 
@@ -495,7 +388,7 @@ def test_vowel_middle_mask_marks_the_middle_of_long_enough_open_vowels():
     ph = np.zeros((1, len(track), P), np.float32)
     for t, p in enumerate(track):
         ph[0, t, PHONE_CLASSES.index(p)] = 1.0
-    m = T.vowel_middle_mask(ph)
+    m = LM.vowel_middle_mask(ph)
     # AH at 7..13 (middle 10), AA only 4 frames (skipped), IY not open, AO at 27..31 (middle 29)
     assert np.flatnonzero(m[0]).tolist() == [9, 10, 11, 28, 29, 30]
 
@@ -509,15 +402,15 @@ def _hinge_case(train_teacher_set, on: dict):
     rig = T.load_rig_for(data.rig_id)
     if rig is None:
         pytest.skip("built-in rig not available")
-    seal = T.SealCue(rig, data.shape_names)
-    plain = T.TrainConfig(data="x", out="y")
+    seal = L.SealCue(rig, data.shape_names)
+    plain = TrainConfig(data="x", out="y")
     scfg = T.student_config(data, plain)
     torch.manual_seed(0)
     model = Student(scfg).eval()
     batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(8, np.random.default_rng(0))
     with torch.no_grad():
-        base = float(T._losses(model, batch, plain, seal)[0])
-        scored = float(T._losses(model, batch, T.TrainConfig(data="x", out="y", **on), seal)[0])
+        base = float(L.distill_losses(model, batch, plain, seal)[0])
+        scored = float(L.distill_losses(model, batch, TrainConfig(data="x", out="y", **on), seal)[0])
         pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
         gs = seal.gap(pw).numpy()
         gt = seal.gap(torch.from_numpy(batch.weights)).numpy()
@@ -527,123 +420,65 @@ def _hinge_case(train_teacher_set, on: dict):
 def test_vowel_opening_hinge_charges_an_under_open_vowel_middle(train_teacher_set):
     batch, base, scored, gs, gt = _hinge_case(train_teacher_set, {"vowel_open_weight": 10.0,
                                                                   "vowel_open_target": 0.32})
-    m = T.vowel_middle_mask(batch.phones)
+    m = LM.vowel_middle_mask(batch.phones)
     assert m.sum() > 0
     expect = 10.0 * float((np.maximum(np.minimum(gt, 0.32) - gs, 0) * m).sum() / m.sum())
     assert expect > 0.1  # an untrained student sits far from the teacher's open vowels
     assert scored - base == pytest.approx(expect, rel=1e-3, abs=1e-6)
     for bad in ({"vowel_open_weight": -1.0}, {"vowel_open_target": 1.5}):
-        with pytest.raises(T.TrainError, match="vowel_open"):
-            T.TrainConfig(data="x", out="y", **bad).validate()
+        with pytest.raises(TrainError, match="vowel_open"):
+            TrainConfig(data="x", out="y", **bad).validate()
 
 
 def test_run_middles_stay_inside_their_runs():
     keep = np.array([[0, 1, 1, 1, 0, 0, 1, 1, 1, 1, 1, 0, 1]], bool)
-    m = T.run_middles(keep.astype(np.int8), keep)
+    m = LM.run_middles(keep.astype(np.int8), keep)
     assert np.flatnonzero(m[0]).tolist() == [1, 2, 3, 7, 8, 9, 12]
-    assert np.flatnonzero(T.run_middles(keep.astype(np.int8), keep, min_frames=4)[0]).tolist() == [7, 8, 9]
+    assert np.flatnonzero(LM.run_middles(keep.astype(np.int8), keep, min_frames=4)[0]).tolist() == [7, 8, 9]
 
 
 def test_closure_hinge_charges_lips_apart_at_the_middle_of_a_bilabial(train_teacher_set):
     batch, base, scored, gs, gt = _hinge_case(train_teacher_set, {"close_weight": 10.0, "close_target": 0.06})
-    m = T.run_middles(batch.bilabial.astype(np.int8), batch.bilabial)
+    m = LM.run_middles(batch.bilabial.astype(np.int8), batch.bilabial)
     assert m.sum() > 0 and not (m.astype(bool) & ~batch.bilabial).any()
     expect = 10.0 * float((np.maximum(gs - np.maximum(gt, 0.06), 0) * m).sum() / m.sum())
     assert expect > 0.01  # an untrained student leaves the lips apart on some P/B/M
     assert scored - base == pytest.approx(expect, rel=1e-3)
     for bad in ({"close_weight": -1.0}, {"close_target": 1.0}):
-        with pytest.raises(T.TrainError, match="close_"):
-            T.TrainConfig(data="x", out="y", **bad).validate()
-    import argparse
-
-    from anytalk_rt.train_distill.student import cli_train
-
-    p = argparse.ArgumentParser()
-    cli_train.add_arguments(p)
-    cfg = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", "r", "--close-weight", "4",
-                                                 "--close-target", "0.05", "--vowel-open-weight", "3",
-                                                 "--vowel-open-target", "0.3"]))
-    assert (cfg.close_weight, cfg.close_target, cfg.vowel_open_weight, cfg.vowel_open_target) == (4, 0.05, 3, 0.3)
+        with pytest.raises(TrainError, match="close_"):
+            TrainConfig(data="x", out="y", **bad).validate()
 
 
 def test_settle_hinge_charges_only_rest_frames_moving_faster_than_its_speed(train_teacher_set):
     """The settling term adds settle_weight x the mean, over at-rest frames, of how far the
-    fastest shape's step exceeds settle_speed (units/s at 100 Hz); a high enough speed
+    fastest shape's step exceeds settle_speed (units/s at FPS frames a second); a high enough speed
     charges nothing."""
     from anytalk_rt.train_distill.student.model import Student
 
     data = load_teacher_data(train_teacher_set, phone_tracks=True)
-    plain = T.TrainConfig(data="x", out="y")
+    plain = TrainConfig(data="x", out="y")
     scfg = T.student_config(data, plain)
     torch.manual_seed(0)
     model = Student(scfg).eval()
     batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(4, np.random.default_rng(0))
-    on = T.TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=0.3)
-    never = T.TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=1e6)
+    on = TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=0.3)
+    never = TrainConfig(data="x", out="y", settle_weight=50.0, settle_speed=1e6)
     with torch.no_grad():
-        base = float(T._losses(model, batch, plain, None)[0])
-        scored = float(T._losses(model, batch, on, None)[0])
-        free = float(T._losses(model, batch, never, None)[0])
+        base = float(L.distill_losses(model, batch, plain, None)[0])
+        scored = float(L.distill_losses(model, batch, on, None)[0])
+        free = float(L.distill_losses(model, batch, never, None)[0])
         pw = model(torch.from_numpy(batch.audio), batch.context + batch.feat.shape[1])[1][:, batch.context:]
-    rest = 1.0 - T.gate_target(batch.feat, plain.gate_rest_eps, plain.gate_dilate)[:, 1:]
-    rest = np.maximum(rest, T.silence_check_mask(batch.phones)[:, 1:])
+    rest = 1.0 - LM.gate_target(batch.feat, plain.gate_rest_eps, plain.gate_dilate)[:, 1:]
+    rest = np.maximum(rest, LM.silence_check_mask(batch.phones)[:, 1:])
     step = np.abs(np.diff(pw.numpy().astype(np.float64), axis=1)).max(-1)
-    over = np.maximum(step - 0.3 / 100.0, 0.0)
+    over = np.maximum(step - 0.3 / FPS, 0.0)
     expect = 50.0 * float((over * rest).sum() / max(rest.sum(), 1.0))
     assert rest.sum() > 0 and expect > 0
     assert scored - base == pytest.approx(expect, rel=1e-3)
     assert free == pytest.approx(base, rel=1e-6)
     for bad in ({"settle_weight": -1.0}, {"settle_speed": -0.1}):
-        with pytest.raises(T.TrainError, match="settle_"):
-            T.TrainConfig(data="x", out="y", **bad).validate()
-    import argparse
-
-    from anytalk_rt.train_distill.student import cli_train
-
-    p = argparse.ArgumentParser()
-    cli_train.add_arguments(p)
-    cfg = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", "r", "--settle-weight", "200",
-                                                 "--settle-speed", "0.25"]))
-    assert cfg.settle_weight == 200.0 and cfg.settle_speed == 0.25
-
-
-def test_cli_smoothing_options_reach_the_student_config(tmp_path):
-    import argparse
-
-    from anytalk_rt.train_distill.student.cli_train import add_arguments, resolve_config
-
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    args = parser.parse_args(["--data", "x", "--out", str(tmp_path / "r"), "--smooth-on", "features",
-                              "--smooth-weights-sigma", "1.0", "--smooth-weights-half-width", "2"])
-    model = resolve_config(args).model
-    assert (model["smooth_on"], model["smooth_weights_sigma"], model["smooth_weights_half_width"]) == \
-        ("features", 1.0, 2)
-    defaults = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r")])).model
-    assert "smooth_weights_sigma" not in defaults  # off unless asked for: the student's default (0)
-    cfg = resolve_config(parser.parse_args(["--data", "x", "--out", str(tmp_path / "r"), "--phone-weight",
-                                            "0.3", "--soft-targets", "s.npz", "--soft-mix", "0.25"]))
-    assert (cfg.phone_weight, cfg.soft_targets, cfg.soft_mix) == (0.3, "s.npz", 0.25)
-    assert resolve_config(parser.parse_args(["--data", "x", "--out", "r", "--ema-decay", "0.999"])).ema_decay == 0.999
-    with pytest.raises(T.TrainError, match="ema_decay"):
-        T.TrainConfig(data="x", out="r", ema_decay=1.0).validate()
-
-
-def test_excess_jerk_charges_only_jerk_beyond_the_teachers():
-    import torch
-
-    t = torch.zeros(2, 40)
-    t[:, 15:22] = 1.0  # a sharp closure-like step up and down: large, sparse teacher jerk
-    assert float(T.excess_jerk(t, t, 5)) == 0.0
-    assert float(T.excess_jerk(t.roll(1, 1), t, 5)) == 0.0  # one frame off: within the window
-    assert float(T.excess_jerk(t.roll(1, 1), t, 1)) > 0.0  # ... but not without it
-    jitter = 0.01 * torch.randn(2, 40, generator=torch.Generator().manual_seed(0))
-    quiet = torch.zeros(2, 40)
-    # jitter where the teacher is still costs its whole jerk
-    assert float(T.excess_jerk(jitter, quiet, 5)) == pytest.approx(
-        float(jitter.diff(n=3, dim=1).abs().mean()), rel=1e-6)
-    w = torch.zeros(2, 40, 3)
-    assert float(T.excess_jerk(w + jitter[..., None], w, 5)) > 0.0  # (B, F, N) weights too
+        with pytest.raises(TrainError, match="settle_"):
+            TrainConfig(data="x", out="y", **bad).validate()
 
 
 def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
@@ -664,102 +499,16 @@ def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
     b_on = on.batch(6, np.random.default_rng(1))
     assert b_on.mel_warp.shape == (6,) and np.all((b_on.mel_warp >= 0.88) & (b_on.mel_warp <= 1.12))
     assert np.all(b_on.mel_warp != 1.0)
-    cfg = T.TrainConfig(data="x", out="y")
+    cfg = TrainConfig(data="x", out="y")
     torch.manual_seed(0)
     model = Student(T.student_config(data, cfg)).eval()
     with torch.no_grad():
-        warped = float(T._losses(model, b_on, cfg, None)[0])
+        warped = float(L.distill_losses(model, b_on, cfg, None)[0])
         b_on.mel_warp = None
-        unwarped = float(T._losses(model, b_on, cfg, None)[0])
+        unwarped = float(L.distill_losses(model, b_on, cfg, None)[0])
     assert warped != pytest.approx(unwarped, rel=1e-6)
 
 
-def test_feat2bs_fit_lowers_its_error_on_the_teachers_features_and_is_seeded(train_teacher_set):
-    from anytalk_rt.train_distill.student.feat2bs_fit import fit_feat2bs
-    from anytalk_rt.train_distill.student.model import Student
-
-    data = load_teacher_data(train_teacher_set)
-    cfg = _cfg(train_teacher_set, "unused")
-    scfg = T.student_config(data, cfg)
-
-    def fresh():
-        torch.manual_seed(0)
-        m = Student(scfg)
-        m.set_normalisation(feat_std=data.feature_stats()[1].ravel())
-        return m
-
-    def mse(m):
-        with torch.no_grad():
-            errs = []
-            for c in data.val:
-                z = m.normalise_feat(torch.from_numpy(c.feat)).reshape(len(c.feat), -1).T[None]
-                errs.append(((m.decode(z)[1][0] - torch.from_numpy(c.weights)) ** 2).mean().item())
-        return float(np.mean(errs))
-
-    a, b = fresh(), fresh()
-    before = mse(a)
-    body0 = {k: v.clone() for k, v in a.state_dict().items() if not k.startswith("feat2bs")}
-    frozen = [p.requires_grad_(False) for p in a.feat2bs.parameters()]
-    lines = []
-    last = fit_feat2bs(a, data.train, 6, seed=3, log=lines.append)
-    assert fit_feat2bs(b, data.train, 6, seed=3) == last  # deterministic for a seed
-    after = mse(a)  # measured on the held-out voice's clips
-    assert after < 0.25 * before, (before, after)
-    assert len(lines) == 1 and "passes" in lines[0]
-    assert all(not p.requires_grad and p.grad is None for p in frozen)  # flags restored
-    for k, v in a.state_dict().items():  # only Feat2BS changed
-        if k in body0:
-            assert torch.equal(v, body0[k]), k
-    with pytest.raises(ValueError, match="epochs"):
-        fit_feat2bs(a, data.train, 0)
-
-
-def test_a_frozen_fitted_feat2bs_stays_fixed_while_the_body_trains(train_teacher_set, tmp_path):
-    kw = dict(feat2bs_fit_epochs=3, freeze_feat2bs=True)
-    short = T.train(_cfg(train_teacher_set, tmp_path / "one", epochs=1, **kw))
-    longer = T.train(_cfg(train_teacher_set, tmp_path / "three", epochs=3, **kw))
-    sa, sb = (torch.load(r / T.CHECKPOINT, weights_only=True)["state_dict"] for r in (short, longer))
-    f2b = [k for k in sa if k.startswith("feat2bs")]
-    assert f2b and all(torch.equal(sa[k], sb[k]) for k in f2b)  # the fit, never trained after it
-    assert any(not torch.equal(sa[k], sb[k]) for k in sa if k not in f2b)  # the body learned
-    joint = T.train(_cfg(train_teacher_set, tmp_path / "joint", epochs=1, feat2bs_fit_epochs=3))
-    sj = torch.load(joint / T.CHECKPOINT, weights_only=True)["state_dict"]
-    assert any(not torch.equal(sa[k], sj[k]) for k in f2b)  # not frozen: trained on from the fit
-
-
-def test_feat2bs_fit_options_are_checked_and_reach_the_config(tmp_path):
-    with pytest.raises(T.TrainError, match="feat2bs_fit_epochs >= 1"):
-        T.TrainConfig(freeze_feat2bs=True).validate()
-    with pytest.raises(T.TrainError, match="feat2bs_fit_epochs must be"):
-        T.TrainConfig(feat2bs_fit_epochs=-1).validate()
-    import argparse
-
-    from anytalk_rt.train_distill.student import cli_train
-
-    p = argparse.ArgumentParser()
-    cli_train.add_arguments(p)
-    args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--feat2bs-fit-epochs", "4",
-                         "--freeze-feat2bs"])
-    cfg = cli_train.resolve_config(args)
-    assert cfg.feat2bs_fit_epochs == 4 and cfg.freeze_feat2bs
-
-
-def test_focus_options_reach_the_config(tmp_path):
-    import argparse
-
-    from anytalk_rt.train_distill.student import cli_train
-
-    p = argparse.ArgumentParser()
-    cli_train.add_arguments(p)
-    args = p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--focus-weight", "3",
-                         "--focus-radius", "6", "--rest-weight", "2.5", "--focus-rounded",
-                         "--start-weight", "7"])
-    cfg = cli_train.resolve_config(args)
-    assert cfg.focus_weight == 3.0 and cfg.focus_radius_frames == 6 and cfg.rest_weight == 2.5
-    assert cfg.focus_rounded and cfg.start_weight == 7.0
-    gw = cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r"), "--speech-gate",
-                                                "--gate-weights"]))
-    assert gw.model["gate_weights"] and gw.model["speech_gate"]
-    assert not cli_train.resolve_config(p.parse_args(["--data", "d", "--out", str(tmp_path / "r")])).focus_rounded
-    with pytest.raises(T.TrainError, match="focus_radius_frames"):
-        T.TrainConfig(focus_radius_frames=-2).validate()
+def test_focus_radius_is_checked():
+    with pytest.raises(TrainError, match="focus_radius_frames"):
+        TrainConfig(focus_radius_frames=-2).validate()

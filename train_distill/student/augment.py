@@ -47,9 +47,7 @@ from scipy import signal
 
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.config import check_config_keys, config_to_dict
-
-SR = 16000
-HOP = 160
+from anytalk_rt.timebase import HOP, SAMPLE_RATE
 
 
 class AugmentConfigError(AnyTalkError):
@@ -155,7 +153,7 @@ def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
         out = white
     else:
         spec = np.fft.rfft(white)
-        f = np.fft.rfftfreq(n, 1.0 / SR)
+        f = np.fft.rfftfreq(n, 1.0 / SAMPLE_RATE)
         f[0] = f[1] if n > 1 else 1.0
         f = np.maximum(f, 20.0)  # no runaway DC drift
         spec = spec / (np.sqrt(f) if kind == "pink" else f)
@@ -175,7 +173,7 @@ def add_noise(x: np.ndarray, noise: np.ndarray, snr_db: float, ref_rms: float | 
 
 
 # ------------------------------------------------------------------------------- EQ
-def biquad(kind: str, f0: float, q: float = 0.7071, gain_db: float = 0.0, sr: int = SR
+def biquad(kind: str, f0: float, q: float = 0.7071, gain_db: float = 0.0, sr: int = SAMPLE_RATE
            ) -> tuple[np.ndarray, np.ndarray]:
     """RBJ audio-EQ-cookbook biquad ``(b, a)`` for ``lowpass``, ``highpass`` or ``peaking``."""
     w0 = 2.0 * np.pi * min(f0, 0.49 * sr) / sr
@@ -200,7 +198,7 @@ def apply_filter(x: np.ndarray, ba: tuple[np.ndarray, np.ndarray]) -> np.ndarray
     return signal.lfilter(ba[0], ba[1], x).astype(np.float32)
 
 
-_TELEPHONE_SOS = signal.butter(4, [300.0, 3400.0], btype="bandpass", fs=SR, output="sos")
+_TELEPHONE_SOS = signal.butter(4, [300.0, 3400.0], btype="bandpass", fs=SAMPLE_RATE, output="sos")
 
 
 def telephone_band(x: np.ndarray) -> np.ndarray:
@@ -221,7 +219,7 @@ def random_eq(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- reverb
-def synth_rir(rt60: float, rng: np.random.Generator, drr_db: float = 3.0, sr: int = SR) -> np.ndarray:
+def synth_rir(rt60: float, rng: np.random.Generator, drr_db: float = 3.0, sr: int = SAMPLE_RATE) -> np.ndarray:
     """Synthetic room impulse response: direct path, 1-15 ms pre-delay, decaying noise tail.
 
     The tail's energy falls 60 dB in ``rt60`` seconds; its total energy relative to the
@@ -246,7 +244,7 @@ def reverb(x: np.ndarray, rir: np.ndarray) -> np.ndarray:
     return y.astype(np.float32)
 
 
-def energy_decay_time(x: np.ndarray, after: int, drop_db: float = 30.0, sr: int = SR) -> float:
+def energy_decay_time(x: np.ndarray, after: int, drop_db: float = 30.0, sr: int = SAMPLE_RATE) -> float:
     """Seconds after sample ``after`` until the remaining energy falls by ``drop_db`` (Schroeder)."""
     tail = np.square(x[after:].astype(np.float64))
     edc = np.cumsum(tail[::-1])[::-1]
@@ -330,7 +328,7 @@ def breath(n: int, rng: np.random.Generator) -> np.ndarray:
     noise = rng.standard_normal(n)
     fc = float(rng.uniform(400, 2500))
     lo, hi = fc / 2.0, min(fc * 2.0, 7000.0)
-    sos = signal.butter(2, [lo, hi], btype="bandpass", fs=SR, output="sos")
+    sos = signal.butter(2, [lo, hi], btype="bandpass", fs=SAMPLE_RATE, output="sos")
     y = signal.sosfilt(sos, noise)
     env = np.sin(np.pi * np.arange(n) / max(n - 1, 1)) ** 2
     y = y * env
@@ -341,7 +339,7 @@ def breath(n: int, rng: np.random.Generator) -> np.ndarray:
 def click(n: int, rng: np.random.Generator) -> np.ndarray:
     """A mouse/keyboard/lip-smack-like click: a few ms of decaying noise, rest zero."""
     y = np.zeros(n, np.float32)
-    k = min(n, int(rng.uniform(0.002, 0.012) * SR))
+    k = min(n, int(rng.uniform(0.002, 0.012) * SAMPLE_RATE))
     y[:k] = rng.standard_normal(k) * np.exp(-np.arange(k) / (k / 4.0 + 1.0))
     r = rms(y[:k])
     return y / r if r > 0 else y
@@ -458,7 +456,7 @@ class Augmenter:
             -rng.uniform(*self.cfg.nonspeech_range_db) / 20)
         x = room.astype(np.float32)
         for _ in range(int(rng.integers(1, 4))):
-            k = int(rng.uniform(0.05, 0.6) * SR)
+            k = int(rng.uniform(0.05, 0.6) * SAMPLE_RATE)
             k = min(k, n)
             s = int(rng.integers(0, n - k + 1))
             x[s:s + k] += _event(k, rng) * np.float32(level * 10 ** (-rng.uniform(0, 20) / 20))

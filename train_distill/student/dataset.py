@@ -20,7 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
-from anytalk_rt.train_distill.student.augment import HOP, SR, Augmenter, speed_crop
+from anytalk_rt.timebase import FPS, HOP, SAMPLE_RATE
+from anytalk_rt.train_distill.student.augment import Augmenter, speed_crop
 from anytalk_rt.train_distill.teacher.store import Clip, DatasetError, Phone, TeacherSet
 
 #: Phones whose frames get the closure (sealing) cue.
@@ -70,7 +71,7 @@ class TeacherData:
 
     def train_seconds(self) -> float:
         """Total training audio, seconds."""
-        return sum(c.audio.size for c in self.train) / SR
+        return sum(c.audio.size for c in self.train) / SAMPLE_RATE
 
     def feature_stats(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-coordinate mean and std (14,2) of the training features (std floored at 1e-3)."""
@@ -80,7 +81,7 @@ class TeacherData:
         return mean.reshape(14, 2).astype(np.float32), std.reshape(14, 2).astype(np.float32)
 
 
-def bilabial_mask(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) -> np.ndarray:
+def bilabial_mask(phones: Sequence[Phone], n_frames: int, fps: float = float(FPS)) -> np.ndarray:
     """(F,) bool, True for frames whose time lies inside a P/B/M segment."""
     t = np.arange(n_frames) / fps
     out = np.zeros(n_frames, bool)
@@ -90,7 +91,7 @@ def bilabial_mask(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) ->
     return out
 
 
-def phone_onehot(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) -> np.ndarray:
+def phone_onehot(phones: Sequence[Phone], n_frames: int, fps: float = float(FPS)) -> np.ndarray:
     """(F, len(PHONE_CLASSES)) float32: row ``i`` one-hot for the phone at ``t = i / fps``
     (stress digits dropped; silence, unknown labels and frames outside every phone: ``sil``)."""
     out = np.zeros((n_frames, len(PHONE_CLASSES)), np.float32)
@@ -106,9 +107,9 @@ def phone_onehot(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) -> 
 
 
 def _clip_data(c: Clip, audio_dtype: str, phone_tracks: bool = False) -> ClipData:
-    if c.sample_rate != SR or abs(c.fps - 100.0) > 1e-9:
+    if c.sample_rate != SAMPLE_RATE or abs(c.fps - FPS) > 1e-9:
         raise DatasetError(f"clip {c.clip_id}: {c.sample_rate} Hz / {c.fps} fps; training needs "
-                           f"{SR} Hz audio and 100 fps targets (rebuild the set)")
+                           f"{SAMPLE_RATE} Hz audio and {FPS} fps targets (rebuild the set)")
     return ClipData(clip_id=c.clip_id, audio=c.audio.astype(audio_dtype), feat=c.feat.astype(np.float32),
                     weights=c.weights.astype(np.float32), bilabial=bilabial_mask(c.phones, c.n_frames, c.fps),
                     phones=list(c.phones), voice=str(c.meta.get("voice", "")),
