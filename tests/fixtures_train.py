@@ -89,7 +89,7 @@ def make_synthetic_clip(rng: np.random.Generator, f0: float, duration: float = 2
 
 def make_synthetic_teacher_set(out_dir, n_clips: int = 20, seed: int = 0, duration: float = 2.5):
     """Write a toy teacher set with ``n_clips`` clips (3/4 train voices, 1/4 the val voice)."""
-    from anytalk_rt.train_distill.teacher.store import TeacherSetWriter
+    from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
     rng = np.random.default_rng(seed)
     wr = TeacherSetWriter(out_dir, rig_id="facecap", shape_names=list(ARKIT_52), fps=FPS, seed=seed,

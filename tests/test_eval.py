@@ -11,7 +11,8 @@ from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.cli import main
 from anytalk_rt.train_distill.student.evaluate import (best_lag, evaluate_model, match_shapes, pearson,
                                                report_lines, stillness)
-from anytalk_rt.train_distill.teacher.store import TeacherSet, TeacherSetWriter
+from anytalk_rt.train_distill.teacher.store import TeacherSet
+from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
 
 def _write_set(out: Path, shape_names: list[str], rig_id: str, n_clips: int, split: str = "train") -> Path:

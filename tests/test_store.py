@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52
-from anytalk_rt.train_distill.teacher.store import (DatasetError, TeacherSet, TeacherSetWriter, n_frames_for,
-                                            resample_frames)
-
-SR, FPS = 16000, 100
+from anytalk_rt.timebase import FPS
+from anytalk_rt.timebase import SAMPLE_RATE as SR
+from anytalk_rt.train_distill.teacher.store import DatasetError, TeacherSet, n_frames_for, resample_frames
+from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
 
 def _clip(seed: int, duration: float = 1.234):

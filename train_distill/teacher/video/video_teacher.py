@@ -14,7 +14,7 @@ frontal recording) with its audio:
    detector finds on the neutral render (this cancels the detector's constant bias on
    this character), resample them from the video's rate to the set's 100 fps;
 5. solve blendshape weights (:mod:`anytalk_rt.solver`, with its Gaussian filter) and
-   write a teacher clip with :class:`.store.TeacherSetWriter`.
+   write a teacher clip with :class:`.store_writer.TeacherSetWriter`.
 
 Each video is validated first (readable, frame rate, resolution, audio length within
 80 ms of the video, a face in >= 98 % of frames, a stable head); a failure rejects only
@@ -399,7 +399,7 @@ def build_video_set(out_dir: str | os.PathLike, videos: Sequence[str | os.PathLi
     the video is used when present, else the video's own track. ``val_every`` > 0 puts
     every n-th clip in the 'val' split. ``teacher`` reuses a prepared :class:`VideoTeacher`.
     """
-    from anytalk_rt.train_distill.teacher.store import TeacherSetWriter
+    from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
     teacher = teacher or VideoTeacher(rig, detector, config)
     writer = TeacherSetWriter(out_dir, rig.rig_id, rig.names, fps=teacher.config.fps_out,
