@@ -74,7 +74,7 @@ def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
 
 def _run_solver(args: argparse.Namespace) -> int:
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.solver import SolverConfig
+    from anytalk_rt.solver_config import SolverConfig
 
     from anytalk_rt.bench.solver import format_table, run_bench
 

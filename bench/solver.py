@@ -141,18 +141,21 @@ def run_bench(rig, clips: int = 8, frames: int = 1000, noise_px: float = 0.5, se
               motion: float = 1.0, config=None) -> dict[str, Any]:
     """Run the round trip on ``rig`` and return the JSON-ready results."""
     from anytalk_rt import solver
+    from anytalk_rt.solver_config import SolverConfig
+    from anytalk_rt.solver_kernel import prepare_kernel
+    from anytalk_rt.solver_model import clear_cache
     from anytalk_rt.homography import estimate_homographies, stable_landmarks, warp_points
 
-    cfg = config or solver.SolverConfig()
+    cfg = config or SolverConfig()
     rl = RigLandmarks(rig)
     mask = rig.speech_mask()
     ids = stable_landmarks(rl)
     rng = np.random.default_rng(seed)
     talk = list(TALK_LANDMARKS)
-    cfg_fast = solver.SolverConfig.from_dict({**cfg.to_dict(), "method": "fast"})
-    cfg_adam = solver.SolverConfig.from_dict({**cfg.to_dict(), "method": "adam"})
-    solver.clear_cache()
-    kernel = solver.prepare_kernel(cfg_fast)  # one-off load/compile, not timed
+    cfg_fast = SolverConfig.from_dict({**cfg.to_dict(), "method": "fast"})
+    cfg_adam = SolverConfig.from_dict({**cfg.to_dict(), "method": "adam"})
+    clear_cache()
+    kernel = prepare_kernel(cfg_fast)  # one-off load/compile, not timed
     t_fast = t_adam = t_h = 0.0
     ratios, frame_ratio_max, maes, maes_raw, maes_adam = [], [], [], [], []
     rmse_obs, rmse_true, rmse_true_adam, gap_err, n_interp, h_err = [], [], [], [], 0, []

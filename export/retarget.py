@@ -145,7 +145,7 @@ class RetargetResult:
 def solver_config(rl: RigLandmarks):
     """Paper solver options with the unit scaled to this rig's mouth (see module doc)."""
     from anytalk_rt.builtin import builtin_rig
-    from anytalk_rt.solver import SolverConfig
+    from anytalk_rt.solver_config import SolverConfig
 
     ref = RigLandmarks(builtin_rig())
     ref_mouth = ref.width_px / float(max(ref.camera.width, ref.camera.height))

@@ -6,12 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from anytalk_rt import solver
+from anytalk_rt import solver, solver_kernel, solver_model
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import blink_ramp, gaussian_filter_time, random_blinks
 from anytalk_rt.homography import estimate_homographies, stable_landmarks, warp_points
 from anytalk_rt.landmarks import TALK_LANDMARKS, RigLandmarks
-from anytalk_rt.solver import SolverConfig, kkt_residual, solve, solve_features
+from anytalk_rt.solver import kkt_residual, solve, solve_features
+from anytalk_rt.solver_config import SolverConfig
 
 pytest.importorskip("cv2")
 from anytalk_rt.bench.solver import make_clip, run_bench  # noqa: E402
@@ -127,7 +128,7 @@ def test_kkt_at_default_tolerance(builtin_rig, kernel):
     """Every frame of a bench-like clip meets the KKT test at tol = 1e-7 (float64 minimiser)."""
     rl, target = _bench_targets(builtin_rig, 11, 400)
     cfg = SolverConfig(sigma=0.0, kernel=kernel)
-    m = solver._model_for(rl, cfg, builtin_rig.speech_mask())
+    m = solver_model.model_for(rl, cfg, builtin_rig.speech_mask())
     r, d = m.targets(target)
     w, conv, _ = solver._solve_fast(m, r, d, cfg)
     assert conv == 1.0
@@ -140,7 +141,7 @@ def test_kkt_at_default_tolerance(builtin_rig, kernel):
 def test_compiled_kernel_matches_numpy(builtin_rig, smooth):
     """The numba kernel and the numpy path return the same minimiser."""
     pytest.importorskip("numba")
-    assert solver.kernel_name() == "numba"
+    assert solver_kernel.kernel_name() == "numba"
     rl, target = _bench_targets(builtin_rig, 12, 300 if smooth == 0 else 80)
     a = solve(rl, target, SolverConfig(sigma=0.0, smooth=smooth, kernel="numpy"))
     b = solve(rl, target, SolverConfig(sigma=0.0, smooth=smooth, kernel="numba"))
@@ -154,13 +155,13 @@ def test_kernel_fallback_without_numba(synth_rig, monkeypatch):
     """Without numba, "auto" uses numpy and "numba" is a clear error."""
     from anytalk_rt.errors import MissingDependency
 
-    monkeypatch.setitem(solver._KERNEL, "fn", None)  # as if numba did not import
+    monkeypatch.setitem(solver_kernel._KERNEL, "fn", None)  # as if numba did not import
     rl = RigLandmarks(synth_rig)
     target = rl.talk_px(np.zeros((3, synth_rig.n_shapes)))
-    assert solver.kernel_name() == "numpy"
-    assert solver.prepare_kernel()["kernel"] == "numpy"
+    assert solver_kernel.kernel_name() == "numpy"
+    assert solver_kernel.prepare_kernel()["kernel"] == "numpy"
     assert solve(rl, target).converged == 1.0
-    monkeypatch.setitem(solver._KERNEL, "error", "numba is not installed")
+    monkeypatch.setitem(solver_kernel._KERNEL, "error", "numba is not installed")
     with pytest.raises(MissingDependency, match="pip install numba"):
         solve(rl, target, SolverConfig(kernel="numba"))
     with pytest.raises(AnyTalkError, match="kernel"):

@@ -282,7 +282,7 @@ def _rig_tools():
     if "rl" not in _CACHE:
         from anytalk_rt.landmarks import RigLandmarks
         from anytalk_rt.rig_io import load_rig
-        from anytalk_rt.solver import SolverConfig
+        from anytalk_rt.solver_config import SolverConfig
 
         rig = load_rig("builtin")
         _CACHE.update(rig=rig, rl=RigLandmarks(rig), cfg=SolverConfig())

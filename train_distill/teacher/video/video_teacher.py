@@ -268,7 +268,8 @@ class VideoTeacher:
         from scipy.ndimage import gaussian_filter1d
 
         from anytalk_rt.homography import estimate_homographies, warp_points
-        from anytalk_rt.solver import SolverConfig, solve_features
+        from anytalk_rt.solver import solve_features
+        from anytalk_rt.solver_config import SolverConfig
         from anytalk_rt.train_distill.teacher.store import n_frames_for, resample_frames
 
         cfg = self.config
