@@ -2,6 +2,10 @@
 
 Fixtures shared between test files live in ``tests/fixtures_<area>.py`` (one owner per
 area); every such module is imported here so its fixtures are visible everywhere.
+
+The runtime's test files (:data:`RUNTIME_TEST_FILES`) carry the ``runtime`` marker: they need
+only a base install (no torch, no librosa; ``pytest -m runtime`` in one), and use the shipped
+ONNX models; their tests that need torch skip without it.
 """
 from __future__ import annotations
 
@@ -9,6 +13,8 @@ import importlib
 import os
 import pathlib
 import sys
+
+import pytest
 
 # Deterministic and polite on 2-core CI machines.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -19,3 +25,18 @@ sys.path.insert(0, str(_here))
 for _p in sorted(_here.glob("fixtures_*.py")):
     _mod = importlib.import_module(_p.stem)
     globals().update({k: v for k, v in vars(_mod).items() if not k.startswith("_")})
+
+#: Test files of the base install (core + runtime): ``pytest -m runtime`` selects them.
+RUNTIME_TEST_FILES = frozenset({
+    "test_atomic.py", "test_audio_io.py", "test_builtin_models.py", "test_engine.py",
+    "test_latency_probe.py", "test_layout.py", "test_live.py", "test_live_plan.py",
+    "test_postprocess.py", "test_resample.py", "test_sinks.py", "test_wav2csv.py",
+    "test_base_install.py",
+})
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test of :data:`RUNTIME_TEST_FILES` with ``runtime``."""
+    for item in items:
+        if item.path.name in RUNTIME_TEST_FILES:
+            item.add_marker(pytest.mark.runtime)

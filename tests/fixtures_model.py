@@ -1,4 +1,8 @@
-"""Student-model fixtures other areas may reuse: a random-init run and its exported ONNX.
+"""Model fixtures other areas may reuse: the shipped ONNX models, a random-init run and its export.
+
+``lowlatency_model`` / ``default_model``: paths of the built-in ONNX models shipped in the
+package (body step 1 and 3 hops). Runtime tests that only need *a* model use these, so a base
+install (no torch) can run them.
 
 ``random_run``: a run directory (``checkpoint.pt`` + ``config.json``) holding a seeded,
 untrained :class:`~anytalk_rt.train_distill.student.model.Student` whose input normalisation is
@@ -13,10 +17,24 @@ import json
 import numpy as np
 import pytest
 
+from anytalk_rt.runtime.models import builtin_model_path
+
+
+@pytest.fixture(scope="session")
+def lowlatency_model():
+    """Path of the shipped low-latency model (20 ms lookahead, body every hop)."""
+    return builtin_model_path("lowlatency")
+
+
+@pytest.fixture(scope="session")
+def default_model():
+    """Path of the shipped default model (70 ms lookahead, body once per 3 hops)."""
+    return builtin_model_path("default")
+
 
 def make_random_student(seed: int = 0, **overrides):
-    """A seeded random-init Student with data-derived mel normalisation."""
-    import torch
+    """A seeded random-init Student with data-derived mel normalisation (skips without torch)."""
+    torch = pytest.importorskip("torch")
 
     from anytalk_rt.export.onnx_export import speech_like_signal
     from anytalk_rt.train_distill.student.model import Student, StudentConfig
@@ -34,6 +52,7 @@ def make_random_student(seed: int = 0, **overrides):
 @pytest.fixture(scope="session")
 def random_run(tmp_path_factory):
     """A run directory with a random-init student checkpoint (and its config.json)."""
+    pytest.importorskip("torch")
     from anytalk_rt.train_distill.student.model import save_checkpoint
 
     run = tmp_path_factory.mktemp("student_run")
@@ -46,6 +65,7 @@ def random_run(tmp_path_factory):
 @pytest.fixture(scope="session")
 def exported_model(random_run, tmp_path_factory):
     """Path of ``random_run`` exported to ONNX (card ``.json`` next to it)."""
+    pytest.importorskip("torch")
     from anytalk_rt.export.onnx_export import export_run
 
     out = tmp_path_factory.mktemp("student_onnx") / "model.onnx"
@@ -57,6 +77,7 @@ def exported_model(random_run, tmp_path_factory):
 def exported_stride2_model(tmp_path_factory):
     """A random-init student whose body runs once per two hops (``body_stride=2``,
     60 ms lookahead, the shipped layout's FIRs and gate), exported to ONNX."""
+    pytest.importorskip("torch")
     from anytalk_rt.export.onnx_export import export_run
     from anytalk_rt.train_distill.student.model import save_checkpoint
 

@@ -1,4 +1,8 @@
-"""Runtime engine: chunk-size invariance, offline == streaming == PyTorch, convert(), bad models."""
+"""Runtime engine: chunk-size invariance, offline == streaming == PyTorch, convert(), bad models.
+
+Runs on the shipped ONNX models (a base install tests itself); the PyTorch comparisons skip
+without torch.
+"""
 from __future__ import annotations
 
 import math
@@ -27,14 +31,15 @@ def _stream(engine, x, chunk, sr=16000):
 
 
 @pytest.fixture(scope="module")
-def engine(exported_model):
-    return StreamingEngine(exported_model)
+def engine(lowlatency_model):
+    return StreamingEngine(lowlatency_model)
 
 
-def test_offline_matches_pytorch(engine, random_run):
+def test_offline_matches_pytorch(exported_model, random_run):
     torch = pytest.importorskip("torch")
     from anytalk_rt.train_distill.student.model import load_checkpoint
 
+    engine = StreamingEngine(exported_model)
     model, _, _ = load_checkpoint(random_run / "checkpoint.pt")
     x = _clip()
     fr = engine.frames(x, 16000)
@@ -119,7 +124,7 @@ def test_bad_audio(engine):
     engine.reset()
 
 
-def test_bad_model_files(tmp_path, exported_model):
+def test_bad_model_files(tmp_path, lowlatency_model):
     import json
     import shutil
 
@@ -132,8 +137,8 @@ def test_bad_model_files(tmp_path, exported_model):
     # a sidecar card that disagrees with the embedded one
     bad_dir = tmp_path / "mismatch"
     bad_dir.mkdir()
-    shutil.copy(exported_model, bad_dir / "model.onnx")
-    card = json.loads(exported_model.with_suffix(".json").read_text())
+    shutil.copy(lowlatency_model, bad_dir / "model.onnx")
+    card = json.loads(lowlatency_model.with_suffix(".json").read_text())
     card["shape_names"] = card["shape_names"][::-1]
     (bad_dir / "model.json").write_text(json.dumps(card))
     with pytest.raises(ModelError, match="disagrees.*shape_names"):
@@ -142,8 +147,8 @@ def test_bad_model_files(tmp_path, exported_model):
     onnx = pytest.importorskip("onnx")
     from anytalk_rt.modelcard import METADATA_KEY
 
-    proto = onnx.load(str(exported_model))
-    card2 = json.loads(exported_model.with_suffix(".json").read_text())
+    proto = onnx.load(str(lowlatency_model))
+    card2 = json.loads(lowlatency_model.with_suffix(".json").read_text())
     card2["states"]["state_0"] = [1, 64, 99]
     onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(card2)})
     onnx.save(proto, str(tmp_path / "badstate.onnx"))
@@ -165,11 +170,11 @@ def test_runtime_imports_no_torch_or_librosa():
 
 
 @pytest.mark.parametrize("sr,k", [(16000, 1), (16000, 2), (48000, 1), (48000, 2), (44100, 3)])
-def test_samples_needed_is_exact(exported_model, sr, k):
+def test_samples_needed_is_exact(lowlatency_model, sr, k):
     """Pushing samples_needed() - 1 samples yields no frames, samples_needed() does."""
     from anytalk_rt.runtime.resample import resample
 
-    eng = StreamingEngine(exported_model, frames_per_call=k)
+    eng = StreamingEngine(lowlatency_model, frames_per_call=k)
     x = resample(_clip(1.0), 16000, sr).astype(np.float32) if sr != 16000 else _clip(1.0)
     pos, calls = 0, 0
     while pos < len(x) // 2:
@@ -189,28 +194,28 @@ def test_samples_needed_is_exact(exported_model, sr, k):
 
 
 @pytest.mark.parametrize("resampler", ["standard", "low-delay"])
-def test_batched_and_low_delay_streams_equal_offline(exported_model, resampler):
+def test_batched_and_low_delay_streams_equal_offline(lowlatency_model, resampler):
     """Bound k-hop calls (IO binding) and the low-delay resampler keep stream == offline."""
     from anytalk_rt.runtime.resample import resample
 
     x48 = resample(_clip(1.0), 16000, 48000).astype(np.float32)
     for k in (1, 2, 3):
-        eng = StreamingEngine(exported_model, frames_per_call=k, resampler=resampler)
+        eng = StreamingEngine(lowlatency_model, frames_per_call=k, resampler=resampler)
         ref = eng.frames(x48, 48000)
         for chunk in (480, 240, 1111):
             _, w, f, _ = _stream(eng, x48, chunk, sr=48000)
             assert w.shape == ref.weights.shape
             assert np.abs(w - ref.weights).max() <= 1e-5 and np.abs(f - ref.feat).max() <= 1e-5
-    std = StreamingEngine(exported_model).frames(x48, 48000).weights
+    std = StreamingEngine(lowlatency_model).frames(x48, 48000).weights
     if resampler == "low-delay":  # a different (shorter) filter: close, not identical
         assert 0 < np.abs(ref.weights - std).max() < 0.2
 
 
-def test_a_push_runs_all_its_whole_hops_in_one_bound_call(exported_model):
+def test_a_push_runs_all_its_whole_hops_in_one_bound_call(lowlatency_model):
     """However many hops an audio block completes, the live loop's push makes one graph
     call (through an IO binding for that call size), and the frames equal offline."""
     x = _clip(1.0)
-    eng = StreamingEngine(exported_model, frames_per_call=1)
+    eng = StreamingEngine(lowlatency_model, frames_per_call=1)
     ref = eng.frames(x, 16000)
     calls = []
     stream = eng._stream
@@ -229,8 +234,8 @@ def test_a_push_runs_all_its_whole_hops_in_one_bound_call(exported_model):
     assert w.shape == ref.weights.shape and np.abs(w - ref.weights).max() <= 1e-5
 
 
-def test_configure_rejects_bad_values(exported_model):
-    eng = StreamingEngine(exported_model)
+def test_configure_rejects_bad_values(lowlatency_model):
+    eng = StreamingEngine(lowlatency_model)
     assert eng.frames_per_call == eng.card.frames_per_call and eng.resampler == "standard"
     for bad in (0, -1, 1.5):
         with pytest.raises(ModelError, match="frames_per_call"):
@@ -265,26 +270,27 @@ def test_stride_two_model_streams_like_offline_and_pytorch(exported_stride2_mode
             assert np.abs(wk - ref.weights).max() <= 1e-5 and np.abs(fk - ref.feat).max() <= 1e-5
 
 
-def test_stride_two_model_needs_whole_steps_per_call(exported_stride2_model):
-    eng = StreamingEngine(exported_stride2_model)
-    for bad in (1, 3):
-        with pytest.raises(ModelError, match="multiple of 2 for this model"):
+def test_stride_three_model_needs_whole_steps_per_call(default_model):
+    eng = StreamingEngine(default_model)
+    assert eng.card.body_stride == 3
+    for bad in (1, 2, 4):
+        with pytest.raises(ModelError, match="multiple of 3 for this model"):
             eng.configure(frames_per_call=bad)
-    with pytest.raises(ModelError, match="multiple of 2 for this model"):
-        StreamingEngine(exported_stride2_model, frames_per_call=1)
-    eng.configure(frames_per_call=2)
+    with pytest.raises(ModelError, match="multiple of 3 for this model"):
+        StreamingEngine(default_model, frames_per_call=1)
+    eng.configure(frames_per_call=3)
     x = _clip(0.5)
-    assert len(eng.push(x[:eng.samples_needed() - 1])) == 0  # 2 hops minus one sample: no call
+    assert len(eng.push(x[:eng.samples_needed() - 1])) == 0  # 3 hops minus one sample: no call
     assert eng._stream.n_body == 0
-    eng.push(x[319:320])
-    assert eng._stream.n_body == 2  # one body step = two hops
+    eng.push(x[479:480])
+    assert eng._stream.n_body == 3  # one body step = three hops
 
 
-def test_card_rejects_an_inconsistent_stride(exported_stride2_model):
+def test_card_rejects_an_inconsistent_stride(default_model):
     from anytalk_rt.modelcard import ModelCard
 
-    card = ModelCard.load(exported_stride2_model.with_suffix(".json")).to_dict()
-    for change, match in (({"frames_per_call": 3}, "multiple of body_stride"),
+    card = ModelCard.load(default_model.with_suffix(".json")).to_dict()
+    for change, match in (({"frames_per_call": 4}, "multiple of body_stride"),
                           ({"output_delay_frames": card["lookahead_frames"] - 1}, "inconsistent"),
                           ({"body_stride": 5}, "body_stride must be one of")):
         with pytest.raises(ModelError, match=match):

@@ -123,12 +123,12 @@ def test_stdin_source_reads_pcm_until_eof():
     np.testing.assert_allclose(blk.samples[:, 0], x / 32768.0, atol=1e-7)
 
 
-def test_pipeline_matches_offline_conversion(exported_model, tmp_path, udp_receiver):
+def test_pipeline_matches_offline_conversion(lowlatency_model, tmp_path, udp_receiver):
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.audio_io import read_audio, to_mono
 
     wav = write_test_wav(tmp_path / "s.wav", 1.5, sr=48000, channels=2)
-    engine = StreamingEngine(exported_model, frames_per_call=1)
+    engine = StreamingEngine(lowlatency_model, frames_per_call=1)
     rec = tmp_path / "rec.csv"
     sinks = [VmcSink("127.0.0.1", udp_receiver.port), CsvRecorder(str(rec), 60)]
     pipe = LivePipeline(WavSource(wav, speed=0), engine, sinks, fps=60, post=OFF)
@@ -144,7 +144,7 @@ def test_pipeline_matches_offline_conversion(exported_model, tmp_path, udp_recei
         assert all(m.address == "/VMC/Ext/Blend/Val" for m in msgs[:-1])
     # The streamed frames equal the offline conversion of the same file.
     audio, sr = read_audio(wav)
-    times, weights, _ = StreamingEngine(exported_model).convert(to_mono(audio), sr, 60)
+    times, weights, _ = StreamingEngine(lowlatency_model).convert(to_mono(audio), sr, 60)
     rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
     assert len(rows) == n
     from anytalk_rt.arkit import LLF_SHAPE_ORDER
@@ -154,11 +154,11 @@ def test_pipeline_matches_offline_conversion(exported_model, tmp_path, udp_recei
     np.testing.assert_allclose(live, weights[:, order], atol=2e-5)
 
 
-def test_measure_latency_reports_percentiles(exported_model, tmp_path):
+def test_measure_latency_reports_percentiles(lowlatency_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "m.wav", 1.0, sr=16000)
-    engine = StreamingEngine(exported_model, frames_per_call=1)
+    engine = StreamingEngine(lowlatency_model, frames_per_call=1)
     look = float(engine.card.lookahead_ms)
     out = measure_latency(WavSource(wav), engine, fps=60)
     assert out["measured_frames"] == out["frames"] == 60
@@ -180,9 +180,9 @@ def _apply_count(packets) -> int:
     return n
 
 
-def test_cli_live_wav_to_vmc_end_to_end(exported_model, live_wav, udp_receiver):
+def test_cli_live_wav_to_vmc_end_to_end(lowlatency_model, live_wav, udp_receiver):
     dead = free_udp_port()  # an unreachable second target must not disturb the first
-    p = _cli("live", "--input-wav", str(live_wav), "--model", str(exported_model),
+    p = _cli("live", "--input-wav", str(live_wav), "--model", str(lowlatency_model),
              "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "vmc",
              "--osc", f"127.0.0.1:{dead}", "--protocol", "vmc", "--json")
     out, err = p.communicate(timeout=60)
@@ -194,8 +194,8 @@ def test_cli_live_wav_to_vmc_end_to_end(exported_model, live_wav, udp_receiver):
     assert summary["sinks"][1]["send_errors"] > 0 and "Traceback" not in err
 
 
-def test_cli_live_sigint_exits_cleanly_with_summary(exported_model, live_wav, udp_receiver):
-    p = _cli("live", "--input-wav", str(live_wav), "--loop", "--model", str(exported_model),
+def test_cli_live_sigint_exits_cleanly_with_summary(lowlatency_model, live_wav, udp_receiver):
+    p = _cli("live", "--input-wav", str(live_wav), "--loop", "--model", str(lowlatency_model),
              "--osc", f"127.0.0.1:{udp_receiver.port}")
     deadline = time.monotonic() + 30
     while not udp_receiver.packets and time.monotonic() < deadline and p.poll() is None:
@@ -207,13 +207,13 @@ def test_cli_live_sigint_exits_cleanly_with_summary(exported_model, live_wav, ud
     assert "frames for" in err and "Traceback" not in err and "interrupted" not in err.split("\n")[-1]
 
 
-def test_cli_live_bad_arguments_are_one_line_errors(exported_model, tmp_path):
-    p = _cli("live", "--input-wav", str(tmp_path / "missing.wav"), "--model", str(exported_model))
+def test_cli_live_bad_arguments_are_one_line_errors(lowlatency_model, tmp_path):
+    p = _cli("live", "--input-wav", str(tmp_path / "missing.wav"), "--model", str(lowlatency_model))
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and err.strip().splitlines()[-1].startswith("error:")
     assert not list(tmp_path.iterdir())
     p = _cli("live", "--osc", "a:1", "--osc", "b:2", "--protocol", "vmc", "--protocol", "osc",
-             "--protocol", "livelink", "--model", str(exported_model))
+             "--protocol", "livelink", "--model", str(lowlatency_model))
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "--protocol" in err
 
@@ -226,13 +226,13 @@ def test_devices_lists_pulse(pulse_null_sink):
     assert "pulse" in out
 
 
-def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp_path, udp_receiver):
+def test_live_captures_from_pulse_null_sink(lowlatency_model, pulse_null_sink, tmp_path, udp_receiver):
     from anytalk_rt.runtime.audio_io import read_audio, to_mono
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "speech.wav", 2.0, sr=48000, seed=3)
     rec = tmp_path / "cap.csv"
-    p = _cli("live", "--device", "pulse", "--model", str(exported_model), "--duration", "9",
+    p = _cli("live", "--device", "pulse", "--model", str(lowlatency_model), "--duration", "9",
              "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "livelink",
              "--record", str(rec), "--no-gate", "--smoothing", "0", "--no-blinks",
              "--measure-latency", "--json", env=pulse_null_sink.env)
@@ -254,7 +254,7 @@ def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp
 
     rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
     live = np.array([[float(v) for v in r[2:54]] for r in rows])
-    eng = StreamingEngine(exported_model)
+    eng = StreamingEngine(lowlatency_model)
     order = [list(eng.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
 
     def best_match(path):
@@ -289,8 +289,8 @@ def test_live_captures_from_pulse_null_sink(exported_model, pulse_null_sink, tmp
     assert err_best < 0.5 * err_decoy, (err_best, err_decoy)
 
 
-def test_live_device_loss_exits_or_reconnects(exported_model, pulse_null_sink, udp_receiver):
-    common = ["live", "--device", "pulse", "--model", str(exported_model),
+def test_live_device_loss_exits_or_reconnects(lowlatency_model, pulse_null_sink, udp_receiver):
+    common = ["live", "--device", "pulse", "--model", str(lowlatency_model),
               "--osc", f"127.0.0.1:{udp_receiver.port}", "--json"]
     # Without --reconnect: a clean one-line error and exit code 2.
     p = _cli(*common, "--duration", "20", env=pulse_null_sink.env)
@@ -323,11 +323,11 @@ def test_live_device_loss_exits_or_reconnects(exported_model, pulse_null_sink, u
     assert len(udp_receiver.packets) >= 10  # frames flow again after the reconnect
 
 
-def test_bench_live_reports_the_issue_keys(exported_model, tmp_path):
+def test_bench_live_reports_the_issue_keys(lowlatency_model, tmp_path):
     from anytalk_rt.bench.live import run_bench
 
     wav = write_test_wav(tmp_path / "b.wav", 1.0, sr=16000)
-    res = run_bench(exported_model, wav, seconds=1.0, simulate_minutes=0.1)
+    res = run_bench(lowlatency_model, wav, seconds=1.0, simulate_minutes=0.1)
     for key in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent", "drift_frames"):
         assert res[key] is not None, key
     assert res["simulated_frames"] == 6 * 60 and res["drift_frames"] == 0
@@ -338,14 +338,14 @@ def test_bench_live_reports_the_issue_keys(exported_model, tmp_path):
     # the paced WAV is planned as the microphone it stands in for, unless told otherwise
     assert res["max_block_ms"] == 10.0 and res["block_ms"] <= 10.0
     assert res["blocks_on_call_grid"] is True  # the paced WAV keeps the call grid like a microphone
-    res = run_bench(exported_model, wav, seconds=0.5, simulate_minutes=0, file_blocks=True)
+    res = run_bench(lowlatency_model, wav, seconds=0.5, simulate_minutes=0, file_blocks=True)
     assert res["max_block_ms"] == 40.0 and res["block_ms"] > 10.0
 
 
-def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(exported_model, udp_receiver):
+def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(lowlatency_model, udp_receiver):
     pcm = (np.sin(np.arange(16000) / 8.0) * 8000).astype("<i2").tobytes()  # 1 s at 16 kHz
     p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--stdin-rate", "16000",
-                        "--model", str(exported_model), "--osc", f"127.0.0.1:{udp_receiver.port}",
+                        "--model", str(lowlatency_model), "--osc", f"127.0.0.1:{udp_receiver.port}",
                         "--json"], input=pcm, capture_output=True, timeout=60)
     assert p.returncode == 0, p.stderr.decode()
     summary = json.loads(p.stdout.decode().strip().splitlines()[-1])
@@ -362,6 +362,7 @@ def own_names_model(tmp_path_factory):
     like a model retargeted to a VRM's expressions (docs/RETARGET.md)."""
     import json as _json
 
+    pytest.importorskip("torch")
     from anytalk_rt.export.onnx_export import export_run
     from anytalk_rt.train_distill.student.model import save_checkpoint
     from fixtures_model import make_random_student

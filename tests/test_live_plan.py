@@ -131,11 +131,11 @@ def test_plan_keeps_given_values_and_reports_misses():
         plan_live(card, 48000, sampling="nearest")
 
 
-def test_plan_applies_to_engine_and_source(exported_model, tmp_path):
+def test_plan_applies_to_engine_and_source(lowlatency_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "a.wav", 0.5, sr=48000)
-    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    engine, src = StreamingEngine(lowlatency_model), WavSource(wav)
     plan = plan_live(engine.card, src.sample_rate, frames_per_call=1, block_ms=5.0, resampler="low-delay")
     plan.apply(engine, src)
     assert engine.frames_per_call == 1 and engine.resampler == "low-delay" and src.block == 240
@@ -171,28 +171,28 @@ def test_ring_wakes_reader_only_at_the_mark():
 
 
 @pytest.mark.parametrize("k,block_ms", [(2, 10.0), (1, 5.0), (3, 5.0), (1, 38.0)])
-def test_batched_live_run_matches_offline(exported_model, tmp_path, k, block_ms):
+def test_batched_live_run_matches_offline(lowlatency_model, tmp_path, k, block_ms):
     """Any plan (frames per call, block length) sends every frame, equal to offline."""
     from anytalk_rt.arkit import LLF_SHAPE_ORDER
     from anytalk_rt.runtime.audio_io import read_audio, to_mono
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "s.wav", 1.2, sr=48000)
-    engine = StreamingEngine(exported_model, frames_per_call=k)
+    engine = StreamingEngine(lowlatency_model, frames_per_call=k)
     src = WavSource(wav, speed=0, block_ms=block_ms)
     rec = tmp_path / "rec.csv"
     stats = LivePipeline(src, engine, [CsvRecorder(str(rec), 60)], fps=60, post=OFF).run()
     n = int(np.ceil(1.2 * 60))
     assert stats.error is None and stats.frames == n and stats.drift_frames() == 0
     audio, sr = read_audio(wav)
-    _, weights, _ = StreamingEngine(exported_model).convert(to_mono(audio), sr, 60)
+    _, weights, _ = StreamingEngine(lowlatency_model).convert(to_mono(audio), sr, 60)
     rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
     live = np.array([[float(v) for v in r[2:54]] for r in rows])
     order = [list(engine.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
     np.testing.assert_allclose(live, weights[:, order], atol=2e-5)
 
 
-def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
+def test_held_live_run_sends_the_latest_engine_frame(lowlatency_model, tmp_path):
     """Held frames (the default plan's): every frame is sent, each equal to the offline
     100 Hz engine frame at or before its time."""
     from anytalk_rt.arkit import LLF_SHAPE_ORDER
@@ -200,14 +200,14 @@ def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "h.wav", 1.2, sr=48000)
-    engine = StreamingEngine(exported_model, frames_per_call=1)
+    engine = StreamingEngine(lowlatency_model, frames_per_call=1)
     src = WavSource(wav, speed=0, block_ms=38.0)
     rec = tmp_path / "rec.csv"
     stats = LivePipeline(src, engine, [CsvRecorder(str(rec), 60)], fps=60, post=OFF, sampling="hold").run()
     n = int(np.ceil(1.2 * 60))
     assert stats.error is None and stats.frames == n and stats.drift_frames() == 0
     audio, sr = read_audio(wav)
-    offline = StreamingEngine(exported_model).frames(to_mono(audio), sr)
+    offline = StreamingEngine(lowlatency_model).frames(to_mono(audio), sr)
     rows = [line.split(",") for line in rec.read_text().splitlines()[1:]]
     live = np.array([[float(v) for v in r[2:54]] for r in rows])
     order = [list(engine.card.shape_names).index(nm) for nm in LLF_SHAPE_ORDER]
@@ -221,18 +221,18 @@ def test_held_live_run_sends_the_latest_engine_frame(exported_model, tmp_path):
     assert read_audio(short)[0].shape[0] == n_samples
     for k, block_ms in ((1, 38.0), (4, 8.0)):
         stats = LivePipeline(WavSource(short, speed=0, block_ms=block_ms),
-                             StreamingEngine(exported_model, frames_per_call=k), [], fps=60, post=OFF,
+                             StreamingEngine(lowlatency_model, frames_per_call=k), [], fps=60, post=OFF,
                              sampling="hold").run()
         assert stats.frames == int(np.ceil(n_samples / 48000 * 60)) == 29
 
 
-def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
+def test_real_time_latency_stays_within_the_plan(lowlatency_model, tmp_path):
     """Real-time run with 5 ms blocks: measured latency tracks the algorithmic bound
     (the median below it; generous p99 margin for a loaded machine)."""
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "m.wav", 1.5, sr=48000)
-    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    engine, src = StreamingEngine(lowlatency_model), WavSource(wav)
     plan_live(engine.card, src.sample_rate, frames_per_call=1, block_ms=5.0).apply(engine, src)
     out = measure_latency(src, engine, fps=60)
     assert out["measured_frames"] == out["frames"] == 90
@@ -242,13 +242,13 @@ def test_real_time_latency_stays_within_the_plan(exported_model, tmp_path):
     assert out["cpu_percent_probe"] >= 0 and out["cpu_percent_runtime"] == out["cpu_percent"]
 
 
-def test_held_frames_latency_counts_from_the_pose_shown(exported_model, tmp_path):
+def test_held_frames_latency_counts_from_the_pose_shown(lowlatency_model, tmp_path):
     """With held frames latency is measured from the sample whose pose is shown (up to a
     hop before the frame's time), so the default plan's bound is still checked honestly."""
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "m.wav", 1.5, sr=48000)
-    engine, src = StreamingEngine(exported_model), WavSource(wav)
+    engine, src = StreamingEngine(lowlatency_model), WavSource(wav)
     plan = plan_live(engine.card, src.sample_rate, frames_per_call=2, block_ms=5.0, sampling="hold")
     plan.apply(engine, src)
     out = measure_latency(src, engine, fps=60, sampling=plan.sampling)
@@ -356,13 +356,13 @@ def test_a_microphone_drops_the_head_of_its_first_block_to_reach_the_grid():
 
 
 def test_a_live_run_on_the_grid_calls_the_graph_once_per_call_and_matches_the_old_blocks(
-        exported_model, tmp_path):
+        lowlatency_model, tmp_path):
     from anytalk_rt.runtime.engine import StreamingEngine
 
     wav = write_test_wav(tmp_path / "s.wav", 1.0, sr=48000)
     out = {}
     for aligned in (False, True):  # paced in real time, as a microphone delivers
-        engine, src = StreamingEngine(exported_model), WavSource(wav)
+        engine, src = StreamingEngine(lowlatency_model), WavSource(wav)
         plan = plan_live(engine.card, 48000, frames_per_call=3, block_ms=10.0 if aligned else 8.0,
                          sampling="hold", can_align=True)
         assert plan.aligned == aligned
