@@ -1,12 +1,48 @@
 #!/usr/bin/env bash
-# Set up AnyTalk-RT on a fresh Debian/Ubuntu machine.
-#   bash scripts/install.sh          # runtime + built-in model (wav2csv, live)
-#   bash scripts/install.sh dev      # everything the tests, teacher and training need
+# Set up AnyTalk-RT on a fresh Debian/Ubuntu machine, in project virtual environments
+# (a stock system python3 refuses pip installs: PEP 668, "externally-managed-environment").
+#   bash scripts/install.sh          # .venv: runtime + built-in model (wav2csv, live)
+#   bash scripts/install.sh dev      # .venv: everything the tests, teacher and training need,
+#                                    # plus .venv-base: a base install (no torch) for `pytest -m runtime`
+# Safe to run again: a venv whose install matches pyproject.toml is left as it is.
+# PYTHON=/path/to/python3 picks the interpreter the venvs are made from.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mode="${1:-base}"
+case "$mode" in base|dev) ;; *) echo "usage: bash scripts/install.sh [base|dev]" >&2; exit 2 ;; esac
 SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 PY="${PYTHON:-python3}"
+
+apt_install() {  # apt_install PKG...: install the Debian packages not installed yet
+  local missing=() p
+  for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  [ ${#missing[@]} -gt 0 ] || return 0
+  command -v apt-get >/dev/null || { echo "[install] needs: ${missing[*]} (no apt-get here: install them)" >&2; return 1; }
+  echo "[install] apt: ${missing[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+}
+
+make_venv() {  # make_venv DIR: a virtual environment with pip (Debian ships venv apart)
+  local dir="$1"
+  "$dir/bin/python" -m pip --version >/dev/null 2>&1 && return 0
+  rm -rf "$dir"
+  if ! "$PY" -m venv "$dir" >/dev/null 2>&1; then
+    rm -rf "$dir"
+    apt_install python3-venv
+    "$PY" -m venv "$dir"
+  fi
+}
+
+# pip_install DIR EXTRAS: `pip install -e .EXTRAS` into DIR, skipped when the stamp says the
+# same pyproject.toml was installed there already (fast second runs).
+pip_install() {
+  local dir="$1" spec=".$2" stamp="$1/.anytalk-install"
+  local want; want="$spec $(sha256sum pyproject.toml | cut -d' ' -f1)"
+  [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && return 0
+  "$dir/bin/python" -m pip install -q -e "$spec"
+  echo "$want" > "$stamp"
+}
 
 apt_pkgs=(libportaudio2 libsndfile1)
 if [ "$mode" = "dev" ]; then
@@ -14,19 +50,17 @@ if [ "$mode" = "dev" ]; then
   # ffmpeg for previews, alsa-utils for its real-voice WAVs (scripts/eval_real_voice.sh).
   apt_pkgs+=(espeak-ng libespeak-ng1 flite festival festvox-kallpc16k pulseaudio pulseaudio-utils ffmpeg libdlib-data alsa-utils)
 fi
-missing=()
-for p in "${apt_pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
-if [ ${#missing[@]} -gt 0 ]; then
-  echo "[install] apt: ${missing[*]}"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
-fi
+apt_install "${apt_pkgs[@]}"
 
+make_venv .venv
 if [ "$mode" = "dev" ]; then
   # The CPU build of torch first, so the project's torch range pulls no CUDA build.
-  $PY -c "import torch" 2>/dev/null || $PY -m pip install -q torch==2.13.0
-  $PY -m pip install -q -e ".[dev]"
+  .venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q torch==2.13.0
+  pip_install .venv "[dev]"
+  # A base install beside it, so the runtime's tests also run where torch is absent.
+  make_venv .venv-base
+  pip_install .venv-base "[test]"
 else
-  $PY -m pip install -q -e .
+  pip_install .venv ""
 fi
-echo "[install] done ($mode)"
+echo "[install] done ($mode): run .venv/bin/anytalk-rt (or: source .venv/bin/activate)"
