@@ -66,7 +66,7 @@ def test_the_shipped_recipes_resolve_to_the_shipped_checkpoints_configs(name):
     for key, value in ck["config"].items():
         if key not in FROM_DATA:
             assert student[key] == value, (name, key, student[key], value)
-    from anytalk_rt.train_distill.student.model import StudentConfig
+    from anytalk_rt.train_distill.student.config import StudentConfig
 
     plain = StudentConfig().to_dict()
     assert {k for k in student if k not in ck["config"]} == predates["student"]

@@ -8,7 +8,7 @@ defaults::
 
 The shipped ones are in ``recipes/`` next to this module (``--recipe default``); any path
 works too. Every key is a dataclass field (:class:`train_config.TrainConfig`,
-:class:`model.StudentConfig`, :class:`augment.AugmentConfig`) and unknown keys are an
+:class:`config.StudentConfig`, :class:`augment.AugmentConfig`) and unknown keys are an
 error. The resolved training config records the recipe's name, version and file hash
 (``TrainConfig.recipe``), so a run and the model card exported from it say what made them.
 """
@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from anytalk_rt.train_distill.student.augment import AugmentConfig
+from anytalk_rt.train_distill.student.config import StudentConfig
 from anytalk_rt.train_distill.student.train_config import TrainConfig, TrainError
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
@@ -66,15 +67,9 @@ def recipe_names() -> list[str]:
     return sorted(p.stem for p in RECIPES_DIR.glob("*.json"))
 
 
-def _student_cls():
-    from anytalk_rt.train_distill.student.model import StudentConfig  # torch: imported when needed
-
-    return StudentConfig
-
-
 def _section_fields() -> dict[str, tuple[type, list[str]]]:
     """section -> (dataclass, the field names a recipe or ``--set`` may give)."""
-    student = _student_cls()
+    student = StudentConfig
     return {"train": (TrainConfig, [f.name for f in dataclasses.fields(TrainConfig) if f.name not in _NOT_TRAIN_KEYS]),
             "student": (student, [f.name for f in dataclasses.fields(student) if f.name not in STUDENT_FIXED]),
             "augment": (AugmentConfig, [f.name for f in dataclasses.fields(AugmentConfig)])}

@@ -9,7 +9,7 @@ compresses the whole cycle instead of cutting it off. Runs with only ``epochs`` 
 exactly reproducible for a seed; a ``max_minutes`` budget depends on machine speed.
 
 Run directory: ``config.json`` (resolved train + student + augmentation config, recipe,
-commit), ``checkpoint.pt`` (:func:`model.save_checkpoint`, rewritten every epoch),
+commit), ``checkpoint.pt`` (:func:`checkpoint.save_checkpoint`, rewritten every epoch),
 ``train_state.pt`` (optimiser, progress, history: for ``resume``), ``history.json``,
 ``loss.png`` and ``metrics.json`` (validation on the held-out voices).
 """
@@ -91,9 +91,9 @@ def load_rig_for(rig_id: str):
 
 
 def student_config(data, cfg: TrainConfig):
-    """Resolve the :class:`model.StudentConfig` for a data set and the training config."""
+    """Resolve the :class:`config.StudentConfig` for a data set and the training config."""
     from anytalk_rt.errors import ModelError
-    from anytalk_rt.train_distill.student.model import StudentConfig
+    from anytalk_rt.train_distill.student.config import StudentConfig
 
     d = dict(cfg.model)
     for k in ("n_shapes", "shape_names", "rig_id", "feat_std", "mel_mean", "mel_std"):
@@ -163,7 +163,8 @@ def train(config: TrainConfig, resume: bool = False,
     from tqdm import tqdm
 
     from anytalk_rt.train_distill.student.dataset import CropSampler, fixed_val_batches, load_teacher_data
-    from anytalk_rt.train_distill.student.model import Student, git_commit, save_checkpoint
+    from anytalk_rt.train_distill.student.checkpoint import git_commit, save_checkpoint
+    from anytalk_rt.train_distill.student.model import Student
     from anytalk_rt.train_distill.student.prefetch import BatchPrefetcher, BatchWorkerError, prefetch_supported
 
     config.validate()

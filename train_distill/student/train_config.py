@@ -152,7 +152,7 @@ class TrainConfig:
     lookahead_ms: int = 60
     """Student lookahead in ms (multiple of 10): 60 default, 20 low-latency."""
     model: dict = field(default_factory=dict)
-    """Overrides of :class:`model.StudentConfig` fields (a recipe's ``student`` section;
+    """Overrides of :class:`config.StudentConfig` fields (a recipe's ``student`` section;
     ``--set student.NAME=VALUE``)."""
     augment: dict = field(default_factory=dict)
     """Overrides of :class:`augment.AugmentConfig` (``--set augment.NAME=VALUE``)."""
