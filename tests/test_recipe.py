@@ -63,9 +63,11 @@ def test_the_shipped_recipes_resolve_to_the_shipped_checkpoints_configs(name):
     # the resolved student: every recorded architecture field, the newer ones at their (off) defaults
     data = SimpleNamespace(shape_names=ck["shape_names"], rig_id=ck["rig_id"])
     student = T.student_config(data, cfg).to_dict()
-    for key, value in ck["config"].items():
-        if key not in FROM_DATA:
-            assert student[key] == value, (name, key, student[key], value)
+    card = json.loads((MODELS / f"{name}.json").read_text())["student_config"]  # the exported model's
+    for recorded_student in (ck["config"], card):
+        for key, value in recorded_student.items():
+            if key not in FROM_DATA:
+                assert student[key] == value, (name, key, student[key], value)
     from anytalk_rt.train_distill.student.config import StudentConfig
 
     plain = StudentConfig().to_dict()

@@ -20,9 +20,10 @@ from pathlib import Path
 
 from anytalk_rt.errors import AnyTalkError
 
-#: First-class flag -> TrainConfig field.
-_FLAGS = {"data": "data", "out": "out", "seed": "seed", "epochs": "epochs", "max_minutes": "max_minutes",
-          "threads": "threads", "batch_workers": "batch_workers", "max_clips": "max_clips"}
+#: TrainConfig fields with a flag of their own (``--max-minutes`` for ``max_minutes``): the
+#: ones set per run; type and help come from the field, every other knob is ``--set``.
+FLAG_FIELDS = ("data", "out", "seed", "epochs", "max_minutes", "threads", "batch_workers", "max_clips")
+_METAVARS = {"data": "DIR", "out": "RUN", "max_minutes": "M", "batch_workers": "K", "max_clips": "N"}
 
 
 def _recipes_help() -> str:
@@ -36,28 +37,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``anytalk-rt train``."""
     parser.epilog = _recipes_help()
     parser.formatter_class = argparse.RawDescriptionHelpFormatter  # the epilog's lines stay whole
-    parser.add_argument("--data", metavar="DIR", help="teacher set directory (anytalk-rt teacher build)")
-    parser.add_argument("--out", metavar="RUN", help="run directory to create (or resume)")
     parser.add_argument("--recipe", metavar="NAME|FILE",
                         help="the knobs of a shipped recipe (default, lowlatency) or of a recipe file; "
                              "default: the dataclass defaults (the paper's setup)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="set one knob, after the recipe (repeatable): e.g. jerk_weight=22, "
-                             "student.n_fft=320, augment.p_vtlp=0.5; see --list-keys")
-    parser.add_argument("--seed", type=int, help="random seed (the recipe's, else 0)")
-    parser.add_argument("--epochs", type=int, help="passes over the training audio (the recipe's, else 360)")
-    parser.add_argument("--max-minutes", type=float, metavar="M",
-                        help="wall-clock budget; the one-cycle schedule is compressed to fit")
-    parser.add_argument("--threads", type=int, help="torch threads (default 1)")
-    parser.add_argument("--batch-workers", type=int, metavar="K",
-                        help="child processes making the next batches while the trainer steps "
-                             "(default 1; 0 = in-process; the run is the same either way)")
-    parser.add_argument("--max-clips", type=int, metavar="N", help="use only the first N clips (quick tests)")
+                        help="set one knob, after the recipe and the flags (repeatable): e.g. "
+                             "jerk_weight=22, student.n_fft=320, augment.p_vtlp=0.5; see --list-keys")
+    _add_field_flags(parser)
     parser.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     parser.add_argument("--no-progress", "--quiet", dest="no_progress", action="store_true",
                         help="no progress bar")
     parser.add_argument("--list-keys", action="store_true",
                         help="print every key --set and recipes accept (type, default, meaning) and exit")
+
+
+def _add_field_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per :data:`FLAG_FIELDS` entry, typed and documented by its TrainConfig field."""
+    import dataclasses
+    import typing
+
+    from anytalk_rt.train_distill.student.recipe import field_docs
+    from anytalk_rt.train_distill.student.train_config import TrainConfig
+
+    docs, hints = field_docs(TrainConfig), typing.get_type_hints(TrainConfig)
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for name in FLAG_FIELDS:
+        tp = next((a for a in typing.get_args(hints[name]) if a is not type(None)), hints[name])
+        text = docs[name].replace("``", "").rstrip(".")
+        if name not in ("data", "out"):
+            text += f" (default: the recipe's, else {'none' if defaults[name] is None else defaults[name]})"
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=tp, metavar=_METAVARS.get(name),
+                            help=text)
 
 
 def resolve_config(args: argparse.Namespace):
@@ -75,10 +85,10 @@ def resolve_config(args: argparse.Namespace):
         base = TrainConfig().to_dict()
         if args.recipe:
             base = apply_recipe(base, load_recipe(args.recipe))
-    for opt, key in _FLAGS.items():
-        v = getattr(args, opt, None)
+    for name in FLAG_FIELDS:
+        v = getattr(args, name, None)
         if v is not None:
-            base[key] = v
+            base[name] = v
     if args.no_progress:
         base["progress"] = False
     for assignment in args.overrides:

@@ -199,7 +199,7 @@ def _type_name(tp: Any, plural: bool = False) -> str:
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """First docstring line of every field of a dataclass (read from its source)."""
+    """First docstring sentence of every field of a dataclass (read from its source), on one line."""
     tree = ast.parse(inspect.getsource(cls)).body[0]
     docs: dict[str, str] = {}
     body = tree.body if isinstance(tree, ast.ClassDef) else []
@@ -207,12 +207,14 @@ def field_docs(cls: type) -> dict[str, str]:
         if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
                 and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
                 and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split("\n")[0].split())
+            text = " ".join(nxt.value.value.split())
+            end = text.find(". ")
+            docs[node.target.id] = text if end < 0 else text[:end + 1]
     return docs
 
 
 def describe_keys() -> list[str]:
-    """One line per settable key: ``key (type, default): first docstring line``."""
+    """One line per settable key: ``key (type, default): first docstring sentence``."""
     lines = []
     for section, (cls, names) in _section_fields().items():
         docs, hints = field_docs(cls), typing.get_type_hints(cls)
