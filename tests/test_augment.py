@@ -4,10 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.student import augment as A
+from anytalk_rt.timebase import HOP, SAMPLE_RATE as SR
+from anytalk_rt.train_distill.student import audio_fx as A
 from anytalk_rt.train_distill.student.augment import AugmentConfig, AugmentConfigError, Augmenter
-
-SR = A.SR
 
 
 def _tone(seconds: float = 1.0, f: float = 220.0, seed: int = 0) -> np.ndarray:
@@ -83,7 +82,7 @@ def test_speed_changes_pitch_and_keeps_targets_aligned():
     # a target ramp: frame i has value i (in source frames)
     ramp = np.arange(200, dtype=np.float32)[:, None]
     y, (t,) = A.speed_crop(x, [ramp], 0, n_frames, 1.25)
-    assert y.shape == (n_frames * A.HOP,) and t.shape == (n_frames, 1)
+    assert y.shape == (n_frames * HOP,) and t.shape == (n_frames, 1)
     f = np.fft.rfftfreq(y.size, 1 / SR)
     peak = f[np.argmax(np.abs(np.fft.rfft(y)))]
     assert peak == pytest.approx(f0 * 1.25, rel=0.02)
@@ -96,7 +95,7 @@ def test_speed_changes_pitch_and_keeps_targets_aligned():
 def test_speed_crop_unit_factor_is_plain_slice():
     x = _tone(1.0)
     y, (t,) = A.speed_crop(x, [np.arange(100, dtype=np.float32)], 10, 20, 1.0)
-    np.testing.assert_array_equal(y, x[10 * A.HOP:30 * A.HOP])
+    np.testing.assert_array_equal(y, x[10 * HOP:30 * HOP])
     np.testing.assert_array_equal(t, np.arange(10, 30))
 
 
@@ -109,7 +108,7 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     rng = np.random.default_rng(4)
     n = 100
     off = 10  # audio context frames before the first target frame
-    x = np.zeros((n + 2 * off) * A.HOP, np.float32)
+    x = np.zeros((n + 2 * off) * HOP, np.float32)
     w = np.zeros((n, 52), np.float32)
     w[40:60, 17] = 0.6  # speech in the middle
     f = np.zeros((n, 14, 2), np.float32)
@@ -118,18 +117,18 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     cfg.p_events = 1.0
     y, f2, w2 = Augmenter(cfg)(x, f, w, rng, offset=off)
     assert y.shape == x.shape
-    assert np.abs(y[off * A.HOP:(off + 38) * A.HOP]).max() > 0  # events were added in the silences
-    assert np.abs(y[(off + 62) * A.HOP:(off + n) * A.HOP]).max() > 0
-    np.testing.assert_array_equal(y[(off + 40) * A.HOP:(off + 60) * A.HOP], 0)  # speech untouched
-    np.testing.assert_array_equal(y[:off * A.HOP], 0)  # context outside the targets untouched
+    assert np.abs(y[off * HOP:(off + 38) * HOP]).max() > 0  # events were added in the silences
+    assert np.abs(y[(off + 62) * HOP:(off + n) * HOP]).max() > 0
+    np.testing.assert_array_equal(y[(off + 40) * HOP:(off + 60) * HOP], 0)  # speech untouched
+    np.testing.assert_array_equal(y[:off * HOP], 0)  # context outside the targets untouched
     np.testing.assert_array_equal(w2, w)
     np.testing.assert_array_equal(f2, f)
     cfg = AugmentConfig.off()
     cfg.p_nonspeech = 1.0
-    y, f3, w3 = Augmenter(cfg)(_tone(1.0)[: n * A.HOP], f.copy(), w.copy(), rng)
+    y, f3, w3 = Augmenter(cfg)(_tone(1.0)[: n * HOP], f.copy(), w.copy(), rng)
     assert not w3.any() and not f3.any() and A.rms(y) > 0
     # the room tone's level follows nonspeech_range_db (below the speech RMS)
-    x = _tone(1.0)[: n * A.HOP]
+    x = _tone(1.0)[: n * HOP]
     loud, quiet = AugmentConfig.off(), AugmentConfig.off()
     loud.p_nonspeech = quiet.p_nonspeech = 1.0
     loud.nonspeech_range_db, quiet.nonspeech_range_db = (5.0, 5.0), (45.0, 45.0)
@@ -139,7 +138,7 @@ def test_events_are_labelled_neutral_and_only_in_silence():
     # (unit-RMS noise) is the speech RMS times 10^(-5/20) - 10^(-45/20)
     ratio = A.rms(y_loud - y_quiet) / A.rms(x)
     assert ratio == pytest.approx(10 ** (-5 / 20) - 10 ** (-45 / 20), rel=0.02)
-    with pytest.raises(A.AugmentConfigError, match="nonspeech_range_db"):
+    with pytest.raises(AugmentConfigError, match="nonspeech_range_db"):
         AugmentConfig(nonspeech_range_db=(30.0, 10.0)).validate()
 
 

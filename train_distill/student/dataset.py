@@ -21,7 +21,8 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.timebase import FPS, HOP, SAMPLE_RATE
-from anytalk_rt.train_distill.student.augment import Augmenter, speed_crop
+from anytalk_rt.train_distill.student.audio_fx import speed_crop
+from anytalk_rt.train_distill.student.augment import Augmenter
 from anytalk_rt.train_distill.teacher.store import Clip, DatasetError, Phone, TeacherSet
 
 #: Phones whose frames get the closure (sealing) cue.

@@ -140,11 +140,11 @@ class FrontEnd(nn.Module):
         axis is warped by ``factors`` (B,) (vocal-tract-length augmentation, training only).
 
         The warped spectrum at bin ``k`` is the original linearly interpolated at
-        :func:`~.augment.warp_positions`; that interpolation is folded into the filterbank,
+        :func:`~.audio_fx.warp_positions`; that interpolation is folded into the filterbank,
         so a warped log-mel costs the same as a plain one. A factor of 1 gives the
         unwarped filterbank exactly.
         """
-        from anytalk_rt.train_distill.student.augment import warp_positions
+        from anytalk_rt.train_distill.student.audio_fx import warp_positions
 
         base = self.mel_t[self.lo:self.hi].detach().cpu().numpy().astype(np.float64)
         k = base.shape[0]
