@@ -182,7 +182,7 @@ def test_cli_trains_from_a_recipe_file_and_the_run_records_it(train_teacher_set,
     assert saved["train"]["seed"] == 3 and saved["train"]["epochs"] == 1 and saved["student"]["lookahead_ms"] == 40
     assert saved["student"]["channels"] == 32
     ck = torch.load(out / T.CHECKPOINT, weights_only=False)
-    assert ck["train_config"]["recipe"]["sha256"] == sha  # what export reads to name the recipe
+    assert ck["train_config"]["recipe"]["sha256"] == sha  # the checkpoint names its recipe too
     with pytest.raises(TrainError, match="drop --recipe"):  # a run resumes with its own config
         from argparse import ArgumentParser
 

@@ -10,7 +10,7 @@ The shipped ones are in ``recipes/`` next to this module (``--recipe default``);
 works too. Every key is a dataclass field (:class:`train_config.TrainConfig`,
 :class:`config.StudentConfig`, :class:`augment.AugmentConfig`) and unknown keys are an
 error. The resolved training config records the recipe's name, version and file hash
-(``TrainConfig.recipe``), so a run and the model card exported from it say what made them.
+(``TrainConfig.recipe``), so a run's ``config.json`` and checkpoint say what made them.
 """
 from __future__ import annotations
 
