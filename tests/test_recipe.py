@@ -191,3 +191,19 @@ def test_cli_trains_from_a_recipe_file_and_the_run_records_it(train_teacher_set,
         p = ArgumentParser()
         cli_train.add_arguments(p)
         cli_train.resolve_config(p.parse_args(["--out", str(out), "--resume", "--recipe", "default"]))
+
+
+def test_train_default_sh_trains_the_shipped_recipes(tmp_path):
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "train_default.sh"
+    env = {"PATH": "/usr/bin:/bin", "DRY_RUN": "1"}
+    out = subprocess.run(["bash", str(script), "SET", str(tmp_path), "--set", "jerk_weight=22"], env=env,
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out == [f"anytalk-rt train --recipe {n} --data SET --out {tmp_path}/{n} --threads 1 --no-progress "
+                   "--set jerk_weight=22" for n in ("default", "lowlatency")]
+    (tmp_path / "default").mkdir()
+    (tmp_path / "default" / T.STATE_FILE).write_bytes(b"")
+    out = subprocess.run(["bash", str(script), "SET", str(tmp_path)], env={**env, "ONLY": "default"},
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out == [f"anytalk-rt train --data SET --out {tmp_path}/default --resume --threads 1 --no-progress"]
