@@ -148,9 +148,9 @@ def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) ->
 
     A frame rests when no teacher talk landmark is displaced by more than ``rest_eps`` within
     ``rest_dilate`` frames of it: the training's speech-gate target
-    (:func:`train.gate_target`) is 0. Empty arrays without the audio pass.
+    (:func:`~anytalk_rt.train_distill.student.loss_masks.gate_target`) is 0. Empty arrays without the audio pass.
     """
-    from anytalk_rt.train_distill.student.train import gate_target
+    from anytalk_rt.train_distill.student.loss_masks import gate_target
 
     empty = np.zeros((0, N_TALK * 2), np.float32)
     if not solved.pred_feats:

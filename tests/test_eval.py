@@ -12,7 +12,8 @@ from anytalk_rt.cli import main
 from anytalk_rt.timebase import FPS, SAMPLE_RATE
 from anytalk_rt.train_distill.student.eval_report import best_lag, match_shapes, pearson, report_lines
 from anytalk_rt.train_distill.student.evaluate import evaluate_model, stillness
-from anytalk_rt.train_distill.teacher.store import TeacherSet, TeacherSetWriter
+from anytalk_rt.train_distill.teacher.store import TeacherSet
+from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
 
 def _write_set(out: Path, shape_names: list[str], rig_id: str, n_clips: int, split: str = "train") -> Path:

@@ -11,7 +11,7 @@ What each does, with its range (defaults):
   formants and tempo all scale by the factor (a 1.2x male voice has female-like pitch
   and formants). The crop is taken from ``factor`` times as much source audio and the
   targets are time-stretched by the same factor, so audio and targets stay aligned.
-  Done at crop time (:func:`speed_crop`), before the rest.
+  Done at crop time (:func:`audio_fx.speed_crop`), before the rest.
 * **events** (``p_events``): breaths (band-passed noise bursts with a smooth envelope),
   clicks (short decaying impulses) and room-noise patches placed in the crop's silent
   stretches, labelled neutral (zero weights, zero features). ``p_nonspeech``: the whole
@@ -30,7 +30,7 @@ What each does, with its range (defaults):
   spectrum with its frequency axis scaled by the factor (piecewise linear, the top 20 %
   of the band squeezed so Nyquist stays put), as a shorter or longer vocal tract moves
   formants and harmonics, at the same tempo. It is applied inside the student's front
-  end during training (the factor rides on the batch, :func:`warp_positions`), so it
+  end during training (the factor rides on the batch, :func:`audio_fx.warp_positions`), so it
   costs nothing. Off by default; the shipped recipes before it set no factor.
 * **gain** (``p_gain``, -20..+6 dB).
 * **clipping** (``p_clip``): hard clipping at 30-90 % of the crop's peak. Every crop is
@@ -46,10 +46,10 @@ import numpy as np
 
 from anytalk_rt.config import check_config_keys, config_to_dict
 from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.timebase import HOP, SAMPLE_RATE as SR  # SR, HOP: the names dataset/train import from here
-from anytalk_rt.train_distill.student.augment_fx import (add_noise, apply_gain, breath, click, colored_noise,
-                                                         hard_clip, random_eq, reverb, rms, silent_runs,
-                                                         slice_padded, synth_rir, telephone_band)
+from anytalk_rt.timebase import HOP, SAMPLE_RATE
+from anytalk_rt.train_distill.student.audio_fx import (add_noise, apply_gain, colored_noise, hard_clip,
+                                                        random_eq, random_event, reverb, rms, silent_runs,
+                                                        slice_padded, synth_rir, telephone_band)
 
 
 class AugmentConfigError(AnyTalkError):
@@ -131,14 +131,6 @@ class AugmentConfig:
         if self.vtlp_range[0] < 0.7 or self.vtlp_range[1] > 1.4:
             raise AugmentConfigError(f"augmentation vtlp_range={self.vtlp_range} must lie in [0.7, 1.4]")
 
-
-def _event(n: int, rng: np.random.Generator) -> np.ndarray:
-    kind = rng.integers(3)
-    if kind == 0:
-        return breath(n, rng)
-    if kind == 1:
-        return click(n, rng)
-    return colored_noise(n, ("white", "pink", "brown")[rng.integers(3)], rng)
 
 
 # ------------------------------------------------------------------------ augmenter
@@ -228,10 +220,10 @@ class Augmenter:
             -rng.uniform(*self.cfg.nonspeech_range_db) / 20)
         x = room.astype(np.float32)
         for _ in range(int(rng.integers(1, 4))):
-            k = int(rng.uniform(0.05, 0.6) * SR)
+            k = int(rng.uniform(0.05, 0.6) * SAMPLE_RATE)
             k = min(k, n)
             s = int(rng.integers(0, n - k + 1))
-            x[s:s + k] += _event(k, rng) * np.float32(level * 10 ** (-rng.uniform(0, 20) / 20))
+            x[s:s + k] += random_event(k, rng) * np.float32(level * 10 ** (-rng.uniform(0, 20) / 20))
         return x
 
     def _events(self, x: np.ndarray, feat: np.ndarray, weights: np.ndarray, level: float,
@@ -244,7 +236,7 @@ class Augmenter:
                 continue
             k = int(rng.integers(4, b2 - a2 + 1))
             s = int(rng.integers(a2, b2 - k + 1))
-            ev = _event(k * HOP, rng) * np.float32(level * 10 ** (-rng.uniform(0, 20) / 20))
+            ev = random_event(k * HOP, rng) * np.float32(level * 10 ** (-rng.uniform(0, 20) / 20))
             x[(offset + s) * HOP:(offset + s + k) * HOP] += ev
             feat[s:s + k] = 0.0
             weights[s:s + k] = 0.0

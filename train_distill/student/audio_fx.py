@@ -1,8 +1,8 @@
-"""The signal processing behind the training augmentations: gain, noise, EQ, reverb, speed, events.
+"""Signal primitives of the training augmentation (:mod:`augment` draws and combines them):
+level and noise, EQ, synthetic reverb, speed change and vocal-tract warp, breaths and clicks.
 
-Plain functions of numpy arrays (and a ``numpy.random.Generator`` where they draw);
-:class:`~anytalk_rt.train_distill.student.augment.Augmenter` decides when each runs and
-with what range (its module docstring lists them).
+Plain numpy/scipy functions of a signal and a ``numpy.random.Generator``; 16 kHz audio and
+100 fps targets (:mod:`anytalk_rt.timebase`).
 """
 from __future__ import annotations
 
@@ -199,6 +199,7 @@ def _fast_frames(n: int) -> int:
 
 
 def slice_padded(x: np.ndarray, start: int, n: int) -> np.ndarray:
+    """``x[start:start + n]`` as float32, zero-padded where it runs past either end."""
     out = np.zeros(n, np.float32)
     a, b = max(start, 0), min(start + n, x.size)
     if b > a:
@@ -242,3 +243,13 @@ def silent_runs(weights: np.ndarray, feat: np.ndarray, min_len: int, thresh: flo
                 runs.append((start, i))
             start = None
     return runs
+
+
+def random_event(n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` samples of one non-speech event: a breath, a click or a patch of coloured noise."""
+    kind = rng.integers(3)
+    if kind == 0:
+        return breath(n, rng)
+    if kind == 1:
+        return click(n, rng)
+    return colored_noise(n, ("white", "pink", "brown")[rng.integers(3)], rng)
