@@ -36,22 +36,8 @@ import numpy as np
 from anytalk_rt.arkit import MOUTH_OPENING_SHAPES, SPEECH_SHAPES, arkit_name
 from anytalk_rt.errors import RigError
 from anytalk_rt.rig import Rig
+from anytalk_rt.vrm_names import OPENING_PRESETS, V1_TO_V0, VOWEL_PRESETS, VRM0_PRESET_NAMES
 
-#: VRM 1.0 preset name -> the VRM 0.x preset vocabulary used here (lower case).
-_V1_TO_V0 = {"aa": "a", "ih": "i", "ou": "u", "ee": "e", "oh": "o", "blink": "blink",
-             "blinkleft": "blink_l", "blinkright": "blink_r", "happy": "joy", "angry": "angry",
-             "sad": "sorrow", "relaxed": "fun", "surprised": "surprised", "lookup": "lookup",
-             "lookdown": "lookdown", "lookleft": "lookleft", "lookright": "lookright",
-             "neutral": "neutral"}
-#: VRM 0.x preset -> the display name VRM 0.x applications use for it (VMC ``Blend/Val``).
-VRM0_PRESET_NAMES = {"a": "A", "i": "I", "u": "U", "e": "E", "o": "O", "blink": "Blink",
-                     "blink_l": "Blink_L", "blink_r": "Blink_R", "joy": "Joy", "angry": "Angry",
-                     "sorrow": "Sorrow", "fun": "Fun", "lookup": "LookUp", "lookdown": "LookDown",
-                     "lookleft": "LookLeft", "lookright": "LookRight", "neutral": "Neutral"}
-#: Vowel presets: the mouth shapes of speech.
-VOWEL_PRESETS = ("a", "i", "u", "e", "o")
-#: Vowel presets that open the jaw (``i``/``u`` barely do on most avatars).
-OPENING_PRESETS = ("a", "o", "e")
 
 
 @dataclass
@@ -160,7 +146,7 @@ def vrm_expressions(gltf_json: dict, source: str = "vrm") -> list[VrmExpression]
                         raise RigError(f"{where}: bind node {ni} has no mesh")
                     binds.append((int(mesh), _idx(b.get("index"), where, "index"),
                                   _num(b.get("weight", 1.0), where)))
-                preset = _V1_TO_V0.get(name.lower(), name.lower()) if kind == "preset" else None
+                preset = V1_TO_V0.get(name.lower(), name.lower()) if kind == "preset" else None
                 out.append(VrmExpression(str(name), preset, binds))
     return out
 

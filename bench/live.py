@@ -21,13 +21,13 @@ Two runs of the real pipeline (:class:`anytalk_rt.runtime.live.LivePipeline`):
 ``algorithmic_ms`` is the latency fixed by design (model lookahead + batching + one
 block + resampler delay, + one engine frame for interpolated output frames), reported
 apart from the measured values. With held output frames
-(:class:`anytalk_rt.runtime.live.FrameResampler`) latency is measured from the sample
+(:class:`anytalk_rt.runtime.frame_clock.FrameResampler`) latency is measured from the sample
 whose pose a frame shows, not from the frame's nominal time.
 The paced WAV stands in for a microphone: it is planned with a microphone's block
 limit (:attr:`anytalk_rt.runtime.sources.MicSource.max_block_ms`, 10 ms), not with the
 longer blocks ``live --input-wav`` gets (``--file-blocks`` measures those).
 The settings are those ``anytalk-rt live`` would choose
-(:func:`anytalk_rt.runtime.live.plan_live`: least frames per call, output frame sampling,
+(:func:`anytalk_rt.runtime.live_plan.plan_live`: least frames per call, output frame sampling,
 block length and resampler from the model card, blocks on the call grid where they fit)
 unless given; they are reported as ``frames_per_call``, ``frame_sampling``, ``block_ms``,
 ``blocks_on_call_grid``, ``resampler`` and ``budget_ms``. ``targets`` lists the issue's goals
@@ -94,7 +94,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
     """Run both measurements; returns the JSON-able result (see the module docstring)."""
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.runtime.live import LivePipeline, measure_latency, plan_live
+    from anytalk_rt.runtime.live import LivePipeline, measure_latency
+    from anytalk_rt.runtime.live_plan import plan_live
     from anytalk_rt.runtime.sources import MicSource, WavSource
 
     if seconds <= 0 or simulate_minutes < 0:

@@ -121,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _targets(args: argparse.Namespace) -> list[tuple[str, str]]:
     """(protocol, target) pairs from the repeatable --osc / --protocol options."""
-    from anytalk_rt.runtime.sinks import DEFAULT_PORTS
+    from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS
 
     osc, proto = list(args.osc), list(args.protocol)
     if not osc and not proto:
@@ -189,8 +189,11 @@ def run(args: argparse.Namespace) -> int:
     """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.latency_probe import LatencyProbe
-    from anytalk_rt.runtime.live import LivePipeline, plan_live
-    from anytalk_rt.runtime.sinks import CsvRecorder, LiveLinkSink, make_network_sink
+    from anytalk_rt.runtime.live import LivePipeline
+    from anytalk_rt.runtime.live_plan import plan_live
+    from anytalk_rt.runtime.sinks.csv import CsvRecorder
+    from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
+    from anytalk_rt.runtime.sinks.network import make_network_sink
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")

@@ -31,6 +31,8 @@ import numpy as np
 from anytalk_rt.arkit import arkit_name
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import blink_ramp, clip_unit
+from anytalk_rt.timebase import FRAME_S
+from anytalk_rt.vrm_names import BLINK_NAMES, VOWEL_NAMES
 
 
 def _group_of(name: str) -> str | None:
@@ -74,10 +76,6 @@ GROUPS: dict[str, str] = {
 #: Shapes whose *decrease* closes the mouth (smoothing lets it through at once).
 OPENING_SHAPES = ("jawOpen", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                   "mouthUpperUpRight", "mouthFunnel")
-#: VRM 0.x / 1.0 vowel presets (models retargeted to VRM expressions): opening shapes too.
-VRM_VOWELS = ("a", "i", "u", "e", "o", "aa", "ih", "ou", "ee", "oh")
-#: Blink shapes of non-ARKit models (VRM presets), lower-case.
-VRM_BLINKS = ("blink", "blink_l", "blink_r", "blinkleft", "blinkright")
 #: Shapes whose *increase* seals the lips (smoothing lets it through at once).
 SEALING_SHAPES = ("mouthClose", "mouthPressLeft", "mouthPressRight", "mouthRollLower",
                   "mouthRollUpper")
@@ -129,7 +127,7 @@ def rms_db(x: np.ndarray, floor_db: float = -120.0) -> float:
 class LevelMeter:
     """Input level per 10 ms hop of the mono stream, queryable by audio time."""
 
-    def __init__(self, sample_rate: int, hop_s: float = 0.01, keep_s: float = 5.0):
+    def __init__(self, sample_rate: int, hop_s: float = FRAME_S, keep_s: float = 5.0):
         self.sample_rate = int(sample_rate)
         self.hop = max(1, int(round(sample_rate * hop_s)))
         self.hop_s = self.hop / self.sample_rate
@@ -257,7 +255,7 @@ class ClosureSmoother:
             raise AnyTalkError(f"smoothing time constant must be >= 0 s, got {tau}")
         self.tau = float(tau)
         canon = [arkit_name(n) for n in shape_names]
-        self._fast_down = np.array([c in OPENING_SHAPES or (c is None and n.lower() in VRM_VOWELS)
+        self._fast_down = np.array([c in OPENING_SHAPES or (c is None and n.lower() in VOWEL_NAMES)
                                     for c, n in zip(canon, shape_names)], dtype=bool)
         self._fast_up = np.array([c in SEALING_SHAPES for c in canon], dtype=bool)
         self._state: np.ndarray | None = None
@@ -347,7 +345,7 @@ class PostProcessor:
         canon = [arkit_name(n) for n in self.names]
         self._blink_idx = [i for i, (c, n) in enumerate(zip(canon, self.names))
                            if c in ("eyeBlinkLeft", "eyeBlinkRight")
-                           or (c is None and n.lower() in VRM_BLINKS)]
+                           or (c is None and n.lower() in BLINK_NAMES)]
         self._unit_gains = bool(np.all(self.gains == 1.0))
         self._last_t: float | None = None
 

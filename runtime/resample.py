@@ -14,7 +14,7 @@ edge and attenuation with a 2.5x wider transition band, so the filter is 2.5x sh
 (48 kHz -> 16 kHz: 1.3 ms of look-ahead instead of 3.2 ms, 123 taps instead of 303);
 the price is a passband that ends at 6 kHz instead of 7.2 kHz for a 16 kHz target.
 The live runtime picks it only when a latency budget cannot be met otherwise
-(:func:`anytalk_rt.runtime.live.plan_live`).
+(:func:`anytalk_rt.runtime.live_plan.plan_live`).
 
 Delay convention (the same for both paths): the filter is **zero-phase / centred**.
 Output sample ``n`` is the band-limited signal at time ``n / sr_out`` seconds, exactly

@@ -13,7 +13,7 @@ Common interface (duck-typed, see :class:`Source`): ``sample_rate``, ``channels`
 or stdin closed; the source then wakes the ring's reader), ``check()`` (raises
 :class:`DeviceLost` if the input went away) and ``reconnect()``.
 
-Block length: 10 ms by default; the live planner (:func:`anytalk_rt.runtime.live.plan_live`)
+Block length: 10 ms by default; the live planner (:func:`anytalk_rt.runtime.live_plan.plan_live`)
 shortens it to 5 ms when a low-latency model's budget needs it (a sample waits at most
 one block before the consumer can see it).
 """

@@ -8,7 +8,8 @@ import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.runtime.latency_probe import LatencyProbe, llf_frame_number
-from anytalk_rt.runtime.sinks import Frame, LiveLinkSink
+from anytalk_rt.runtime.sinks.base import Frame
+from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
 
 
 class _Clock:

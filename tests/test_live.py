@@ -13,10 +13,12 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 
 from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.runtime.live import FrameResampler, LivePipeline, measure_latency
+from anytalk_rt.runtime.frame_clock import FrameResampler
+from anytalk_rt.runtime.live import LivePipeline, measure_latency
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
-from anytalk_rt.runtime.sinks import CsvRecorder, VmcSink
+from anytalk_rt.runtime.sinks.csv import CsvRecorder
+from anytalk_rt.runtime.sinks.vmc import VmcSink
 from anytalk_rt.runtime.sources import StdinSource, WavSource
 from fixtures_live import free_udp_port, write_test_wav
 
@@ -382,7 +384,8 @@ def test_live_model_with_own_shape_names(own_names_model, tmp_path, udp_receiver
 
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.runtime.sinks import LiveLinkSink, OscSink
+    from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
+    from anytalk_rt.runtime.sinks.osc import OscSink
 
     wav = write_test_wav(tmp_path / "s.wav", 1.0, sr=16000)
     engine = StreamingEngine(own_names_model, frames_per_call=1)

@@ -14,12 +14,12 @@ import pytest
 
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.modelcard import ModelCard
-from anytalk_rt.runtime.live import (BLOCK_COST, CALL_COST, LivePipeline, algorithmic_latency_ms,
-                                     latency_budget_ms, latency_ms_for, measure_latency, plan_cost,
-                                     plan_live)
+from anytalk_rt.runtime.live import LivePipeline, measure_latency
+from anytalk_rt.runtime.live_plan import (BLOCK_COST, CALL_COST, algorithmic_latency_ms, latency_budget_ms,
+                                          latency_ms_for, plan_cost, plan_live)
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
-from anytalk_rt.runtime.sinks import CsvRecorder
+from anytalk_rt.runtime.sinks.csv import CsvRecorder
 from anytalk_rt.runtime.sources import WavSource
 from fixtures_live import write_test_wav
 
@@ -284,7 +284,7 @@ def test_cli_live_prints_the_plan(exported_model, tmp_path):
 
 # ---------------------------------------------------------------- blocks on the call grid
 def test_blocks_align_only_in_whole_hops_that_divide_the_call():
-    from anytalk_rt.runtime.live import blocks_align, hop_input_samples
+    from anytalk_rt.runtime.live_plan import blocks_align, hop_input_samples
 
     card = _card(50)
     assert hop_input_samples(card, 48000) == 480 and hop_input_samples(card, 22050) is None

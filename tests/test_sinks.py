@@ -13,9 +13,13 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 
 from anytalk_rt.arkit import ARKIT_52, LLF_CSV_COLUMNS, pascal
 from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.runtime.sinks import (VRM0_PRESETS, CsvRecorder, Frame, LiveLinkSink, OscSink,
-                                      VmcSink, arkit_vector, osc_message, parse_target,
-                                      vrm0_presets)
+from anytalk_rt.runtime.sinks.base import Frame, arkit_vector, parse_target
+from anytalk_rt.runtime.sinks.csv import CsvRecorder
+from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
+from anytalk_rt.runtime.sinks.osc import OscSink, osc_message
+from anytalk_rt.runtime.sinks.vmc import VmcSink
+from anytalk_rt.runtime.sinks.vrm0 import vrm0_presets
+from anytalk_rt.vrm_names import VMC_PRESETS
 from fixtures_live import UdpReceiver, free_udp_port
 
 
@@ -37,11 +41,11 @@ def _check_vmc_messages(msgs, frame):
     assert apply.address == "/VMC/Ext/Blend/Apply" and apply.params == []
     assert all(m.address == "/VMC/Ext/Blend/Val" for m in vals)
     names = [m.params[0] for m in vals]
-    assert names == list(VRM0_PRESETS) + [pascal(n) for n in ARKIT_52]
+    assert names == list(VMC_PRESETS) + [pascal(n) for n in ARKIT_52]
     got = np.array([m.params[1] for m in vals], dtype=np.float32)
     assert np.all((got >= 0) & (got <= 1))
-    np.testing.assert_array_equal(got[len(VRM0_PRESETS):], frame.weights)
-    np.testing.assert_array_equal(got[:len(VRM0_PRESETS)], vrm0_presets(frame.weights))
+    np.testing.assert_array_equal(got[len(VMC_PRESETS):], frame.weights)
+    np.testing.assert_array_equal(got[:len(VMC_PRESETS)], vrm0_presets(frame.weights))
 
 
 def test_vmc_bundled_frame_is_vals_then_apply(udp_receiver):
@@ -62,7 +66,7 @@ def test_vmc_unbundled_sends_one_message_per_datagram(udp_receiver):
     sink = VmcSink("127.0.0.1", udp_receiver.port, bundle=False)
     f = _frame(0, seed=4)
     sink.send(f)
-    n = len(VRM0_PRESETS) + 52 + 1
+    n = len(VMC_PRESETS) + 52 + 1
     data = udp_receiver.wait_for(n)
     sink.close()
     assert len(data) == n
@@ -75,16 +79,16 @@ def test_vrm0_mapping_documented_cases():
     assert np.all(vrm0_presets(w) == 0)  # neutral face: no vowel
     j = ARKIT_52.index
     w[j("jawOpen")] = 0.6
-    p = dict(zip(VRM0_PRESETS, vrm0_presets(w)))
+    p = dict(zip(VMC_PRESETS, vrm0_presets(w)))
     assert p["A"] == pytest.approx(1.0) and p["O"] == 0 and p["E"] == 0
     w[j("mouthClose")] = 0.6  # lips sealed over an open jaw: not an "A"
-    assert dict(zip(VRM0_PRESETS, vrm0_presets(w)))["A"] == pytest.approx(0.0)
+    assert dict(zip(VMC_PRESETS, vrm0_presets(w)))["A"] == pytest.approx(0.0)
     w[:] = 0
     w[j("mouthPucker")] = 1.0
-    p = dict(zip(VRM0_PRESETS, vrm0_presets(w)))
+    p = dict(zip(VMC_PRESETS, vrm0_presets(w)))
     assert p["U"] == pytest.approx(1.0) and p["O"] == 0
     w[j("eyeBlinkLeft")] = 0.7
-    p = dict(zip(VRM0_PRESETS, vrm0_presets(w)))
+    p = dict(zip(VMC_PRESETS, vrm0_presets(w)))
     assert p["Blink_L"] == pytest.approx(0.7) and p["Blink_R"] == 0
     rng = np.random.default_rng(1)
     for _ in range(50):
