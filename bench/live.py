@@ -24,7 +24,7 @@ apart from the measured values. With held output frames
 (:class:`anytalk_rt.runtime.frame_clock.FrameResampler`) latency is measured from the sample
 whose pose a frame shows, not from the frame's nominal time.
 The paced WAV stands in for a microphone: it is planned with a microphone's block
-limit (:attr:`anytalk_rt.runtime.sources.MicSource.max_block_ms`, 10 ms), not with the
+limit (:attr:`anytalk_rt.runtime.mic_source.MicSource.max_block_ms`, 10 ms), not with the
 longer blocks ``live --input-wav`` gets (``--file-blocks`` measures those).
 The settings are those ``anytalk-rt live`` would choose
 (:func:`anytalk_rt.runtime.live_plan.plan_live`: least frames per call, output frame sampling,
@@ -96,7 +96,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.live import LivePipeline, measure_latency
     from anytalk_rt.runtime.live_plan import plan_live
-    from anytalk_rt.runtime.sources import MicSource, WavSource
+    from anytalk_rt.runtime.mic_source import MicSource
+    from anytalk_rt.runtime.wav_source import WavSource
 
     if seconds <= 0 or simulate_minutes < 0:
         raise AnyTalkError("--seconds must be > 0 and --simulate-minutes >= 0")

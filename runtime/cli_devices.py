@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print one line per input device; ``*`` marks the default."""
-    from anytalk_rt.runtime.sources import list_input_devices
+    from anytalk_rt.runtime.mic_source import list_input_devices
 
     devices = list_input_devices()
     if args.json:

@@ -151,7 +151,9 @@ def _model_path(args: argparse.Namespace):
 
 
 def _source(args: argparse.Namespace):
-    from anytalk_rt.runtime.sources import MicSource, StdinSource, WavSource
+    from anytalk_rt.runtime.mic_source import MicSource
+    from anytalk_rt.runtime.stdin_source import StdinSource
+    from anytalk_rt.runtime.wav_source import WavSource
 
     chosen = [n for n, v in (("--input-wav", args.input_wav), ("--stdin-rate", args.stdin_rate),
                              ("--device", args.device)) if v is not None]

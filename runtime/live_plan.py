@@ -37,7 +37,7 @@ import math
 from dataclasses import dataclass
 
 from anytalk_rt.runtime.frame_clock import SAMPLINGS, check_sampling
-from anytalk_rt.runtime.sources import Source, _block_samples
+from anytalk_rt.runtime.sources import Source, block_samples
 
 from anytalk_rt.errors import AnyTalkError
 
@@ -106,7 +106,7 @@ def blocks_align(card, sample_rate: int, frames_per_call: int, block_ms: float) 
     h = hop_input_samples(card, sample_rate)
     if h is None:
         return False
-    b = _block_samples(int(sample_rate), block_ms)  # the source's own rounding
+    b = block_samples(int(sample_rate), block_ms)  # the source's own rounding
     return b % h == 0 and int(frames_per_call) % (b // h) == 0
 
 

@@ -19,7 +19,8 @@ from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
 from anytalk_rt.runtime.sinks.csv import CsvRecorder
 from anytalk_rt.runtime.sinks.vmc import VmcSink
-from anytalk_rt.runtime.sources import StdinSource, WavSource
+from anytalk_rt.runtime.stdin_source import StdinSource
+from anytalk_rt.runtime.wav_source import WavSource
 from fixtures_live import free_udp_port, write_test_wav
 
 OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)

@@ -20,7 +20,7 @@ from anytalk_rt.runtime.live_plan import (BLOCK_COST, CALL_COST, algorithmic_lat
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
 from anytalk_rt.runtime.sinks.csv import CsvRecorder
-from anytalk_rt.runtime.sources import WavSource
+from anytalk_rt.runtime.wav_source import WavSource
 from fixtures_live import write_test_wav
 
 OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)
@@ -70,7 +70,8 @@ def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
     (20, 48000, 2, 8.0, "low-delay", 39.29),  # low latency: every other hop
 ])
 def test_plan_for_a_microphone(lookahead, sr, k, block, res, alg):
-    from anytalk_rt.runtime.sources import MicSource, WavSource
+    from anytalk_rt.runtime.mic_source import MicSource
+    from anytalk_rt.runtime.wav_source import WavSource
 
     card = _card(lookahead)
     assert MicSource.max_block_ms == 10.0 and WavSource.max_block_ms == 40.0
@@ -332,13 +333,13 @@ def test_a_file_source_ends_its_blocks_on_the_grid(tmp_path):
     assert ends[0] == 149 and ends[-1] == 14400
     assert all(e % 480 == 149 for e in ends[:-1]) and sorted(ends) == ends
     with pytest.raises(AnyTalkError, match="grid"):  # a pipe cannot keep a grid
-        from anytalk_rt.runtime.sources import StdinSource
+        from anytalk_rt.runtime.stdin_source import StdinSource
 
         StdinSource(16000, stream=open(wav, "rb")).set_block_ms(10.0, phase=3)
 
 
 def test_a_microphone_drops_the_head_of_its_first_block_to_reach_the_grid():
-    from anytalk_rt.runtime.sources import MicSource
+    from anytalk_rt.runtime.mic_source import MicSource
 
     mic = MicSource.__new__(MicSource)  # the callback and the grid arithmetic, no device
     mic.channels, mic.ring, mic.status_flags = 1, RingBuffer(48000), 0
