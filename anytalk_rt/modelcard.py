@@ -180,8 +180,12 @@ class ModelCard:
                 self.output_delay_frames != self.lookahead_frames - self.body_stride:
             bad(f"lookahead_frames={self.lookahead_frames} / output_delay_frames={self.output_delay_frames} "
                 f"inconsistent (body_stride {self.body_stride})")
-        if not self.shape_names or len(set(self.shape_names)) != len(self.shape_names):
+        if not self.shape_names:
             bad("shape_names must be a non-empty list of distinct names")
+        dup = sorted({n for n in self.shape_names if self.shape_names.count(n) > 1})
+        if dup:  # name them: a retargeted card with a repeated column is hard to spot by eye
+            bad(f"shape_names must be distinct, but {', '.join(map(repr, dup))} appear more than "
+                "once; re-export the model with unique shape names")
         if "state_pcm" not in self.states or list(self.states["state_pcm"]) != [1, self.history_samples]:
             bad(f"state_pcm must have shape [1, {self.history_samples}]")
         for name, shape in self.states.items():

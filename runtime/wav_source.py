@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -30,13 +31,16 @@ class WavSource(Source):
     first one may be shorter, and so may the one that ends at a loop's wrap. ``loop``
     restarts the file without a gap; audio time keeps counting. ``speed=0`` releases as
     fast as the consumer reads (no overruns) — for simulations and benchmarks.
+    ``clock`` / ``sleep`` (default :func:`time.monotonic` / :func:`time.sleep`) pace the
+    blocks and stamp their arrival; tests inject a simulated clock to check the schedule.
     """
 
     can_align = True
 
     def __init__(self, path: str | Path, loop: bool = False, speed: float = 1.0,
                  block_ms: float = BLOCK_MS, ring_seconds: float = RING_SECONDS,
-                 max_seconds: float | None = None):
+                 max_seconds: float | None = None, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
         self.path = Path(path)
         self.data, self.sample_rate = read_audio_file(self.path)
         self.data = np.ascontiguousarray(self.data, dtype=np.float32)
@@ -54,13 +58,15 @@ class WavSource(Source):
         self._stop = threading.Event()
         self._done = False
         self.started_at = 0.0
+        self._clock, self._sleep = clock, sleep
 
     def _run(self) -> None:
         n_total = self.data.shape[0]
         fb = 4 * self.channels  # bytes per frame of self._raw
         pos = 0  # position in the file
         sent = 0  # samples delivered (audio clock)
-        t0 = time.monotonic()
+        clock, sleep = self._clock, self._sleep
+        t0 = clock()
         self.started_at = t0
         while not self._stop.is_set():
             if pos >= n_total:
@@ -76,14 +82,14 @@ class WavSource(Source):
                 # time.sleep, not Event.wait: a bare nanosleep per block, no Condition
                 # and lock allocated each time; stop() is noticed within 50 ms.
                 due = t0 + (sent + n) / self.sample_rate / self.speed
-                while (delay := due - time.monotonic()) > 0 and not self._stop.is_set():
-                    time.sleep(min(delay, 0.05))
+                while (delay := due - clock()) > 0 and not self._stop.is_set():
+                    sleep(min(delay, 0.05))
                 if self._stop.is_set():
                     break
             else:  # as fast as possible, but never overrun the reader (blocking wait)
                 while not self.ring.wait_space(n, 0.1) and not self._stop.is_set():
                     pass
-            self.ring.write_frames(self._raw[pos * fb:(pos + n) * fb])
+            self.ring.write_frames(self._raw[pos * fb:(pos + n) * fb], clock())
             pos += n
             sent += n
         self._done = not self._stop.is_set()  # end of input, not a stop request

@@ -87,25 +87,50 @@ def test_frame_resampler_hold_sends_each_frame_with_the_latest_engine_frame():
         FrameResampler(60, "cubic")
 
 
-def test_wav_source_is_paced_in_real_time_and_loops(tmp_path):
-    wav = write_test_wav(tmp_path / "a.wav", 0.6, sr=16000)
-    src = WavSource(wav)
-    got, t0 = 0, time.monotonic()
+class SimClock:
+    """A simulated monotonic clock: ``sleep`` advances it at once (no real waiting)."""
+
+    def __init__(self, now: float = 100.0):
+        self.now = now
+        self.slept: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.now += s
+
+
+def _run_to_end(src: WavSource) -> None:
     src.start()
-    while not (src.finished and src.ring.available == 0):
-        blk = src.ring.read()
-        if blk is not None:
-            got += len(blk.samples)
-        src.ring.wait(0.01)
-    elapsed = time.monotonic() - t0
-    src.stop()
-    assert got == int(0.6 * 16000)
-    assert 0.45 < elapsed < 1.0  # real time, generous for a busy CI machine
-    loop = WavSource(wav, loop=True)
-    loop.start()
-    time.sleep(1.0)
-    loop.stop()
-    assert loop.ring.total_written > 0.6 * 16000 and not loop.finished
+    src._thread.join(5.0)  # simulated time: the pacer finishes at once
+    assert src.finished
+
+
+def test_wav_source_is_paced_in_real_time_and_loops(tmp_path):
+    """Blocks leave on the absolute schedule start + samples / rate, each stamped with the
+    time it left; naps are at most 50 ms; a loop restarts the file without a gap."""
+    wav = write_test_wav(tmp_path / "a.wav", 0.6, sr=16000)
+    clock = SimClock()
+    src = WavSource(wav, clock=clock, sleep=clock.sleep)
+    _run_to_end(src)
+    ring = src.ring
+    ends = ring._stamp_end[:ring._stamps]
+    assert ends == list(range(160, 9601, 160))  # 10 ms blocks
+    walls = np.array(ring._stamp_wall[:ring._stamps])
+    np.testing.assert_allclose(walls, 100.0 + np.array(ends) / 16000, atol=1e-9)
+    assert clock.now == pytest.approx(100.6) and max(clock.slept) <= 0.05
+    half = SimClock()
+    fast = WavSource(wav, speed=2.0, clock=half, sleep=half.sleep)
+    _run_to_end(fast)
+    assert half.now == pytest.approx(100.3)  # twice real time
+    loop_clock = SimClock()
+    loop = WavSource(wav, loop=True, max_seconds=1.5, clock=loop_clock, sleep=loop_clock.sleep)
+    _run_to_end(loop)
+    assert loop.ring.total_written == 24000 and loop_clock.now == pytest.approx(101.5)
+    got = loop.ring.read().samples[:, 0]
+    np.testing.assert_array_equal(got, np.tile(src.data[:, 0], 3)[:24000])  # no gap at the wraps
 
 
 def test_stdin_source_reads_pcm_until_eof():

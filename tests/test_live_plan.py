@@ -325,10 +325,8 @@ def test_a_file_source_ends_its_blocks_on_the_grid(tmp_path):
     src.set_block_ms(10.0, phase=149)
     assert src.block_phase == 149
     src.start()
-    deadline = time.monotonic() + 5
-    while not src.finished and time.monotonic() < deadline:
-        src.ring.read()
-        time.sleep(0.001)
+    src._thread.join(5.0)  # speed 0 and a ring that holds the whole file: no reader needed
+    assert src.finished
     ends = _block_ends(src)
     assert ends[0] == 149 and ends[-1] == 14400
     assert all(e % 480 == 149 for e in ends[:-1]) and sorted(ends) == ends

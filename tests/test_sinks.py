@@ -224,3 +224,81 @@ def test_arkit_vector_matches_any_spelling():
     assert v[ARKIT_52.index("mouthSmileLeft")] == pytest.approx(0.2)
     assert v[ARKIT_52.index("jawOpen")] == pytest.approx(0.7)
     assert v.sum() == pytest.approx(0.9)
+
+
+def _vmc_values(udp_receiver, weights) -> dict[str, float]:
+    """Send one ARKit frame through a real VMC sink; the decoded name -> value map."""
+    n = len(udp_receiver.packets) + 1
+    sink = VmcSink("127.0.0.1", udp_receiver.port, bundle=True, shapes="vrm")
+    sink.send(Frame(0, 0.0, np.asarray(weights, dtype=np.float32)))
+    raw = udp_receiver.wait_for(n)[-1]
+    sink.close()
+    return {m.params[0]: m.params[1] for m in OscBundle(raw) if m.params}
+
+
+def test_vrm0_presets_over_vmc_equal_hand_derived_values(udp_receiver):
+    """Expected values worked out by hand from the formulas in DESIGN / the vrm0 docstring:
+    open = (0.45 - 0.15) / 0.6 = 0.5, round = max(0.2, 0.4) = 0.4,
+    wide = max((0.1 + 0.3) / 2, (0.5 + 0.3) / 2) = 0.4, so A = 0.5 * 0.6 * 0.6 = 0.18,
+    I = 0.5 * 0.6 * 0.4 = 0.12, U = 0.5 * 0.4 = 0.2, E = 0.5 * 0.6 * 0.4 = 0.12, O = 0.5 * 0.4 = 0.2."""
+    w = dict(jawOpen=0.45, mouthClose=0.15, mouthFunnel=0.2, mouthPucker=0.4,
+             mouthStretchLeft=0.1, mouthStretchRight=0.3, mouthSmileLeft=0.5,
+             mouthSmileRight=0.3, eyeBlinkLeft=0.3, eyeBlinkRight=0.9, browInnerUp=0.7)
+    got = _vmc_values(udp_receiver, [w.get(n, 0.0) for n in ARKIT_52])
+    want = {"A": 0.18, "I": 0.12, "U": 0.2, "E": 0.12, "O": 0.2, "Blink_L": 0.3,
+            "Blink_R": 0.9, "Joy": 0.0, "Angry": 0.0, "Sorrow": 0.0, "Fun": 0.0}
+    assert list(got) == list(want)  # --vmc-shapes vrm: the 11 presets, in this order
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, abs=1e-6), k
+
+
+def test_vrm0_presets_saturate_by_hand(udp_receiver):
+    """jawOpen 0.9 > 0.6 opens fully (open = 1), nothing round or wide: a pure A; a jaw
+    sealed by mouthClose 0.9 has no opening at all, and a wide mouth then is a pure I."""
+    j = ARKIT_52.index
+    w = np.zeros(52)
+    w[j("jawOpen")] = 0.9
+    got = _vmc_values(udp_receiver, w)
+    assert [got[k] for k in ("A", "I", "U", "E", "O")] == [1.0, 0.0, 0.0, 0.0, 0.0]
+    w[j("mouthClose")] = 0.9
+    w[j("mouthSmileLeft")] = w[j("mouthSmileRight")] = 1.0
+    got = _vmc_values(udp_receiver, w)
+    assert [got[k] for k in ("A", "I", "U", "E", "O")] == [0.0, 1.0, 0.0, 0.0, 0.0]
+
+
+def test_livelink_ntsc_rate_is_the_rational_30000_over_1001(udp_receiver):
+    for n, (fps, want) in enumerate(((29.97, (30000, 1001)), (59.94, (60000, 1001)),
+                                     (23.976, (24000, 1001)), (30000 / 1001, (30000, 1001)),
+                                     (60, (60, 1)), (24.5, (24500, 1000))), start=1):
+        sink = LiveLinkSink("127.0.0.1", udp_receiver.port, fps=fps)
+        sink.send(_frame(0))
+        raw = udp_receiver.wait_for(n)[-1]
+        sink.close()
+        d = _decode_llf(raw)
+        assert (d["fps"], d["den"]) == want, fps
+
+
+def test_livelink_packet_equals_bytes_built_by_hand(udp_receiver):
+    """DESIGN section 4, byte by byte: <I version 6; '$' + 36-char UUID; !i name length in
+    UTF-8 bytes + name; !II frame, subframe; !II fps, denominator; !B 61; 61 big-endian
+    float32 (52 ARKit in Apple's order, clipped to [0, 1], then 9 zero rotations)."""
+    dev = "123e4567-e89b-12d3-a456-426614174000"
+    subject = "Gesicht-\u00c4\U0001F600"  # 10 characters, 14 UTF-8 bytes
+    w = np.zeros(52, dtype=np.float32)
+    j = ARKIT_52.index
+    w[j("jawOpen")], w[j("mouthClose")] = 0.5, 0.25
+    w[j("eyeBlinkLeft")], w[j("tongueOut")] = 1.5, -0.5  # clipped to 1 and 0
+    sink = LiveLinkSink("127.0.0.1", udp_receiver.port, fps=29.97, subject=subject, device_id=dev)
+    sink.send(Frame(7, 7 / 29.97, w))
+    (raw,) = udp_receiver.wait_for(1)
+    sink.close()
+    floats = [b"\x00\x00\x00\x00"] * 61
+    floats[j("jawOpen")] = bytes.fromhex("3f000000")  # 0.5
+    floats[j("mouthClose")] = bytes.fromhex("3e800000")  # 0.25
+    floats[j("eyeBlinkLeft")] = bytes.fromhex("3f800000")  # 1.0
+    want = (bytes.fromhex("06000000") + b"$" + dev.encode("ascii")
+            + bytes.fromhex("0000000e") + b"Gesicht-" + bytes.fromhex("c384") + bytes.fromhex("f09f9880")
+            + bytes.fromhex("00000007") + bytes.fromhex("00000000")
+            + bytes.fromhex("00007530") + bytes.fromhex("000003e9")  # 30000 / 1001
+            + bytes.fromhex("3d") + b"".join(floats))
+    assert raw == want

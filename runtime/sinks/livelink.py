@@ -1,7 +1,7 @@
 """Live Link Face sink: UDP packets for Unreal (default 127.0.0.1:11111), DESIGN section 4.
 
 ``<I`` version 6, ``$`` + 36-character UUID, ``!i`` subject-name length + name,
-``!II`` frame number + subframe, ``!II`` fps + denominator, ``!B`` 61, then 61 ``!f``
+``!II`` frame number + subframe, ``!II`` fps + denominator (:func:`livelink_rate`), ``!B`` 61, then 61 ``!f``
 (52 ARKit shapes in Apple's order + 9 head/eye rotations, sent as 0). Frame numbers
 are the output frame indices and always increase.
 """
@@ -41,16 +41,27 @@ def livelink_device_id(text: str | None = None) -> str:
     return "$" + t
 
 
+def livelink_rate(fps: float) -> tuple[int, int]:
+    """The frame rate as Live Link's rational ``(numerator, denominator)``: whole rates
+    over 1, the NTSC family (23.976, 29.97, 59.94 ...) as ``n*1000/1001`` (what timecode
+    receivers expect, e.g. 30000/1001), any other rate in thousandths."""
+    fps = float(fps)
+    if fps.is_integer():
+        return int(fps), 1
+    ntsc = fps * 1001 / 1000  # a whole number for the NTSC rates (29.97 -> 30)
+    # 29.97 is 30000/1001 rounded to 4 digits: within 5e-4 of a whole number once scaled
+    if round(ntsc) > 0 and abs(ntsc - round(ntsc)) < 5e-4:
+        return int(round(ntsc)) * 1000, 1001
+    return int(round(fps * 1000)), 1000
+
+
 def livelink_packet(device_id: str, subject: str, frame_number: int, fps: float,
                     values61: np.ndarray, subframe: int = 0) -> bytes:
     """One Live Link Face UDP packet (layout in the module docstring)."""
     if len(device_id) != 37 or not device_id.startswith("$"):
         raise AnyTalkError("Live Link device id must be '$' + a 36-character UUID")
     name = subject.encode("utf-8")
-    if float(fps).is_integer():
-        num, den = int(fps), 1
-    else:
-        num, den = int(round(fps * 1000)), 1000
+    num, den = livelink_rate(fps)
     vals = np.asarray(values61, dtype=">f4")
     if vals.shape != (LLF_VALUE_COUNT,):
         raise AnyTalkError(f"Live Link packet needs {LLF_VALUE_COUNT} values, got {vals.shape}")
