@@ -1,10 +1,16 @@
-"""CSV recorder sink (``live --record``): the live stream as Live Link Face CSV."""
+"""CSV recorder sink (``live --record``): the live stream as Live Link Face CSV.
+
+A recording never stops the live stream: when the disk fills up (or any other write
+error), the recorder warns once, keeps the whole rows already written (a row cut short by
+the failed write is cut off again), stops recording and the stream goes on.
+"""
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import numpy as np
-from anytalk_rt.runtime.sinks.base import Frame, Sink, is_arkit_layout
+from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, is_arkit_layout, stderr_warn
 
 from anytalk_rt.arkit import ARKIT_52, LLF_VALUE_COUNT
 
@@ -17,11 +23,15 @@ class CsvRecorder(Sink):
 
     Rows are appended to a temporary file next to ``path`` as frames arrive and the
     file is moved into place by :meth:`close`, so ``path`` never holds a partial
-    recording; a stream that produced no frame leaves no file.
+    recording; a stream that produced no frame leaves no file. Rows reach the file in
+    whole-row chunks of about :data:`CHUNK_BYTES`; a write error ends the recording
+    there (see the module docstring) and is reported once through ``warn``.
     """
 
-    def __init__(self, path: str, fps: float):
-        import os
+    #: Bytes of rows collected before they are handed to the OS (one write each).
+    CHUNK_BYTES = 8192
+
+    def __init__(self, path: str, fps: float, warn: Warn = stderr_warn):
         import tempfile
         from pathlib import Path
 
@@ -44,7 +54,13 @@ class CsvRecorder(Sink):
             fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
         except OSError as exc:
             raise OutputError(f"{self.path}: cannot write to '{parent}' ({exc.strerror or exc})") from exc
-        self._fh = os.fdopen(fd, "w", encoding="utf-8", newline="")
+        self._fd = fd
+        self.warn = warn
+        self._pending: list[str] = []  # whole lines not yet written
+        self._pending_chars = 0
+        self._size = 0  # bytes in the file, all whole lines
+        self._lines = 0  # lines in the file (header included)
+        self.failed: str | None = None  # why recording stopped early, None while it works
         self._llf_header = ",".join(LLF_CSV_COLUMNS)
         self._decimals = DECIMALS
         self._values = np.zeros(LLF_VALUE_COUNT, dtype=np.float64)
@@ -62,35 +78,81 @@ class CsvRecorder(Sink):
 
     def _header(self) -> None:
         self._header_done = True
-        self._fh.write((",".join(["time"] + self.names_in) if self._plain else self._llf_header) + "\n")
+        self._line((",".join(["time"] + self.names_in) if self._plain else self._llf_header) + "\n")
+
+    def _line(self, text: str) -> None:
+        """Queue one whole line; write the queue once it holds a chunk."""
+        self._pending.append(text)
+        self._pending_chars += len(text)
+        if self._pending_chars >= self.CHUNK_BYTES:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write the queued lines; on an OS error keep only the whole lines on disk."""
+        if not self._pending or self.failed is not None:
+            return
+        data = "".join(self._pending).encode("utf-8")
+        lines = len(self._pending)
+        self._pending.clear()
+        self._pending_chars = 0
+        done = 0
+        try:
+            while done < len(data):  # a full disk may first take part of it, then fail
+                done += os.write(self._fd, data[done:])
+        except OSError as exc:
+            self._stop_recording(exc, data, done)
+            return
+        self._size += len(data)
+        self._lines += lines
+
+    def _stop_recording(self, exc: OSError, data: bytes, done: int) -> None:
+        keep = data.rfind(b"\n", 0, done) + 1  # end of the last whole line that got out
+        self._lines += data.count(b"\n", 0, keep)
+        self._size += keep
+        try:
+            os.ftruncate(self._fd, self._size)  # drop a row cut short (frees space too)
+        except OSError:
+            pass  # not a regular file: nothing more can be done about the tail
+        self.frames = max(0, self._lines - 1)  # rows in the file, header not counted
+        self.failed = f"{exc.strerror or exc}"
+        self.warn(f"{self.label}: cannot write ({self.failed}); recording stopped after "
+                  f"{self.frames} frames (whole rows kept), the live stream goes on")
 
     def send(self, frame: Frame) -> None:
+        if self.failed is not None:
+            return
         if not self._header_done:
             self._header()
         if self._plain:
             w = np.clip(np.nan_to_num(frame.weights), 0.0, 1.0).tolist()
-            self._fh.write(self._fmt_plain % (max(0.0, frame.time), *w) + "\n")
             self.frames += 1
+            self._line(self._fmt_plain % (max(0.0, frame.time), *w) + "\n")
             return
         self._values[:52] = np.clip(np.nan_to_num(frame.weights[self._order]), 0.0, 1.0)
         row = f"{self._timecode(max(0.0, frame.time), self.fps)},{LLF_VALUE_COUNT},"
-        self._fh.write(row + self._fmt % tuple(self._values) + "\n")
         self.frames += 1
+        self._line(row + self._fmt % tuple(self._values) + "\n")
 
     def close(self) -> None:
         """Finalise: move the recording into place (or discard it if empty)."""
-        import os
+        from anytalk_rt.runtime.writers import OutputError
 
         if self._closed:
             return
         self._closed = True
         try:
-            self._fh.close()
+            self._flush()
+            os.close(self._fd)
             if self.frames:
                 os.replace(self._tmp, self.path)
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot finish the recording ({exc.strerror or exc})") from None
         finally:
             if os.path.exists(self._tmp):
                 os.unlink(self._tmp)
 
     def stats(self) -> dict:
-        return {"sink": self.label, "frames": self.frames}
+        out = {"sink": self.label, "frames": self.frames}
+        if self.failed is not None:
+            out["stopped"] = self.failed
+        return out
