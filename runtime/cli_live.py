@@ -120,7 +120,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _targets(args: argparse.Namespace) -> list[tuple[str, str]]:
-    """(protocol, target) pairs from the repeatable --osc / --protocol options."""
+    """(protocol, target) pairs from the repeatable --osc / --protocol options, each
+    checked (:func:`~anytalk_rt.runtime.sinks.base.parse_target`) before anything starts."""
+    from anytalk_rt.runtime.sinks.base import parse_target
+
+    pairs = _target_pairs(args)
+    for protocol, target in pairs:
+        parse_target(target, protocol)
+    return pairs
+
+
+def _target_pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
     from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS
 
     osc, proto = list(args.osc), list(args.protocol)
@@ -199,6 +209,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
+    if args.samplerate is not None and args.samplerate <= 0:
+        raise AnyTalkError(f"--samplerate must be a positive rate in Hz (e.g. 48000), got {args.samplerate}")
     if args.duration is not None and args.duration <= 0:
         raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
     post = _post_config(args)

@@ -86,6 +86,9 @@ def parse_target(text: str, protocol: str) -> tuple[str, int]:
     if protocol not in DEFAULT_PORTS:
         raise AnyTalkError(f"--protocol {protocol!r}: choose one of {', '.join(PROTOCOLS)}")
     t = text.strip()
+    if not t:  # an empty --osc is a mistake (an unset variable?), not "the default target"
+        raise AnyTalkError(f"--osc {text!r}: empty target; write HOST:PORT (e.g. "
+                           f"127.0.0.1:{DEFAULT_PORTS[protocol]}) or leave --osc out for the default")
     host, port = t, DEFAULT_PORTS[protocol]
     if t.startswith("["):  # [ipv6]:port
         end = t.find("]")
