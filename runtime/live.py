@@ -44,6 +44,9 @@ import time
 from typing import Callable, Sequence
 
 import numpy as np
+
+from anytalk_rt.arkit import ARKIT_52, reorder_to
+from anytalk_rt.errors import AnyTalkError, ModelError
 from anytalk_rt.runtime.frame_clock import CaptureClock, FrameResampler
 from anytalk_rt.runtime.latency_probe import LatencyProbe
 from anytalk_rt.runtime.live_plan import algorithmic_latency_ms, resampler_delay_ms
@@ -51,9 +54,6 @@ from anytalk_rt.runtime.live_stats import LiveStats
 from anytalk_rt.runtime.postprocess import LevelMeter, PostConfig, PostProcessor
 from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, stderr_warn
 from anytalk_rt.runtime.sources import DeviceLost, Source
-
-from anytalk_rt.arkit import ARKIT_52, reorder_to
-from anytalk_rt.errors import AnyTalkError, ModelError
 
 
 # ---------------------------------------------------------------- engine adapter

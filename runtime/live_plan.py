@@ -36,10 +36,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.runtime.frame_clock import SAMPLINGS, check_sampling
 from anytalk_rt.runtime.sources import Source, block_samples
-
-from anytalk_rt.errors import AnyTalkError
 
 #: Algorithmic latency the live planner never exceeds by choice, ms (lip-sync tolerance).
 LATENCY_BUDGET_MS = 100.0

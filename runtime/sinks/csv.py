@@ -10,9 +10,9 @@ import os
 from typing import Sequence
 
 import numpy as np
-from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, is_arkit_layout, stderr_warn
 
 from anytalk_rt.arkit import ARKIT_52, LLF_VALUE_COUNT
+from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, is_arkit_layout, stderr_warn
 
 
 class CsvRecorder(Sink):

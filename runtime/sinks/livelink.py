@@ -12,18 +12,11 @@ import uuid as _uuid
 from typing import Sequence
 
 import numpy as np
-from anytalk_rt.runtime.sinks.base import (
-    DEFAULT_PORTS,
-    Frame,
-    UdpSink,
-    Warn,
-    is_arkit_layout,
-    stderr_warn,
-)
 
 from anytalk_rt.arkit import LLF_VALUE_COUNT
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import clip_unit
+from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, is_arkit_layout, stderr_warn
 
 LLF_VERSION = 6
 

@@ -14,17 +14,11 @@ import struct
 from typing import Sequence
 
 import numpy as np
-from anytalk_rt.runtime.sinks.base import (
-    DEFAULT_PORTS,
-    Frame,
-    UdpSink,
-    Warn,
-    stderr_warn,
-)
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import clip_unit
+from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, stderr_warn
 
 
 # ---------------------------------------------------------------- OSC encoding

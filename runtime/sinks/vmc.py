@@ -12,25 +12,13 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from anytalk_rt.runtime.sinks.base import (
-    DEFAULT_PORTS,
-    Frame,
-    UdpSink,
-    Warn,
-    is_arkit_layout,
-    stderr_warn,
-)
-from anytalk_rt.runtime.sinks.osc import (
-    FloatTemplate,
-    bundle_parts,
-    osc_message,
-    osc_string,
-)
-from anytalk_rt.runtime.sinks.vrm0 import vrm0_presets_list
 
 from anytalk_rt.arkit import ARKIT_52, pascal
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import clip_unit
+from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, is_arkit_layout, stderr_warn
+from anytalk_rt.runtime.sinks.osc import FloatTemplate, bundle_parts, osc_message, osc_string
+from anytalk_rt.runtime.sinks.vrm0 import vrm0_presets_list
 from anytalk_rt.vrm_names import VMC_PRESETS, vrm_preset_name
 
 
