@@ -13,9 +13,7 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52
-
-SR = 16000
-FPS = 100
+from anytalk_rt.timebase import FPS, SAMPLE_RATE as SR
 #: (phone, jawOpen) for the toy vowels; formant centres in Hz.
 _VOWELS = (("AA", 0.8, (800, 1200)), ("IY", 0.25, (300, 2300)), ("UW", 0.35, (320, 800)))
 _VOICES = (("v_low", 100.0), ("v_mid", 140.0), ("v_high", 190.0), ("v_val", 160.0))
@@ -89,7 +87,7 @@ def make_synthetic_clip(rng: np.random.Generator, f0: float, duration: float = 2
 
 def make_synthetic_teacher_set(out_dir, n_clips: int = 20, seed: int = 0, duration: float = 2.5):
     """Write a toy teacher set with ``n_clips`` clips (3/4 train voices, 1/4 the val voice)."""
-    from anytalk_rt.train_distill.teacher.store import TeacherSetWriter
+    from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
     rng = np.random.default_rng(seed)
     wr = TeacherSetWriter(out_dir, rig_id="facecap", shape_names=list(ARKIT_52), fps=FPS, seed=seed,
