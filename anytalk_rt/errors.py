@@ -32,9 +32,12 @@ def require(module: str, extra: str):
     """Import an optional module or raise :class:`MissingDependency` with an install hint."""
     import importlib
 
+    from anytalk_rt.extras import CHECKOUT_HINT
+
     try:
         return importlib.import_module(module)
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise MissingDependency(
-            f"this command needs the '{module}' package: pip install 'anytalk-rt[{extra}]'"
+            f"this command needs the '{module}' package: pip install 'anytalk-rt[{extra}]' "
+            f"(from a source checkout: {CHECKOUT_HINT})"
         ) from exc
