@@ -127,7 +127,9 @@ def _export_graph(streaming, card: ModelCard) -> bytes:
 
 
 def _session(model_bytes: bytes):
-    import onnxruntime as ort
+    from anytalk_rt.runtime.onnxruntime_import import import_onnxruntime
+
+    ort = import_onnxruntime()
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1

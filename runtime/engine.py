@@ -68,8 +68,9 @@ class Frames:
 
 def load_session(path: str | os.PathLike, threads: int = 1):
     """Open an exported student -> (onnxruntime session, validated :class:`ModelCard`)."""
-    import onnxruntime as ort
+    from anytalk_rt.runtime.onnxruntime_import import import_onnxruntime
 
+    ort = import_onnxruntime()  # telemetry off before the first import (README "Privacy")
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"{path}: model file not found")

@@ -19,6 +19,8 @@ import pytest
 # Deterministic and polite on 2-core CI machines.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
+# Tests that import onnxruntime directly leave no telemetry files in the user's home either.
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 _here = pathlib.Path(__file__).parent
 sys.path.insert(0, str(_here))
