@@ -1,0 +1,140 @@
+"""A base install (no torch, no librosa, no onnx): the CLI's start-up, its hints, its privacy.
+
+Torch and friends are hidden from a child process by an import blocker, so these tests say the
+same in a full dev venv as in ``.venv-base`` (where they are really absent).
+"""
+from __future__ import annotations
+
+import ast
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from anytalk_rt.cli import COMMANDS
+from anytalk_rt.extras import OPTIONAL_PACKAGES
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "anytalk_rt" / "data" / "example.wav"
+
+#: Run ``anytalk_rt.cli.main(argv)`` with torch, librosa and onnx unimportable.
+_BLOCKED_CLI = """
+import importlib.abc, sys
+class _Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "librosa", "onnx"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, _Block())
+from anytalk_rt.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _blocked(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("ANYTALK_DEBUG", None)
+    return subprocess.run([sys.executable, "-c", _BLOCKED_CLI, *args], check=False,
+                          capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+
+
+@pytest.mark.parametrize("argv, label", [
+    (["export", "run", "-o", "m.onnx"], "'anytalk-rt export' needs onnx"),
+    (["train", "--data", "set", "--out", "run"], "'torch' package"),
+    (["bench", "student"], "'anytalk-rt bench student' needs torch"),
+])
+def test_training_commands_name_the_extra_without_torch(tmp_path, argv, label):
+    for d in ("run", "set"):
+        (tmp_path / d).mkdir()
+    r = _blocked(*argv, cwd=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr  # one line, no traceback
+    assert lines[0].startswith("error: ") and label in lines[0], lines[0]
+    assert "pip install 'anytalk-rt[train]'" in lines[0] and "bash scripts/install.sh dev" in lines[0]
+    assert "ModuleNotFoundError" not in r.stderr and "Traceback" not in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "set"]  # nothing written
+
+
+def test_runtime_commands_still_work_without_torch(tmp_path):
+    r = _blocked("wav2csv", str(EXAMPLE), "-o", str(tmp_path / "x.csv"), "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "x.csv").read_text().startswith("Timecode")
+    r = _blocked("--help", cwd=tmp_path)
+    assert r.returncode == 0 and all(name in r.stdout for name, _, _ in COMMANDS), r.stdout
+
+
+def _loaded_after(argv: list[str]) -> list[str]:
+    """Modules of the command table (and heavy packages) imported by ``main(argv)``."""
+    watch = [m for _, m, _ in COMMANDS] + ["numpy", "scipy", "onnxruntime", "torch"]
+    code = ("import sys\nfrom anytalk_rt.cli import main\n"
+            f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+            f"print('LOADED', [m for m in {watch!r} if m in sys.modules])\n")
+    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    line = next(x for x in r.stdout.splitlines() if x.startswith("LOADED"))
+    return ast.literal_eval(line[len("LOADED"):])
+
+
+def test_help_imports_no_subcommand_module():
+    assert _loaded_after(["--help"]) == []
+
+
+def test_a_subcommand_imports_only_its_own_module():
+    loaded = _loaded_after(["wav2csv", "--help"])
+    commands = [m for m in loaded if m.startswith("anytalk_rt.")]
+    assert commands == ["anytalk_rt.runtime.cli_wav2csv"], loaded
+    assert "torch" not in loaded and "onnxruntime" not in loaded
+
+
+def test_extras_table_matches_pyproject():
+    tomllib = pytest.importorskip("tomllib")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+
+    def dists(extra: str) -> set[str]:
+        out = set()
+        for req in extras[extra]:
+            name = req.split(";")[0].split("[")[0].strip()
+            name = name.split(">")[0].split("=")[0].split("<")[0].strip()
+            out |= dists(req.split("[")[1].split("]")[0]) if name == "anytalk-rt" else {name}
+        return out
+
+    for module, (dist, extra) in OPTIONAL_PACKAGES.items():
+        assert dist in dists(extra), f"{module}: {dist} is not in pyproject's [{extra}] extra"
+
+
+# -------------------------------------------------------------------- privacy (README "Privacy")
+
+#: Variables onnxruntime reads as "CI or tests: no telemetry"; cleared so the check is real.
+_SUPPRESSORS = ("CI", "GITHUB_ACTIONS", "GITLAB_CI", "JENKINS_URL", "TF_BUILD", "ORT_DISABLE_TELEMETRY")
+
+
+def _files_under(home: Path) -> list[str]:
+    return sorted(str(p.relative_to(home)) for p in home.rglob("*") if p.is_file())
+
+
+def test_wav2csv_leaves_no_onnxruntime_telemetry_files(tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in _SUPPRESSORS and not k.startswith("XDG_")}
+    env.update(HOME=str(home), OMP_NUM_THREADS="1")
+    # The control: a plain import of this onnxruntime writes its device id and event queue.
+    r = subprocess.run([sys.executable, "-c", "import onnxruntime"], check=False, env=env,
+                       capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    written = _files_under(home)
+    assert any(f.endswith("deviceid") for f in written), written  # else the check below is moot
+    shutil.rmtree(home)
+    home.mkdir()
+
+    out = tmp_path / "x.csv"
+    r = subprocess.run([sys.executable, "-m", "anytalk_rt", "wav2csv", str(EXAMPLE), "-o", str(out),
+                        "--no-progress"], check=False, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file()
+    assert _files_under(home) == [] and list(home.iterdir()) == []  # not even the folder
