@@ -138,3 +138,15 @@ def test_wav2csv_leaves_no_onnxruntime_telemetry_files(tmp_path):
     assert r.returncode == 0, r.stderr
     assert out.is_file()
     assert _files_under(home) == [] and list(home.iterdir()) == []  # not even the folder
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("## Quick start")
+    quick = readme[start:readme.index("\n## ", start + 1)]
+    commands = [line.strip() for line in quick.splitlines() if line.startswith("    bash scripts/install.sh")]
+    assert len(commands) == 2, commands  # one for the main job, one for the tests
+    assert commands[0].startswith("bash scripts/install.sh && .venv/bin/anytalk-rt wav2csv "), commands
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line and not line.startswith(("#", "set ", "cd "))]
+    assert ci == [commands[1]], (ci, commands[1])
