@@ -42,3 +42,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in RUNTIME_TEST_FILES:
             item.add_marker(pytest.mark.runtime)
+
+
+def pytest_ignore_collect(collection_path, config):
+    """With ``-m runtime``, do not even import the other test files.
+
+    A base install (``.venv-base``) lacks torch and librosa, which those files may import at
+    module level; collecting them would be an error before the marker filter applies.
+    """
+    if (config.getoption("markexpr", "") or "").strip() != "runtime":
+        return None
+    path = pathlib.Path(str(collection_path))
+    if path.is_file() and path.name.startswith("test_") and path.suffix == ".py":
+        return path.name not in RUNTIME_TEST_FILES or None
+    return None
