@@ -1,6 +1,6 @@
 """The one way AnyTalk-RT imports onnxruntime: with onnxruntime's telemetry turned off.
 
-Official onnxruntime wheels for Linux and macOS carry Microsoft's 1DS telemetry (since 1.25).
+Official onnxruntime wheels for Linux and macOS carry Microsoft's 1DS telemetry (1.32 does).
 Left on, the import itself writes a device id and an event queue (SQLite) to
 ``~/.cache/Microsoft/DeveloperTools/.onnxruntime/`` and queues a ``ProcessInfo`` event for
 upload; sessions add usage events. onnxruntime reads its opt-out, the environment variable
