@@ -19,6 +19,8 @@ import pytest
 # Deterministic and polite on 2-core CI machines.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
+# Tests that import onnxruntime directly leave no telemetry files in the user's home either.
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 _here = pathlib.Path(__file__).parent
 sys.path.insert(0, str(_here))
@@ -40,3 +42,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in RUNTIME_TEST_FILES:
             item.add_marker(pytest.mark.runtime)
+
+
+def pytest_ignore_collect(collection_path, config):
+    """With ``-m runtime``, do not even import the other test files.
+
+    A base install (``.venv-base``) lacks torch and librosa, which those files may import at
+    module level; collecting them would be an error before the marker filter applies.
+    """
+    if (config.getoption("markexpr", "") or "").strip() != "runtime":
+        return None
+    path = pathlib.Path(str(collection_path))
+    if path.is_file() and path.name.startswith("test_") and path.suffix == ".py":
+        return path.name not in RUNTIME_TEST_FILES or None
+    return None
