@@ -6,7 +6,10 @@ triangle. Under the frontal orthographic camera a pixel's ray runs along -Z, so 
 triangle is the front-most face-mesh triangle that contains the landmark in screen
 space. A landmark whose ray misses the mesh, or whose nearest vertex the neutral view
 does not show (eyelid rims over the eyeballs, lips over the teeth), takes the nearest
-*visible* vertex on screen instead. Rigs whose dental or mask geometry defeats this can
+*visible* vertex on screen instead. On a closed mouth both inner-lip rays hit the same
+lip, so every lip landmark is then moved onto its own lip as the rig's lip-separating
+shape tells them apart (:mod:`.lip_sides`), and the 68 vertices are checked for
+plausibility (one-line :class:`RigError` when they are not). Rigs whose dental or mask geometry defeats this can
 be given ids by hand (``--landmark-vertices``, :func:`anytalk_rt.rig_io.load_rig`).
 
 The preflight renders the neutral and every shape alone and stops, naming the failing
@@ -22,6 +25,7 @@ import numpy as np
 from anytalk_rt.errors import RigError
 from anytalk_rt.rig import Rig
 from anytalk_rt.train_distill.teacher.video.landmark_detect import LandmarkDetector
+from anytalk_rt.train_distill.teacher.video.lip_sides import check_landmarks, find_lip_sides, put_lips_on_sides
 from anytalk_rt.train_distill.teacher.video.render import Renderer
 
 
@@ -35,6 +39,7 @@ class AutoLandmarks:
         vertex_px: (68, 2) where the chosen vertices project.
         ray_hit: (68,) bool, True where the ray hit the mesh and its vertex was used.
         size: render size the pixels refer to.
+        lip_shape: index of the shape that told the lips apart (None: no shape parts them).
     """
 
     ids: np.ndarray
@@ -42,6 +47,7 @@ class AutoLandmarks:
     vertex_px: np.ndarray
     ray_hit: np.ndarray
     size: int
+    lip_shape: int | None = None
 
     @property
     def snap_px(self) -> np.ndarray:
@@ -78,7 +84,8 @@ def auto_landmark_vertices(rig: Rig, detector: LandmarkDetector, size: int = 512
                            renderer: Renderer | None = None) -> AutoLandmarks:
     """Find 68 landmark vertices of ``rig`` from a detector run on its neutral render.
 
-    Raises :class:`RigError` when no face is found on the neutral render.
+    Raises :class:`RigError` when no face is found on the neutral render or the
+    assignment is implausible (mirrored, upside down, lips on the wrong lip).
     """
     r = renderer or Renderer(rig, size=size, ssaa=2)
     img = r.render()
@@ -104,7 +111,14 @@ def auto_landmark_vertices(rig: Rig, detector: LandmarkDetector, size: int = 512
                 ids[k], used_ray[k] = j, True
                 continue
         ids[k] = vis_ids[np.argmin(np.linalg.norm(xy[vis_ids] - det[k], axis=1))]
-    return AutoLandmarks(ids=ids, detected_px=det, vertex_px=xy[ids], ray_hit=used_ray, size=r.size)
+    sides = find_lip_sides(rig, r.project, det)
+    if sides is not None:
+        fixed = put_lips_on_sides(ids, det, xy, visible, sides)
+        used_ray &= fixed == ids
+        ids = fixed
+    check_landmarks(rig.source or rig.rig_id, xy[ids], sides, ids)
+    return AutoLandmarks(ids=ids, detected_px=det, vertex_px=xy[ids], ray_hit=used_ray, size=r.size,
+                         lip_shape=None if sides is None else sides.shape)
 
 
 def with_landmarks(rig: Rig, ids: np.ndarray) -> Rig:
