@@ -39,15 +39,16 @@ def _group_errors(rig, ids) -> dict[str, float]:
     return {g: float(err[list(ix)].mean()) for g, ix in GROUPS.items()}
 
 
-@pytest.mark.parametrize("transform", [t for t in TRANSFORMS if t not in ("z_up", "face_minus_z")])
+@pytest.mark.parametrize("transform", list(TRANSFORMS))
 @pytest.mark.parametrize("renamed", [False, True])
 def test_inner_lips_land_on_opposite_lips(detector, transform, renamed):
-    """A closed-mouth neutral: 62 on the upper lip, 66 on the lower, parted by the jaw shape."""
+    """A closed-mouth neutral at any scale, place and orientation: 62 on the upper lip, 66 on
+    the lower, parted by the jaw shape; Z-up, -Z-facing and rolled rigs come back upright."""
     from anytalk_rt.train_distill.teacher.rig_checks import MIN_OPENING, check_rig, opening_per_shape, solve_mask
-    from anytalk_rt.train_distill.teacher.video.auto_landmarks import auto_landmark_vertices
+    from anytalk_rt.train_distill.teacher.video.rig_orient import frontal_landmarks
 
-    rig = zoo_rig(transform, renamed=renamed)
-    found = auto_landmark_vertices(rig, detector)
+    rig, found, turned = frontal_landmarks(zoo_rig(transform, renamed=renamed), detector)
+    assert turned == (transform in ("z_up", "face_minus_z", "roll15"))
     assert found.ids[62] != found.ids[66]
     jaw = OBJ_SHAPES.index("jawOpen")
     assert found.lip_shape == jaw  # found by what it does to the mouth, whatever its name
@@ -111,3 +112,22 @@ def test_plausibility_catches_both_inner_lips_on_one_lip():
     ids[62] = ids[66]
     bad = landmark_problems(r.project(rig.neutral[ids]), sides, ids)
     assert any("62 on the wrong lip" in p for p in bad) and any("do not part" in p for p in bad)
+
+
+def test_turned_rig_keeps_its_ids_and_weights_meaning():
+    """Turning is rigid: a Z-up copy comes back with the plain rig's vertices, up to scale."""
+    from anytalk_rt.train_distill.teacher.rig_checks import ensure_landmarks
+
+    plain, how_plain = ensure_landmarks(zoo_rig("plain"))
+    zup, how = ensure_landmarks(zoo_rig("z_up"))
+    assert how_plain == "auto (dlib)" and how == "auto (dlib, turned to face the camera)"
+    np.testing.assert_array_equal(plain.landmark_vertices, zup.landmark_vertices)
+    np.testing.assert_allclose(zup.neutral, plain.neutral, atol=1e-6)
+
+
+def test_axis_orientations_are_the_24_rotations():
+    from anytalk_rt.train_distill.teacher.video.rig_orient import axis_orientations
+
+    rots = axis_orientations()
+    assert len(rots) == 24 and np.allclose(rots[0], np.eye(3))
+    assert all(np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0) for r in rots)

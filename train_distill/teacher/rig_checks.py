@@ -25,23 +25,27 @@ _NON_SPEECH_WORDS = ("eye", "blink", "brow", "wink", "look", "lid")
 def ensure_landmarks(rig: Rig) -> tuple[Rig, str]:
     """``rig`` with landmark vertices: its own, else the automatic dlib assignment.
 
-    Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"``; raises
-    :class:`RigError` naming the ways to provide them when neither works.
+    Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"`` and
+    ``"auto (dlib, turned to face the camera)"``: for the automatic assignment a rig
+    that is Z-up, faces -Z or is tilted comes back turned rigidly to face the camera
+    (:mod:`anytalk_rt.train_distill.teacher.video.rig_orient`). Raises :class:`RigError`
+    naming the ways to provide them when neither works.
     """
     if rig.landmark_vertices is not None:
         return rig, "given"
     how = ("give 68 iBUG vertex ids with --landmark-vertices ids.json, 'landmark_vertices' in the "
            "glTF mesh extras, or landmarks.json in an OBJ folder")
     try:
-        from anytalk_rt.train_distill.teacher.video.auto_landmarks import auto_landmark_vertices
         from anytalk_rt.train_distill.teacher.video.landmark_detect import get_detector
+        from anytalk_rt.train_distill.teacher.video.rig_orient import frontal_landmarks
 
         detector = get_detector("dlib")
     except Exception as exc:  # dlib / predictor / renderer missing: say how to do it by hand
         raise RigError(f"{rig.source or rig.rig_id}: rig has no landmark vertices and the automatic "
                        f"assignment is unavailable ({str(exc).splitlines()[0][:120]}); {how}") from None
-    found = auto_landmark_vertices(rig, detector)
-    return dataclasses.replace(rig, landmark_vertices=found.ids), "auto (dlib)"
+    rig, found, turned = frontal_landmarks(rig, detector)
+    how = "auto (dlib, turned to face the camera)" if turned else "auto (dlib)"
+    return dataclasses.replace(rig, landmark_vertices=found.ids), how
 
 
 def solve_mask(rig: Rig) -> np.ndarray:
