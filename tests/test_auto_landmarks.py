@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 
 from anytalk_rt.errors import AnyTalkError, RigError
-from anytalk_rt.landmarks import BROWS, EYES, INNER_LIP, JAW, NOSE, OUTER_LIP, RigLandmarks
+from anytalk_rt.bench.rigzoo import GROUPS, landmark_group_errors
+from anytalk_rt.landmarks import RigLandmarks
 from fixtures_rigzoo import OBJ_SHAPES, RENAMED, TRANSFORMS, zoo_rig
 
 dlib = pytest.importorskip("dlib")
 
-GROUPS = {"jaw": JAW, "brows": BROWS, "nose": NOSE, "eyes": EYES, "outer_lips": OUTER_LIP,
-          "inner_lips": INNER_LIP}
 #: Per-group bounds (mouth widths) on the mean distance to the hand-assigned vertices: about
 #: twice what the plain rig measures (docs/RETARGET.md; tilted copies measure up to 0.1 on the
 #: eyes), so a regression shows.
@@ -28,15 +27,6 @@ def detector():
         return get_detector("dlib")
     except AnyTalkError as exc:  # predictor file missing
         pytest.skip(str(exc))
-
-
-def _group_errors(rig, ids) -> dict[str, float]:
-    from anytalk_rt.builtin import builtin_rig
-
-    hand = RigLandmarks(dataclasses.replace(rig, landmark_vertices=builtin_rig().landmark_vertices))
-    auto = RigLandmarks(dataclasses.replace(rig, landmark_vertices=ids))
-    err = np.linalg.norm(auto.base - hand.base, axis=1) / hand.width_px
-    return {g: float(err[list(ix)].mean()) for g, ix in GROUPS.items()}
 
 
 @pytest.mark.parametrize("transform", list(TRANSFORMS))
@@ -56,7 +46,7 @@ def test_inner_lips_land_on_opposite_lips(detector, transform, renamed):
     rl = RigLandmarks(rig)
     assert opening_per_shape(rl)[jaw] > 10 * MIN_OPENING
     check_rig(rig, rl, solve_mask(rig))
-    errs = _group_errors(rig, found.ids)
+    errs = landmark_group_errors(rig, found.ids)
     assert all(errs[g] < BOUNDS[g] for g in GROUPS), errs
 
 

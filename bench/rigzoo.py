@@ -1,0 +1,81 @@
+"""The rig zoo: the built-in head as users would have it (plain OBJ shapes, moved, turned, renamed).
+
+* :data:`OBJ_SHAPES`: the 20 ARKit shapes of the plain rig (17 speech, 3 eye/brow).
+* :data:`RENAMED`: ARKit name -> a non-ARKit name of the kind other tools write.
+* :data:`TRANSFORMS`: name -> (3,3) linear map and translation applied to the whole rig.
+* :func:`zoo_rig`: the built-in head with those shapes, no landmark ids, transformed.
+
+Used by ``anytalk-rt bench retarget`` and by the tests' fast checks.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from anytalk_rt.builtin import builtin_rig
+from anytalk_rt.landmarks import BROWS, EYES, INNER_LIP, JAW, NOSE, OUTER_LIP, RigLandmarks
+from anytalk_rt.rig import Rig
+
+OBJ_SHAPES = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight",
+              "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight", "mouthStretchLeft",
+              "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+              "mouthPressLeft", "eyeBlinkLeft", "eyeBlinkRight", "browInnerUp"]
+RENAMED = {"jawOpen": "Jaw_Drop", "mouthClose": "Lips_Seal", "mouthFunnel": "MTH_A", "mouthPucker": "MTH_U",
+           "mouthLeft": "Mouth_Shift_L", "mouthRight": "Mouth_Shift_R", "mouthSmileLeft": "Grin_L",
+           "mouthSmileRight": "Grin_R", "mouthFrownLeft": "Sad_L", "mouthFrownRight": "Sad_R",
+           "mouthStretchLeft": "Wide_L", "mouthStretchRight": "Wide_R", "mouthRollLower": "LipIn_Lo",
+           "mouthRollUpper": "LipIn_Up", "mouthShrugLower": "Chin_Up", "mouthShrugUpper": "Lip_Raise",
+           "mouthPressLeft": "Press_L", "eyeBlinkLeft": "Blink_L", "eyeBlinkRight": "Blink_R",
+           "browInnerUp": "Brows_Worry"}
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
+#: name -> (linear map (3,3), translation (3,)) in the head's own units (it is ~0.2 wide).
+TRANSFORMS: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    "plain": (np.eye(3), np.zeros(3)),
+    "scale0.01": (0.01 * np.eye(3), np.zeros(3)),
+    "scale100": (100.0 * np.eye(3), np.zeros(3)),
+    "shifted": (np.eye(3), np.array([3.0, -1.5, 7.0])),
+    "yaw15": (_rot("y", 15.0), np.zeros(3)),
+    "pitch15": (_rot("x", 15.0), np.zeros(3)),
+    "roll15": (_rot("z", 15.0), np.zeros(3)),
+    "z_up": (np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]), np.zeros(3)),  # Blender: up +Z, face -Y
+    "face_minus_z": (_rot("y", 180.0), np.zeros(3)),
+}
+
+
+def zoo_rig(transform: str = "plain", renamed: bool = False, rig_id: str | None = None):
+    """The built-in head with :data:`OBJ_SHAPES`, no landmark ids, under ``TRANSFORMS[transform]``."""
+    b = builtin_rig()
+    m, t = TRANSFORMS[transform]
+    deltas = np.stack([b.deltas[b.index(n)] for n in OBJ_SHAPES]).astype(np.float64) @ m.T
+    # An OBJ folder carries the face mesh only (no eyes or teeth).
+    extras: dict = {}
+    names = [RENAMED[n] for n in OBJ_SHAPES] if renamed else list(OBJ_SHAPES)
+    rid = rig_id or f"zoo_{transform}{'_renamed' if renamed else ''}"
+    return Rig(neutral=b.neutral.astype(np.float64) @ m.T + t, deltas=deltas, names=names, faces=b.faces,
+               landmark_vertices=None, extra_meshes=extras, rig_id=rid, source=f"{rid} (zoo rig)")
+
+
+#: iBUG-68 groups the landmark error is reported for.
+GROUPS: dict[str, tuple[int, ...]] = {"jaw": JAW, "brows": BROWS, "nose": NOSE, "eyes": EYES,
+                                      "outer_lips": OUTER_LIP, "inner_lips": INNER_LIP}
+
+
+def landmark_group_errors(rig: Rig, ids: np.ndarray) -> dict[str, float]:
+    """Mean distance per group (mouth widths, frontal view of ``rig``) from the vertices ``ids``
+    to the built-in head's hand-assigned ones (``rig`` must be a zoo rig, same vertices)."""
+    hand = RigLandmarks(dataclasses.replace(rig, landmark_vertices=builtin_rig().landmark_vertices))
+    auto = RigLandmarks(dataclasses.replace(rig, landmark_vertices=np.asarray(ids, np.int64)))
+    err = np.linalg.norm(auto.base - hand.base, axis=1) / hand.width_px
+    out = {g: float(err[list(ix)].mean()) for g, ix in GROUPS.items()}
+    out["all"] = float(err.mean())
+    return out
