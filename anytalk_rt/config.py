@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+from pathlib import Path
 from typing import Any
 
 from anytalk_rt.errors import AnyTalkError
@@ -15,6 +17,19 @@ from anytalk_rt.errors import AnyTalkError
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """Plain JSON-able dict of every field of a dataclass instance (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def read_json_file(path: str | os.PathLike, what: str,
+                   error: type[AnyTalkError] = AnyTalkError) -> Any:
+    """The parsed JSON of ``path``; a missing, unreadable or malformed file raises ``error``
+    with one line naming the file and ``what`` it should hold (e.g. ``"name map"``)."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise error(f"{p}: {what} file not found") from None
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise error(f"{p}: {what} is not valid JSON ({exc})") from None
 
 
 def check_config_keys(cls: type, data: Any, what: str,

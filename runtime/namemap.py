@@ -14,7 +14,6 @@ ARKit mixes in :data:`VRM_PRESET_SOURCES`; other names are reported as unmatched
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -22,6 +21,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from anytalk_rt.arkit import arkit_name, canonical_key
+from anytalk_rt.config import read_json_file
 from anytalk_rt.errors import AnyTalkError
 
 #: VRM preset (canonical key) -> approximate ARKit mix (linear; for maps, not for solving).
@@ -66,14 +66,8 @@ def parse_name_map(data: object, where: str = "name map") -> dict[str, dict[str,
 
 def load_name_map(path: str | os.PathLike) -> dict[str, dict[str, float]]:
     """Read and validate a ``map.json`` (see the module docstring)."""
-    p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise NameMapError(f"{p}: name map file not found") from None
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
-        raise NameMapError(f"{p}: name map is not valid JSON ({exc})") from None
-    return parse_name_map(data, str(p))
+    data = read_json_file(path, "name map", NameMapError)
+    return parse_name_map(data, str(Path(path)))
 
 
 def auto_name_map(target_names: Sequence[str]) -> tuple[dict[str, dict[str, float]], list[str]]:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from anytalk_rt.config import read_json_file
 from anytalk_rt.train_distill.student.augment import AugmentConfig
 from anytalk_rt.train_distill.student.config import StudentConfig
 from anytalk_rt.train_distill.student.train_config import TrainConfig, TrainError
@@ -96,13 +97,8 @@ def load_recipe(name_or_path: str | os.PathLike) -> Recipe:
         if not path.is_file():
             raise RecipeError(f"no recipe {text!r}: the shipped ones are {', '.join(recipe_names())} "
                               "(or give a path to a recipe file)")
-    try:
-        raw = path.read_bytes()
-        d = json.loads(raw.decode("utf-8"))
-    except FileNotFoundError:
-        raise RecipeError(f"{path}: recipe file not found") from None
-    except (OSError, ValueError) as exc:
-        raise RecipeError(f"{path}: recipe is not valid JSON ({exc})") from None
+    d = read_json_file(path, "recipe", RecipeError)
+    raw = path.read_bytes()  # what the recipe's sha256 is taken of
     if not isinstance(d, dict):
         raise RecipeError(f"{path}: a recipe is a JSON object")
     extra = sorted(set(d) - {"recipe", "version", "train", "student", "augment"})

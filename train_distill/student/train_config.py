@@ -6,13 +6,11 @@ shipped values are in ``docs/TUNING.md``.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from anytalk_rt.config import check_config_keys, config_to_dict
+from anytalk_rt.config import check_config_keys, config_to_dict, read_json_file
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.timebase import FPS, FRAME_S
 from anytalk_rt.train_distill.student.augment import AugmentConfig
@@ -184,13 +182,7 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrainConfig":
         """Read a JSON config file (a run's ``config.json`` or a hand-written one)."""
-        p = Path(path)
-        try:
-            d = json.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise TrainError(f"{p}: config file not found") from None
-        except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise TrainError(f"{p}: config is not valid JSON ({exc})") from None
+        d = read_json_file(path, "config", TrainError)
         if isinstance(d, dict) and "train" in d and isinstance(d["train"], dict):
             d = d["train"]  # a run's resolved config.json
         return cls.from_dict(d)
