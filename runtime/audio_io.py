@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from anytalk_rt.errors import AudioError
+from anytalk_rt.timebase import SAMPLE_RATE
 from anytalk_rt.runtime.resample import resample
 
 #: Sample rates accepted from files (Hz), inclusive.
@@ -72,15 +73,86 @@ def _wav_data_shortfall(path: Path, size: int) -> tuple[int, int] | None:
     return None
 
 
-def _read_soundfile(path: Path) -> tuple[np.ndarray, int] | None:
-    """Decode with libsndfile; ``None`` if it cannot read the file."""
+#: Peak magnitude above which float samples are taken for mis-scaled integer PCM.
+FAR_OUTSIDE_PEAK = 8.0
+#: Frames per block :meth:`AudioReader.blocks` decodes (about 4 s at 16 kHz).
+BLOCK_FRAMES = 1 << 16
+
+
+class AudioReader:
+    """An audio file opened by :func:`open_audio`: rate, channels, length, and its samples
+    decoded block by block (flat memory for files of any length).
+
+    Attributes:
+        path: the file.
+        sample_rate: samples per second.
+        channels: channel count.
+        frames: samples per channel.
+        peak: largest magnitude decoded so far.
+    """
+
+    def __init__(self, path: Path, sample_rate: int, channels: int, frames: int,
+                 handle=None, data: np.ndarray | None = None):
+        self.path, self.sample_rate, self.channels, self.frames = path, sample_rate, channels, frames
+        self.peak = 0.0
+        self._handle, self._data = handle, data
+
+    def blocks(self, size: int = BLOCK_FRAMES):
+        """Yield float32 ``(n, channels)`` blocks of up to ``size`` frames, in order; raises
+        :class:`AudioError` for NaN/Inf samples or a decode failure mid-file."""
+        pos = 0
+        while pos < self.frames:
+            block = self._read(pos, size)
+            if len(block) == 0:
+                break  # the header over-counted; what was decoded is the file
+            if block.size and not np.isfinite(np.add.reduce(block, axis=None, dtype=np.float64)):
+                if not np.isfinite(block).all():
+                    raise AudioError(f"{self.path}: samples are NaN or infinite (from "
+                                     f"{pos / self.sample_rate:.2f} s); the file is damaged, re-export it")
+            if block.size:
+                self.peak = max(self.peak, float(np.abs(block).max()))
+            pos += len(block)
+            yield np.ascontiguousarray(block, dtype=np.float32)
+
+    def _read(self, pos: int, size: int) -> np.ndarray:
+        """Up to ``size`` frames from ``pos`` (reads are sequential), unchecked."""
+        if self._data is not None:
+            return self._data[pos:pos + size]
+        try:
+            return self._handle.read(min(size, self.frames - pos), dtype="float32", always_2d=True)
+        except (RuntimeError, ValueError, EOFError) as exc:
+            raise AudioError(f"{self.path}: decoding failed at {pos / self.sample_rate:.2f} s "
+                             f"({exc}); re-export the file") from None
+
+    @property
+    def range_warning(self) -> str | None:
+        """A one-line warning when the samples read so far are far outside [-1, 1]."""
+        if self.peak <= FAR_OUTSIDE_PEAK:
+            return None
+        return (f"{self.path}: samples far outside [-1, 1] (peak {self.peak:.3g}): the file is probably "
+                "integer PCM stored as float; the output will be wrong (not normalised: rescale it)")
+
+    def close(self) -> None:
+        """Release the file."""
+        if self._handle is not None:
+            self._handle.close()
+            self._handle = None
+
+    def __enter__(self) -> "AudioReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _open_soundfile(path: Path):
+    """Open with libsndfile; ``None`` if it cannot read the file."""
     import soundfile as sf
 
     try:
-        data, sr = sf.read(str(path), dtype="float32", always_2d=True)
+        return sf.SoundFile(str(path))
     except (RuntimeError, sf.LibsndfileError, ValueError, EOFError):
         return None
-    return data, int(sr)
 
 
 def _read_wav_fallback(path: Path) -> tuple[np.ndarray, int] | None:
@@ -109,13 +181,13 @@ def _read_wav_fallback(path: Path) -> tuple[np.ndarray, int] | None:
     return out, int(sr)
 
 
-def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
-    """Read an audio file as float32 samples of shape ``(T, C)`` in [-1, 1] and its rate.
+def open_audio(path: str | os.PathLike) -> AudioReader:
+    """Open an audio file for block reading (see :class:`AudioReader`); close it after use.
 
     Tries libsndfile (WAV 8/16/24/32-bit int and float, FLAC, OGG/Vorbis/Opus, MP3 and
-    more, as the installed libsndfile supports), then scipy's WAV reader. Raises
-    :class:`AudioError` for a missing, empty, corrupt, non-audio, zero-length or
-    NaN/Inf-containing file and for sample rates outside 8-192 kHz.
+    more, as the installed libsndfile supports), then scipy's WAV reader (whole file in
+    memory). Raises :class:`AudioError` for a missing, empty, corrupt, non-audio or
+    zero-length file and for sample rates outside 8-192 kHz.
     """
     p = Path(path)
     if not p.exists():
@@ -130,27 +202,47 @@ def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         raise AudioError(f"{p}: cannot be read ({exc.strerror or exc}); check its permissions") from exc
     if size == 0:
         raise AudioError(f"{p}: file is empty (0 bytes); {_FIX}")
-    result = _read_soundfile(p)
-    if result is None and head[:4] in (b"RIFF", b"RIFX", b"RF64"):
-        result = _read_wav_fallback(p)
-    if result is None:
-        raise AudioError(f"{p}: {_describe_non_audio(head)}")
-    data, sr = result
-    if head[:4] == b"RIFF":
-        short = _wav_data_shortfall(p, size)
-        if short is not None:
-            raise AudioError(f"{p}: truncated WAV file (header declares {short[0]} bytes of audio, "
-                             f"only {short[1]} present); re-export or re-copy it")
-    if data.shape[0] == 0 or data.shape[1] == 0:
-        raise AudioError(f"{p}: contains no audio samples (zero length); give a file with sound in it")
-    if not MIN_SAMPLE_RATE <= sr <= MAX_SAMPLE_RATE:
-        raise AudioError(f"{p}: sample rate {sr} Hz is outside the supported "
-                         f"{MIN_SAMPLE_RATE // 1000}-{MAX_SAMPLE_RATE // 1000} kHz; resample it first")
+    handle = _open_soundfile(p)
+    if handle is not None:
+        reader = AudioReader(p, int(handle.samplerate), int(handle.channels), int(handle.frames), handle)
+    else:
+        decoded = _read_wav_fallback(p) if head[:4] in (b"RIFF", b"RIFX", b"RF64") else None
+        if decoded is None:
+            raise AudioError(f"{p}: {_describe_non_audio(head)}")
+        data, sr = decoded
+        reader = AudioReader(p, sr, int(data.shape[1]), int(data.shape[0]), data=data)
+    try:
+        if head[:4] == b"RIFF":
+            short = _wav_data_shortfall(p, size)
+            if short is not None:
+                raise AudioError(f"{p}: truncated WAV file (header declares {short[0]} bytes of audio, "
+                                 f"only {short[1]} present); re-export or re-copy it")
+        if reader.frames == 0 or reader.channels == 0:
+            raise AudioError(f"{p}: contains no audio samples (zero length); give a file with sound in it")
+        if not MIN_SAMPLE_RATE <= reader.sample_rate <= MAX_SAMPLE_RATE:
+            raise AudioError(f"{p}: sample rate {reader.sample_rate} Hz is outside the supported "
+                             f"{MIN_SAMPLE_RATE // 1000}-{MAX_SAMPLE_RATE // 1000} kHz; resample it first")
+    except AudioError:
+        reader.close()
+        raise
+    return reader
+
+
+def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+    """Read a whole audio file as float32 samples of shape ``(T, C)`` and its rate.
+
+    Same decoders and errors as :func:`open_audio`; also raises :class:`AudioError` for
+    NaN/Inf samples.
+    """
+    with open_audio(path) as reader:
+        data = reader._read(0, reader.frames)
+    if data.shape[0] == 0:
+        raise AudioError(f"{reader.path}: contains no audio samples (zero length); give a file with sound in it")
     bad = int(data.size - np.count_nonzero(np.isfinite(data)))
     if bad:
-        raise AudioError(f"{p}: {bad} of {data.size} samples are NaN or infinite; "
+        raise AudioError(f"{reader.path}: {bad} of {data.size} samples are NaN or infinite; "
                          "the file is damaged, re-export it")
-    return np.ascontiguousarray(data, dtype=np.float32), sr
+    return np.ascontiguousarray(data, dtype=np.float32), reader.sample_rate
 
 
 def to_mono(x: np.ndarray) -> np.ndarray:
@@ -171,12 +263,40 @@ def load_mono(path: str | os.PathLike, sample_rate: int) -> np.ndarray:
 
 def load_mono_16k(path: str | os.PathLike) -> np.ndarray:
     """Read ``path`` as 16 kHz mono float32 ``(T,)`` (the student's input format)."""
-    return load_mono(path, 16000)
+    return load_mono(path, SAMPLE_RATE)
+
+
+def is_audio_name(path: Path) -> bool:
+    """True for a visible file name with an :data:`AUDIO_EXTENSIONS` ending."""
+    return not path.name.startswith(".") and path.suffix.lower() in AUDIO_EXTENSIONS
 
 
 def list_audio_files(folder: str | os.PathLike) -> list[Path]:
     """Audio files directly inside ``folder`` (by extension, hidden files skipped), sorted by name."""
-    d = Path(folder)
-    return sorted(f for f in d.iterdir()
-                  if f.is_file() and not f.name.startswith(".")
-                  and f.suffix.lower() in AUDIO_EXTENSIONS)
+    return scan_audio_folder(folder)[0]
+
+
+def scan_audio_folder(folder: str | os.PathLike, recursive: bool = False) -> tuple[list[Path], list[Path]]:
+    """(audio files, skipped entries) of ``folder``, both sorted.
+
+    Audio files are picked by extension (:func:`is_audio_name`); with ``recursive`` the
+    subfolders are searched too (hidden ones skipped), else they are reported as
+    skipped, as are visible files of other types. Hidden entries are ignored silently.
+    """
+    found: list[Path] = []
+    skipped: list[Path] = []
+    for entry in sorted(Path(folder).iterdir()):
+        if entry.name.startswith("."):
+            continue
+        if entry.is_dir():
+            if recursive:
+                sub_found, sub_skipped = scan_audio_folder(entry, True)
+                found += sub_found
+                skipped += sub_skipped
+            else:
+                skipped.append(entry)
+        elif entry.is_file() and is_audio_name(entry):
+            found.append(entry)
+        else:
+            skipped.append(entry)
+    return found, skipped

@@ -1,10 +1,13 @@
 """``anytalk-rt wav2csv``: convert audio files to blendshape curves (Live Link Face CSV,
 plain CSV or JSON) with the student model.
 
-One input and an output path that is not a folder -> that file. Several inputs, or a
-folder -> OUT is a folder (created) and each output is named after its input. A file
-that fails prints one ``error:`` line and the others still convert; the exit code is
-non-zero if any failed. Outputs are written atomically: never a partial file.
+One input and an output path that is not a folder -> that file, in the format its
+extension names (``.json``; ``.csv``: LLF or plain, see ``--format``). Several inputs,
+or a folder -> OUT is a folder (created) and each output is named after its input
+(``--recursive``: subfolders too, mirrored in OUT; what a folder holds besides audio is
+reported, one line). A file that fails prints one ``error:`` line and the others still
+convert; the exit code is non-zero if any failed. Outputs are written atomically (never
+a partial file), in flat memory for audio of any length, and never over an input.
 """
 from __future__ import annotations
 
@@ -31,31 +34,55 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=60.0, help="output frames per second (default 60)")
     parser.add_argument("--format", choices=("llf", "plain", "json"), default=None,
                         help="llf: Live Link Face CSV (default for ARKit models); plain: time + one "
-                             "column per shape (default for models with the rig's own names); json")
+                             "column per shape (default for models with the rig's own names); json "
+                             "(default for an output file named .json)")
     parser.add_argument("--map", metavar="MAP.json", default=None,
                         help="rename/mix an ARKit model's output into a rig's own shape names "
                              "(target -> {ARKit source: weight}; see docs/RETARGET.md)")
+    parser.add_argument("--recursive", action="store_true",
+                        help="folders: convert the audio in their subfolders too (mirrored in OUT)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no 'wrote ...' / summary line")
 
 
-def _collect_inputs(specs: list[str]) -> tuple[list[Path], list[str], bool]:
-    """(files, problems, folder_given): folders expand to their audio files, sorted."""
-    from anytalk_rt.runtime.audio_io import list_audio_files
+def _collect_inputs(specs: list[str], recursive: bool) -> tuple[list[tuple[Path, Path]], list[str], list[str], bool]:
+    """(files, problems, notes, folder_given): files as (path, output subfolder), folders
+    expanded to their audio files (sorted); notes say what a folder held besides audio."""
+    from anytalk_rt.runtime.audio_io import scan_audio_folder
 
-    files: list[Path] = []
+    files: list[tuple[Path, Path]] = []
     problems: list[str] = []
+    notes: list[str] = []
     folder_given = False
     for spec in specs:
         p = Path(spec)
         if p.is_dir():
             folder_given = True
-            found = list_audio_files(p)
+            found, skipped = scan_audio_folder(p, recursive)
             if not found:
-                problems.append(f"{p}: folder contains no audio files")
-            files.extend(found)
+                problems.append(f"{p}: folder contains no audio files"
+                                + ("" if recursive or not any(s.is_dir() for s in skipped)
+                                   else " (it has subfolders: add --recursive)"))
+            files.extend((f, f.parent.relative_to(p)) for f in found)
+            if skipped and found:
+                notes.append(_skipped_note(p, skipped))
         else:
-            files.append(p)  # missing files are reported per file by read_audio
-    return files, problems, folder_given
+            files.append((p, Path()))  # missing files are reported per file by open_audio
+    return files, problems, notes, folder_given
+
+
+def _skipped_note(folder: Path, skipped: list[Path]) -> str:
+    """One line naming what a folder scan left out."""
+    dirs = [s for s in skipped if s.is_dir()]
+    others = [s for s in skipped if not s.is_dir()]
+    parts = []
+    if dirs:
+        parts.append(f"{len(dirs)} subfolder(s) ({', '.join(d.name for d in dirs[:3])}"
+                     f"{', ...' if len(dirs) > 3 else ''}; add --recursive)")
+    if others:
+        parts.append(f"{len(others)} file(s) that are not audio by their extension "
+                     f"({', '.join(o.name for o in others[:3])}{', ...' if len(others) > 3 else ''})")
+    return f"{folder}: skipped " + " and ".join(parts)
 
 
 def _output_names(files: list[Path], ext: str) -> list[str]:
@@ -73,13 +100,12 @@ def _output_names(files: list[Path], ext: str) -> list[str]:
     return names
 
 
-def plan_outputs(files: list[Path], output: str, ext: str, folder_given: bool) -> list[Path]:
-    """Output path for each input file (creates the output folder in batch mode)."""
+def plan_outputs(files: list[tuple[Path, Path]], output: str, ext: str, folder_given: bool) -> list[Path]:
+    """Output path for each (input file, output subfolder) (creates the output folder in batch mode)."""
     from anytalk_rt.errors import AnyTalkError
 
     out = Path(output)
-    single = len(files) == 1 and not folder_given
-    if single and not (out.is_dir() or output.endswith(("/", os.sep))):
+    if _single_output(files, output, folder_given):
         parent = out.parent if str(out.parent) else Path(".")
         if not parent.is_dir():
             raise AnyTalkError(f"{out}: output folder '{parent}' does not exist; create it first")
@@ -90,7 +116,38 @@ def plan_outputs(files: list[Path], output: str, ext: str, folder_given: bool) -
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise AnyTalkError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from exc
-    return [out / n for n in _output_names(files, ext)]
+    plan: list[Path] = [out] * len(files)
+    for sub in dict.fromkeys(rel for _, rel in files):  # names are unique within each subfolder
+        picked = [i for i, (_, rel) in enumerate(files) if rel == sub]
+        for i, name in zip(picked, _output_names([files[i][0] for i in picked], ext)):
+            plan[i] = out / sub / name
+    return plan
+
+
+def _single_output(files: list[tuple[Path, Path]], output: str, folder_given: bool) -> bool:
+    """True when OUT names one output file (one input file, OUT not a folder)."""
+    return len(files) == 1 and not folder_given and not (Path(output).is_dir() or output.endswith(("/", os.sep)))
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """True when ``a`` and ``b`` are one file (links included): by device and inode where
+    both exist, else by resolved path."""
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+        return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def _refuse_overwriting_inputs(files: list[Path], outputs: list[Path]) -> None:
+    """Raise when an output would replace an input file (it would destroy the audio)."""
+    from anytalk_rt.errors import AnyTalkError
+
+    for dst in outputs:
+        for src in files:
+            if _same_file(src, dst):
+                raise AnyTalkError(f"{dst}: is the input file {src}; writing there would destroy the audio, "
+                                   "give another output name")
 
 
 def _model_path(args: argparse.Namespace) -> Path:
@@ -106,13 +163,22 @@ def _model_path(args: argparse.Namespace) -> Path:
     return builtin_model_path("lowlatency" if args.lookahead == "low" else "default")
 
 
-def _format_for(requested: str | None, names: list[str]) -> str:
-    """The output format: as requested, else llf for ARKit names and plain for a rig's own."""
+def _format_for(requested: str | None, names: list[str], single_out: Path | None) -> str:
+    """The output format: as requested; else from a single output file's extension
+    (.json -> json, .csv -> the default), the default being llf for ARKit names and
+    plain for a rig's own."""
     from anytalk_rt.errors import AnyTalkError
 
     from anytalk_rt.runtime.writers import is_arkit_model
 
     arkit = is_arkit_model(names)
+    if requested is None and single_out is not None:
+        ext = single_out.suffix.lower()
+        if ext == ".json":
+            return "json"
+        if ext != ".csv":
+            raise AnyTalkError(f"{single_out}: cannot tell the output format from '{ext or 'no extension'}'; "
+                               "name it .csv or .json, or give --format")
     if requested is None:
         return "llf" if arkit else "plain"
     if requested == "llf" and not arkit:
@@ -127,16 +193,18 @@ def run(args: argparse.Namespace) -> int:
 
     from anytalk_rt.errors import AnyTalkError
 
-    from anytalk_rt.runtime.audio_io import read_audio, to_mono
+    from anytalk_rt.runtime.audio_io import open_audio
     from anytalk_rt.runtime.engine import StreamingEngine
-    from anytalk_rt.runtime.namemap import apply_name_map
-    from anytalk_rt.runtime.writers import FORMATS, write_curves
+    from anytalk_rt.runtime.file_convert import convert_stream
+    from anytalk_rt.runtime.writers import FORMATS, curve_file
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
-    files, problems, folder_given = _collect_inputs(args.inputs)
-    if not files:
+    entries, problems, notes, folder_given = _collect_inputs(args.inputs, args.recursive)
+    if not entries:
         raise AnyTalkError("; ".join(problems) or "no input files given")
+    files = [f for f, _ in entries]
+    single = _single_output(entries, args.output, folder_given)
     model = _model_path(args)
     engine = StreamingEngine(model)  # a bad model stops everything (ModelError), before any output
     names = list(engine.card.shape_names)
@@ -147,29 +215,35 @@ def run(args: argparse.Namespace) -> int:
         mapping = load_name_map(args.map)
         map_matrix(mapping, names)  # a map naming shapes the model lacks fails before any output
         names = list(mapping)
-    fmt = _format_for(args.format, names)
-    outputs = plan_outputs(files, args.output, FORMATS[fmt], folder_given)
+    fmt = _format_for(args.format, names, Path(args.output) if single else None)
+    outputs = plan_outputs(entries, args.output, FORMATS[fmt], folder_given)
+    _refuse_overwriting_inputs(files, outputs)
 
     failed = len(problems)
     for msg in problems:
         print(f"error: {msg}", file=sys.stderr)
+    for msg in notes:
+        print(f"warning: {msg}", file=sys.stderr)
     bar = tqdm(list(zip(files, outputs)), unit="file", disable=args.no_progress or len(files) < 2,
                file=sys.stderr)
     for src, dst in bar:
         bar.set_postfix_str(src.name, refresh=False)
         try:
-            audio, sr = read_audio(src)
-            times, weights, _feats = engine.convert(to_mono(audio), sr, args.fps)
-            if mapping is not None:
-                weights, _ = apply_name_map(weights, engine.card.shape_names, mapping)
-            meta = {"source": src.name, "model": model.name, "duration_s": round(len(audio) / sr, 6)}
-            write_curves(dst, fmt, times, weights, names, args.fps, meta)
+            dst.parent.mkdir(parents=True, exist_ok=True)  # --recursive subfolders
+            with open_audio(src) as reader:
+                meta = {"source": src.name, "model": model.name, "duration_s": 0.0}
+                with curve_file(dst, fmt, names, args.fps, meta) as writer:
+                    done = convert_stream(engine, reader, writer, args.fps, mapping)
+                if reader.range_warning:
+                    tqdm.write(f"warning: {reader.range_warning}", file=sys.stderr)
+            if single and not args.quiet:
+                print(f"wrote {dst} ({done.frames} frames at {args.fps:g} fps, {done.duration_s:.2f} s)")
         except AnyTalkError as exc:
             failed += 1
             tqdm.write(f"error: {exc}", file=sys.stderr)
     bar.close()
     n_ok = len(files) - (failed - len(problems))
-    if len(files) > 1:
+    if len(files) > 1 and not args.quiet:
         print(f"converted {n_ok} of {len(files)} file(s) -> {args.output}"
               + (f"; {failed} failed" if failed else ""), file=sys.stderr)
     return EXIT_FAILED if failed else 0

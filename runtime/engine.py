@@ -34,6 +34,7 @@ import numpy as np
 from anytalk_rt.errors import AudioError, ModelError
 from anytalk_rt.modelcard import METADATA_KEY, ModelCard
 from anytalk_rt.runtime.models import resolve_model
+from anytalk_rt.runtime.track_resample import output_frames, resample_track
 
 #: Most frames one graph call processes (bounds memory on long offline files).
 MAX_CALL_FRAMES = 2048
@@ -472,23 +473,10 @@ class StreamingEngine:
             raise AudioError(f"fps must be a positive number, got {fps}")
         x = _as_mono_float(audio)
         fr = self.frames(x, sr)
-        n_out = max(1, math.ceil(len(x) * float(fps) / int(sr) - 1e-9))
+        n_out = output_frames(len(x), sr, fps)
         times = np.arange(n_out, dtype=np.float64) / float(fps)
         weights, feats = resample_track(fr.weights, fr.feat, self.card.output_rate, times)
         return times, weights, feats
-
-
-def resample_track(weights: np.ndarray, feat: np.ndarray, rate: float,
-                   times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation of a track sampled at ``k / rate`` onto ``times`` (held at the ends)."""
-    n = weights.shape[0]
-    pos = np.clip(times * rate, 0.0, n - 1)
-    i0 = np.floor(pos).astype(np.int64)
-    i1 = np.minimum(i0 + 1, n - 1)
-    a = (pos - i0).astype(np.float32)
-    w = weights[i0] * (1 - a)[:, None] + weights[i1] * a[:, None]
-    f = feat[i0] * (1 - a)[:, None, None] + feat[i1] * a[:, None, None]
-    return np.clip(w, 0.0, 1.0).astype(np.float32), f.astype(np.float32)
 
 
 def convert(audio, sr: int, fps: float = 60.0, model_path: str | os.PathLike | None = None):

@@ -3,7 +3,8 @@
 All writers take ``times`` (n,) in seconds, ``weights`` (n, N) and the model's N shape
 names. Values are clipped to [0, 1] and written with :data:`DECIMALS` decimals. Files
 are written to a temporary file in the destination folder and moved into place with
-``os.replace``, so a reader never sees a partial file.
+``os.replace``, so a reader never sees a partial file; :func:`curve_file` writes the
+CSV formats row block by row block, in flat memory, for files of any length.
 
 Live Link Face timecode convention (``HH:MM:SS:FF.mmm``, time counted from 0 at the
 start of the audio): ``HH:MM:SS`` is the whole second containing the sample time,
@@ -16,12 +17,14 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import IO, Any, Mapping, Sequence
 
 import numpy as np
 
-from anytalk_rt.atomic import atomic_write_text as _atomic_write_text
+from anytalk_rt.atomic import atomic_target
 from anytalk_rt.arkit import ARKIT_52, LLF_CSV_COLUMNS, LLF_HEAD_EYE, LLF_SHAPE_ORDER, match_arkit
 from anytalk_rt.errors import AnyTalkError
 
@@ -84,17 +87,21 @@ def _rows(lead: list[str], values: np.ndarray) -> list[str]:
     return [f"{a},{fmt % tuple(v)}" if values.shape[1] else a for a, v in zip(lead, values)]
 
 
+def _llf_lines(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[str], fps: float) -> list[str]:
+    times, weights = _check(times, weights, shape_names)
+    values = np.concatenate([_select(weights, columns_for(shape_names, LLF_SHAPE_ORDER)),
+                             np.zeros((len(times), len(LLF_HEAD_EYE)))], axis=1)
+    lead = [f"{llf_timecode(t, fps)},{values.shape[1]}" for t in times]
+    return _rows(lead, values)
+
+
 def format_llf(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[str], fps: float) -> str:
     """Live Link Face CSV text: header :data:`LLF_CSV_COLUMNS`, one row per frame.
 
     ARKit shapes are matched by name (any spelling); shapes the model lacks and the
     nine head/eye rotation columns are written as 0.
     """
-    times, weights = _check(times, weights, shape_names)
-    values = np.concatenate([_select(weights, columns_for(shape_names, LLF_SHAPE_ORDER)),
-                             np.zeros((len(times), len(LLF_HEAD_EYE)))], axis=1)
-    lead = [f"{llf_timecode(t, fps)},{values.shape[1]}" for t in times]
-    return "\n".join([",".join(LLF_CSV_COLUMNS)] + _rows(lead, values)) + "\n"
+    return "\n".join([",".join(LLF_CSV_COLUMNS)] + _llf_lines(times, weights, shape_names, fps)) + "\n"
 
 
 def plain_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray]:
@@ -108,12 +115,19 @@ def plain_layout(shape_names: Sequence[str]) -> tuple[list[str], np.ndarray]:
     return list(shape_names), np.arange(len(shape_names), dtype=np.int64)
 
 
+def _plain_header(shape_names: Sequence[str]) -> str:
+    return ",".join(["time"] + plain_layout(shape_names)[0])
+
+
+def _plain_lines(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[str]) -> list[str]:
+    times, weights = _check(times, weights, shape_names)
+    lead = [f"{t:.{DECIMALS}f}" for t in times]
+    return _rows(lead, _select(weights, plain_layout(shape_names)[1]))
+
+
 def format_plain(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[str]) -> str:
     """Plain CSV text: ``time`` (seconds) then one column per shape (see :func:`plain_layout`)."""
-    times, weights = _check(times, weights, shape_names)
-    names, index = plain_layout(shape_names)
-    lead = [f"{t:.{DECIMALS}f}" for t in times]
-    return "\n".join([",".join(["time"] + names)] + _rows(lead, _select(weights, index))) + "\n"
+    return "\n".join([_plain_header(shape_names)] + _plain_lines(times, weights, shape_names)) + "\n"
 
 
 def format_json(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[str], fps: float,
@@ -136,11 +150,55 @@ def format_json(times: np.ndarray, weights: np.ndarray, shape_names: Sequence[st
     return json.dumps(doc, separators=(",", ":")) + "\n"
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder and ``os.replace``.
+class CurveWriter:
+    """Writes curves in ``fmt`` to an open text file block by block (see :func:`curve_file`).
 
-    The folder must exist (raises :class:`OutputError` otherwise); on any failure the
-    temp file is removed and ``path`` is left as it was.
+    LLF and plain CSV rows go out as each :meth:`write` comes; JSON needs the frame
+    count up front, so its frames are kept and written by :meth:`finish`. The text is
+    byte-identical to :func:`format_llf` / :func:`format_plain` / :func:`format_json`
+    of all the blocks at once.
+    """
+
+    def __init__(self, fh: IO[str], fmt: str, shape_names: Sequence[str], fps: float,
+                 meta: Mapping[str, Any] | None = None):
+        if fmt not in FORMATS:
+            raise ValueError(f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}")
+        self.fh, self.fmt, self.names, self.fps, self.meta = fh, fmt, list(shape_names), fps, meta
+        self.n_frames = 0
+        self._kept: list[tuple[np.ndarray, np.ndarray]] = []
+        if fmt == "llf":
+            fh.write(",".join(LLF_CSV_COLUMNS) + "\n")
+        elif fmt == "plain":
+            fh.write(_plain_header(self.names) + "\n")
+
+    def write(self, times: np.ndarray, weights: np.ndarray) -> None:
+        """Add frames: ``times`` (n,) seconds, ``weights`` (n, N) over the shape names."""
+        if self.fmt == "json":
+            _check(times, weights, self.names)
+            self._kept.append((np.array(times, np.float64).reshape(-1), np.array(weights, np.float64)))
+        else:
+            lines = (_llf_lines(times, weights, self.names, self.fps) if self.fmt == "llf"
+                     else _plain_lines(times, weights, self.names))
+            self.fh.write("".join(line + "\n" for line in lines))
+        self.n_frames += len(np.reshape(times, -1))
+
+    def finish(self) -> None:
+        """Write what is still held (the JSON document)."""
+        if self.fmt == "json":
+            n = len(self.names)
+            times = np.concatenate([t for t, _ in self._kept]) if self._kept else np.zeros(0)
+            weights = np.concatenate([w for _, w in self._kept]) if self._kept else np.zeros((0, n))
+            self._kept = []
+            self.fh.write(format_json(times, weights, self.names, self.fps, self.meta))
+
+
+@contextmanager
+def curve_file(path: str | os.PathLike, fmt: str, shape_names: Sequence[str], fps: float,
+               meta: Mapping[str, Any] | None = None) -> Iterator[CurveWriter]:
+    """A :class:`CurveWriter` on a temp file that replaces ``path`` atomically on a clean exit.
+
+    The folder must exist and ``path`` must not be a folder (:class:`OutputError`
+    otherwise); on any failure the temp file is removed and ``path`` is left as it was.
     """
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
@@ -148,8 +206,13 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         raise OutputError(f"{p}: output folder '{parent}' does not exist; create it first")
     if p.is_dir():
         raise OutputError(f"{p}: is a folder; give a file name")
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}")
     try:
-        _atomic_write_text(p, text)
+        with atomic_target(p) as tmp, open(tmp, "w", encoding="utf-8", newline="") as fh:
+            writer = CurveWriter(fh, fmt, shape_names, fps, meta)
+            yield writer
+            writer.finish()
     except OSError as exc:
         raise OutputError(f"{p}: cannot be written ({exc.strerror or exc})") from exc
 
@@ -157,12 +220,6 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 def write_curves(path: str | os.PathLike, fmt: str, times: np.ndarray, weights: np.ndarray,
                  shape_names: Sequence[str], fps: float, meta: Mapping[str, Any] | None = None) -> None:
     """Write curves in ``fmt`` (``llf``, ``plain`` or ``json``) to ``path`` atomically."""
-    if fmt == "llf":
-        text = format_llf(times, weights, shape_names, fps)
-    elif fmt == "plain":
-        text = format_plain(times, weights, shape_names)
-    elif fmt == "json":
-        text = format_json(times, weights, shape_names, fps, meta)
-    else:
-        raise ValueError(f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}")
-    atomic_write_text(path, text)
+    times, weights = _check(times, weights, shape_names)  # a shape mismatch leaves no file
+    with curve_file(path, fmt, shape_names, fps, meta) as writer:
+        writer.write(times, weights)

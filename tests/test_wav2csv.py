@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from anytalk_rt.arkit import ARKIT_52, LLF_CSV_COLUMNS, LLF_SHAPE_ORDER, pascal
-from anytalk_rt.runtime.writers import (OutputError, atomic_write_text, format_json, format_llf,
-                                        format_plain, llf_timecode, write_curves)
+from anytalk_rt.runtime.writers import (OutputError, curve_file, format_json, format_llf, format_plain,
+                                        llf_timecode, write_curves)
 
 # The header of a real iPhone Live Link Face export (DESIGN.md section 4), verbatim.
 REAL_LLF_HEADER = (
@@ -131,15 +131,17 @@ def test_writer_rejects_mismatched_shapes():
 
 
 def test_atomic_write_missing_folder_and_no_partial_file(tmp_path):
+    t, w, names = _curves(n=3)
     with pytest.raises(OutputError, match="does not exist"):
-        atomic_write_text(tmp_path / "nope" / "x.csv", "a")
+        write_curves(tmp_path / "nope" / "x.csv", "plain", t, w, names, 60)
     target = tmp_path / "x.csv"
     target.write_text("old")
-    with pytest.raises(TypeError):  # fails after the temp file was created
-        atomic_write_text(target, 12345)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):  # fails after the temp file was created and partly written
+        with curve_file(target, "plain", names, 60) as writer:
+            writer.write(t, w)
+            writer.write(t, "not weights")  # type: ignore[arg-type]
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["x.csv"]  # no temp file left
-    t, w, names = _curves(n=3)
     write_curves(target, "plain", t, w, names, 60)
     assert target.read_text().startswith("time,eyeBlinkLeft")
     with pytest.raises(ValueError):
