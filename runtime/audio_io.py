@@ -73,8 +73,6 @@ def _wav_data_shortfall(path: Path, size: int) -> tuple[int, int] | None:
     return None
 
 
-#: Peak magnitude above which float samples are taken for mis-scaled integer PCM.
-FAR_OUTSIDE_PEAK = 8.0
 #: Frames per block :meth:`AudioReader.blocks` decodes (about 4 s at 16 kHz).
 BLOCK_FRAMES = 1 << 16
 
@@ -88,13 +86,15 @@ class AudioReader:
         sample_rate: samples per second.
         channels: channel count.
         frames: samples per channel.
-        peak: largest magnitude decoded so far.
+        peak: largest magnitude decoded so far (before ``gain``).
+        gain: factor applied to every sample :meth:`blocks` yields (see :meth:`fit_range`).
     """
 
     def __init__(self, path: Path, sample_rate: int, channels: int, frames: int,
                  handle=None, data: np.ndarray | None = None):
         self.path, self.sample_rate, self.channels, self.frames = path, sample_rate, channels, frames
         self.peak = 0.0
+        self.gain = 1.0
         self._handle, self._data = handle, data
 
     def blocks(self, size: int = BLOCK_FRAMES):
@@ -112,6 +112,8 @@ class AudioReader:
             if block.size:
                 self.peak = max(self.peak, float(np.abs(block).max()))
             pos += len(block)
+            if self.gain != 1.0:
+                block = block * np.float32(self.gain)
             yield np.ascontiguousarray(block, dtype=np.float32)
 
     def _read(self, pos: int, size: int) -> np.ndarray:
@@ -124,13 +126,27 @@ class AudioReader:
             raise AudioError(f"{self.path}: decoding failed at {pos / self.sample_rate:.2f} s "
                              f"({exc}); re-export the file") from None
 
-    @property
-    def range_warning(self) -> str | None:
-        """A one-line warning when the samples read so far are far outside [-1, 1]."""
-        if self.peak <= FAR_OUTSIDE_PEAK:
+    def fit_range(self) -> str | None:
+        """Scale a float file whose samples go beyond +-1 down to a peak of exactly 1.
+
+        Integer formats cannot exceed +-1, so only float files (libsndfile FLOAT/DOUBLE,
+        or the in-memory fallback) are scanned, in one extra pass of blocks (flat memory).
+        Scaling keeps the waveform (clipping would flatten, e.g., integer PCM saved as
+        float). Returns the one-line warning to show, or ``None`` when nothing changed.
+        """
+        float_file = self._data is not None or getattr(self._handle, "subtype", "") in ("FLOAT", "DOUBLE")
+        if not float_file:
             return None
-        return (f"{self.path}: samples far outside [-1, 1] (peak {self.peak:.3g}): the file is probably "
-                "integer PCM stored as float; the output will be wrong (not normalised: rescale it)")
+        self.gain = 1.0
+        for _ in self.blocks():  # NaN/Inf raise here as they would in the conversion
+            pass
+        if self._handle is not None:
+            self._handle.seek(0)
+        if self.peak <= 1.0:
+            return None
+        self.gain = 1.0 / self.peak
+        return (f"{self.path}: float samples reach {self.peak:.6g}, beyond +-1; scaled by 1/{self.peak:.6g} "
+                "to a peak of 1 (if it is integer PCM stored as float, re-export it as PCM)")
 
     def close(self) -> None:
         """Release the file."""

@@ -205,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError("; ".join(problems) or "no input files given")
     files = [f for f, _ in entries]
     single = _single_output(entries, args.output, folder_given)
+    if single:  # before the format check: '-o x.wav' is first of all the input itself
+        _refuse_overwriting_inputs(files, [Path(args.output)])
     model = _model_path(args)
     engine = StreamingEngine(model)  # a bad model stops everything (ModelError), before any output
     names = list(engine.card.shape_names)
@@ -231,11 +233,12 @@ def run(args: argparse.Namespace) -> int:
         try:
             dst.parent.mkdir(parents=True, exist_ok=True)  # --recursive subfolders
             with open_audio(src) as reader:
+                scaled = reader.fit_range()
+                if scaled:
+                    tqdm.write(f"warning: {scaled}", file=sys.stderr)
                 meta = {"source": src.name, "model": model.name, "duration_s": 0.0}
                 with curve_file(dst, fmt, names, args.fps, meta) as writer:
                     done = convert_stream(engine, reader, writer, args.fps, mapping)
-                if reader.range_warning:
-                    tqdm.write(f"warning: {reader.range_warning}", file=sys.stderr)
             if single and not args.quiet:
                 print(f"wrote {dst} ({done.frames} frames at {args.fps:g} fps, {done.duration_s:.2f} s)")
         except AnyTalkError as exc:
