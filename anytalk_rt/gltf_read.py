@@ -1,9 +1,10 @@
 """glTF 2.0 / GLB morph-target rigs: parse the document, decode accessors, build a :class:`Rig`.
 
 glTF support covers what face exporters produce: embedded (GLB) or external / data-URI
-buffers, interleaved and sparse accessors, ``KHR_mesh_quantization`` (integer positions
-and deltas, normalised ints dequantised) and ``EXT_meshopt_compression`` (each
-compressed bufferView decoded with :func:`meshopt.decode_gltf_buffer`, imported lazily).
+buffers (kept inside the rig's folder: :mod:`anytalk_rt.gltf_uri`), interleaved and
+sparse accessors, ``KHR_mesh_quantization`` (integer positions and deltas, normalised
+ints dequantised) and ``EXT_meshopt_compression`` (each compressed bufferView decoded
+with :func:`meshopt.decode_gltf_buffer`, imported lazily).
 The mesh with the most morph targets is the face; every other mesh becomes a static
 ``extra_mesh`` in world space. Positions take the full node transform, morph deltas
 only its linear part. ``mesh.weights`` are animation defaults, not the neutral pose, so
@@ -11,7 +12,6 @@ the neutral is always all-zero weights.
 """
 from __future__ import annotations
 
-import base64
 import json
 import os
 import struct
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from anytalk_rt.errors import RigError, require
+from anytalk_rt.gltf_uri import read_buffer_uri
 from anytalk_rt.rig import Rig
 
 #: glTF componentType -> numpy dtype (little endian).
@@ -214,19 +215,8 @@ def read_gltf(path: str | os.PathLike) -> GltfDocument:
         if uri is None:
             # GLB: the first uri-less buffer is the BIN chunk; others are meshopt fallbacks.
             buffers.append(bin_chunk if i == 0 and bin_chunk is not None else None)
-        elif uri.startswith("data:"):
-            try:
-                buffers.append(base64.b64decode(uri.split(",", 1)[1]))
-            except (IndexError, ValueError):
-                raise RigError(f"{path}: buffer {i} has a malformed data URI") from None
         else:
-            from urllib.parse import unquote
-
-            bpath = path.parent / unquote(uri)
-            try:
-                buffers.append(bpath.read_bytes())
-            except OSError:
-                raise RigError(f"{path}: buffer file '{bpath.name}' is missing next to the .gltf") from None
+            buffers.append(read_buffer_uri(uri, path.parent, str(path), i))
     return GltfDocument(doc_json, buffers, str(path))
 
 
