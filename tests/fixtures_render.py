@@ -65,7 +65,7 @@ def write_tone(path: Path, duration: float, sr: int = 16000) -> Path:
 def render_talking_video(renderer, path: Path, weights: np.ndarray, fps: float = 25.0,
                          poses=None, audio: Path | None = None) -> Path:
     """Render ``weights`` (F, N) at ``fps`` to ``path`` (MP4), with ``audio`` when given."""
-    from anytalk_rt.train_distill.teacher.video.render import write_mp4
+    from anytalk_rt.train_distill.teacher.video.media_write import write_mp4
 
     frames = (renderer.render(w, None if poses is None else poses[i]) for i, w in enumerate(weights))
     write_mp4(path, frames, fps, (renderer.size, renderer.size), audio=audio, n_frames=len(weights))

@@ -42,7 +42,8 @@ if os.environ.get("FAIL_ONCE") == clip_id and not (state / f"{clip_id}.failed").
     print("stand-in: failing on purpose")
     sys.exit(3)
 from anytalk_rt.rig_io import load_rig
-from anytalk_rt.train_distill.teacher.video.render import Renderer, write_mp4
+from anytalk_rt.train_distill.teacher.video.media_write import write_mp4
+from anytalk_rt.train_distill.teacher.video.render import Renderer
 rig = load_rig(Path(bundle) / "rig.npz")
 w = known_weights(rig, n_frames, zlib.crc32(clip_id.encode()))
 if os.environ.get("SHORT") == clip_id:

@@ -12,8 +12,8 @@ from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.landmarks import RigLandmarks, rig_camera
 from anytalk_rt.runtime.writers import write_curves
 from anytalk_rt.train_distill.teacher.video.cli_render import curves_to_rig, read_curves, sample_at
-from anytalk_rt.train_distill.teacher.video.render import (BACKGROUND, HeadPose, Renderer, contact_sheet,
-                                             rasterize, write_mp4, write_png)
+from anytalk_rt.train_distill.teacher.video.media_write import contact_sheet, write_mp4, write_png
+from anytalk_rt.train_distill.teacher.video.render import BACKGROUND, HeadPose, Renderer, rasterize
 
 BG = np.round(np.array(BACKGROUND) * 255).astype(np.uint8)
 

@@ -9,7 +9,8 @@ from anytalk_rt.landmarks import RigLandmarks
 from anytalk_rt.rig import Rig
 from anytalk_rt.train_distill.teacher.video.auto_landmarks import (auto_landmark_vertices, cast_rays,
                                                      compare_landmarks, preflight, with_landmarks)
-from anytalk_rt.train_distill.teacher.video.render import Renderer, write_mp4
+from anytalk_rt.train_distill.teacher.video.media_write import write_mp4
+from anytalk_rt.train_distill.teacher.video.render import Renderer
 from fixtures_render import head_motion, render_talking_video, talking_weights, write_tone
 
 

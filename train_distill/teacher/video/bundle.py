@@ -304,15 +304,9 @@ class _CachingRenderer:
 
 
 def _png(image: np.ndarray) -> bytes:
-    from anytalk_rt.train_distill.teacher.video.render import _png_bytes_to
+    from anytalk_rt.train_distill.teacher.video.media_write import png_bytes
 
-    fd, tmp = tempfile.mkstemp(suffix=".png")
-    os.close(fd)
-    try:
-        _png_bytes_to(tmp, image)
-        return Path(tmp).read_bytes()
-    finally:
-        os.unlink(tmp)
+    return png_bytes(image)
 
 
 # ---------------------------------------------------------------------- the bundle

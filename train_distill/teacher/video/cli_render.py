@@ -200,10 +200,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shapes", action="store_true",
                         help="--png: contact sheet of every shape alone at weight 1")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no 'wrote ...' line")
 
 
 def _still(args, rig, renderer, out: Path) -> int:
-    from anytalk_rt.train_distill.teacher.video.render import contact_sheet, write_png
+    from anytalk_rt.train_distill.teacher.video.media_write import contact_sheet, write_png
 
     if args.shapes:
         imgs = [renderer.render()]
@@ -227,14 +228,16 @@ def _still(args, rig, renderer, out: Path) -> int:
             write_png(out, renderer.render(sample_at(curves.times, weights, np.array([t]))[0]))
     else:
         write_png(out, renderer.render(_parse_set(args.set, rig)))
-    print(f"wrote {out}")
+    if not args.quiet:
+        print(f"wrote {out}")
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
     """Render stills or a video; returns the exit code."""
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.train_distill.teacher.video.render import Renderer, write_mp4
+    from anytalk_rt.train_distill.teacher.video.media_write import write_mp4
+    from anytalk_rt.train_distill.teacher.video.render import Renderer
     from anytalk_rt.train_distill.teacher.store import n_frames_for
 
     out = Path(args.output)
@@ -265,5 +268,6 @@ def run(args: argparse.Namespace) -> int:
     count = write_mp4(out, (renderer.render(w) for w in frames), args.fps,
                       (args.size, args.size), audio=args.audio, n_frames=n,
                       progress=not args.no_progress)
-    print(f"wrote {out} ({count} frames, {count / args.fps:.2f} s at {args.fps:g} fps)")
+    if not args.quiet:
+        print(f"wrote {out} ({count} frames, {count / args.fps:.2f} s at {args.fps:g} fps)")
     return 0

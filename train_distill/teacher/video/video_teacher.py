@@ -109,7 +109,7 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
 
 def iter_frames(path: str | os.PathLike, width: int, height: int) -> Iterator[np.ndarray]:
     """Decode a video to (H, W, 3) uint8 RGB frames through an ffmpeg pipe."""
-    from anytalk_rt.train_distill.teacher.video.render import ffmpeg_binary
+    from anytalk_rt.train_distill.teacher.video.media_write import ffmpeg_binary
 
     cmd = [ffmpeg_binary(), "-v", "error", "-i", str(path), "-map", "0:v:0", "-f", "rawvideo",
            "-pix_fmt", "rgb24", "-vsync", "passthrough", "-"]
@@ -130,7 +130,7 @@ def iter_frames(path: str | os.PathLike, width: int, height: int) -> Iterator[np
 
 def read_audio_16k(path: str | os.PathLike) -> np.ndarray:
     """The audio of a video (or any audio file ffmpeg reads) as 16 kHz mono float32."""
-    from anytalk_rt.train_distill.teacher.video.render import ffmpeg_binary
+    from anytalk_rt.train_distill.teacher.video.media_write import ffmpeg_binary
 
     cmd = [ffmpeg_binary(), "-v", "error", "-i", str(path), "-map", "0:a:0", "-ac", "1",
            "-ar", str(SAMPLE_RATE), "-f", "f32le", "-"]
