@@ -1,7 +1,8 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student`` and ``live``.
+"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student``, ``live`` and ``files``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student`` and ``live`` are
-dispatched to :mod:`anytalk_rt.bench.student` / :mod:`anytalk_rt.bench.live` (their own
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live`` and ``files`` are
+dispatched to :mod:`anytalk_rt.bench.student` / :mod:`~anytalk_rt.bench.live` /
+:mod:`~anytalk_rt.bench.files` (their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -16,7 +17,7 @@ from anytalk_rt.errors import AnyTalkError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the ``solver``, ``student`` and ``live`` benchmarks."""
+    """Register the ``solver``, ``student``, ``live`` and ``files`` benchmarks."""
     sub = parser.add_subparsers(dest="bench", metavar="BENCH")
     p = sub.add_parser("solver", help="synthetic round trip: homography + fast vs Adam solver",
                        description="Synthetic clips on a rig: random speech weights -> landmarks "
@@ -47,6 +48,9 @@ _PLUGINS = {
                 "Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student)."),
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
+    "files": ("wav2csv peak memory and speed, 1 minute vs 1 hour of audio",
+              "Peak memory and speed of `anytalk-rt wav2csv` against the audio's length "
+              "(anytalk_rt.bench.files)."),
 }
 
 

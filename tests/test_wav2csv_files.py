@@ -199,3 +199,14 @@ def test_float_samples_beyond_one_are_scaled_with_a_warning(tmp_path):
     c = np.loadtxt(tmp_path / "unit.csv", delimiter=",", skiprows=1)
     assert np.abs(a - c).max() < 2e-3, np.abs(a - c).max()
     assert a.shape == b.shape
+
+
+def test_bench_files_reports_memory_growth():
+    """``bench files`` (the hour-long check, here shortened) runs and reports the growth."""
+    r = subprocess.run([sys.executable, "-m", "anytalk_rt", "bench", "files", "--minutes", "0.5",
+                        "--short-minutes", "0.1", "--json"], capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["target_met"] and abs(doc["growth_mb"]) < 50 and doc["long"]["minutes"] == 0.5
+    assert doc["short"]["peak_rss_mb"] > 10
