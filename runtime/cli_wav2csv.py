@@ -8,6 +8,7 @@ or a folder -> OUT is a folder (created) and each output is named after its inpu
 reported, one line). A file that fails prints one ``error:`` line and the others still
 convert; the exit code is non-zero if any failed. Outputs are written atomically (never
 a partial file), in flat memory for audio of any length, and never over an input.
+A float file whose samples go beyond +-1 is scaled to a peak of 1, with one warning line.
 """
 from __future__ import annotations
 
@@ -111,7 +112,8 @@ def plan_outputs(files: list[tuple[Path, Path]], output: str, ext: str, folder_g
             raise AnyTalkError(f"{out}: output folder '{parent}' does not exist; create it first")
         return [out]
     if out.exists() and not out.is_dir():
-        raise AnyTalkError(f"{out}: is a file, but several inputs need an output folder")
+        why = "a folder input" if folder_given else "several inputs" if len(files) > 1 else "an OUT ending in /"
+        raise AnyTalkError(f"{out}: is a file, but {why} needs an output folder; give a folder name")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
