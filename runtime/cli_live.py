@@ -120,8 +120,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _targets(args: argparse.Namespace) -> list[tuple[str, str]]:
-    """(protocol, target) pairs from the repeatable --osc / --protocol options."""
-    from anytalk_rt.runtime.sinks import DEFAULT_PORTS
+    """(protocol, target) pairs from the repeatable --osc / --protocol options, each
+    checked (:func:`~anytalk_rt.runtime.sinks.base.parse_target`) before anything starts."""
+    from anytalk_rt.runtime.sinks.base import parse_target
+
+    pairs = _target_pairs(args)
+    for protocol, target in pairs:
+        parse_target(target, protocol)
+    return pairs
+
+
+def _target_pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS
 
     osc, proto = list(args.osc), list(args.protocol)
     if not osc and not proto:
@@ -151,7 +161,9 @@ def _model_path(args: argparse.Namespace):
 
 
 def _source(args: argparse.Namespace):
-    from anytalk_rt.runtime.sources import MicSource, StdinSource, WavSource
+    from anytalk_rt.runtime.mic_source import MicSource
+    from anytalk_rt.runtime.stdin_source import StdinSource
+    from anytalk_rt.runtime.wav_source import WavSource
 
     chosen = [n for n, v in (("--input-wav", args.input_wav), ("--stdin-rate", args.stdin_rate),
                              ("--device", args.device)) if v is not None]
@@ -189,11 +201,16 @@ def run(args: argparse.Namespace) -> int:
     """Run the live pipeline until the input ends, --duration, Ctrl-C or an error."""
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.latency_probe import LatencyProbe
-    from anytalk_rt.runtime.live import LivePipeline, plan_live
-    from anytalk_rt.runtime.sinks import CsvRecorder, LiveLinkSink, make_network_sink
+    from anytalk_rt.runtime.live import LivePipeline
+    from anytalk_rt.runtime.live_plan import plan_live
+    from anytalk_rt.runtime.sinks.csv import CsvRecorder
+    from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
+    from anytalk_rt.runtime.sinks.network import make_network_sink
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
+    if args.samplerate is not None and args.samplerate <= 0:
+        raise AnyTalkError(f"--samplerate must be a positive rate in Hz (e.g. 48000), got {args.samplerate}")
     if args.duration is not None and args.duration <= 0:
         raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
     post = _post_config(args)
