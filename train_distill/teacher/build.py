@@ -34,7 +34,8 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.train_distill.teacher.store import TeacherSetWriter, n_frames_for
+from anytalk_rt.train_distill.teacher.store import n_frames_for
+from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
 
 FPS = 100
 SAMPLE_RATE = 16000
@@ -218,7 +219,7 @@ PLAN_FILE = "plan.json"
 
 def save_plan(path: Path, request: dict, plans: Sequence[ClipPlan]) -> None:
     """Write the clip plan next to the set (atomically) so a resumed build follows it exactly."""
-    from anytalk_rt.train_distill.teacher.store import atomic_write_text
+    from anytalk_rt.atomic import atomic_write_text
 
     data = {"format": "anytalk-teacher-plan", "version": 1, "request": request,
             "clips": [{"clip_id": p.clip_id, "text": p.text, "alt_texts": p.alt_texts,
