@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.teacher.build import BuildError, load_text_file, plan_phonetic
+from anytalk_rt.train_distill.teacher.build_plan import BuildError, load_text_file, plan_phonetic
 from anytalk_rt.train_distill.teacher.speech.engine_base import Voice
 from anytalk_rt.train_distill.teacher.store import TeacherSet
 

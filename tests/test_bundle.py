@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 from anytalk_rt.errors import AnyTalkError, RigError
-from anytalk_rt.train_distill.teacher.video.bundle import (MOUTH_COPIES, Bundle, BundleError, SpeechFile,
-                                             mouth_shapes, resolve_inside, scan_speech, select_clips,
-                                             sha256_path, write_bundle)
+from anytalk_rt.train_distill.teacher.video.bundle import Bundle
+from anytalk_rt.train_distill.teacher.video.bundle_format import MOUTH_COPIES, BundleError, resolve_inside, sha256_path
+from anytalk_rt.train_distill.teacher.video.bundle_stills import mouth_shapes
+from anytalk_rt.train_distill.teacher.video.bundle_writer import write_bundle
+from anytalk_rt.train_distill.teacher.video.speech_corpus import SpeechFile, scan_speech, select_clips
 
 SR = 16000
 

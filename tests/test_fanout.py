@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anytalk_rt.train_distill.teacher.video.bundle import Bundle, BundleError
-from anytalk_rt.train_distill.teacher.video.fanout import (RunConfig, check_template, format_command, generate_clip,
-                                             ingest_bundle, pending_clips, run_bundle)
+from anytalk_rt.train_distill.teacher.video.bundle import Bundle
+from anytalk_rt.train_distill.teacher.video.bundle_format import BundleError
+from anytalk_rt.train_distill.teacher.video.bundle_ingest import ingest_bundle
+from anytalk_rt.train_distill.teacher.video.fanout import pending_clips, run_bundle
+from anytalk_rt.train_distill.teacher.video.fanout_clip import RunConfig, check_template, format_command, generate_clip
 from test_bundle import build_small_bundle, make_corpus
 
 #: The CPU stand-in for CsF inference: renders the bundle's rig with known weights (a

@@ -1,357 +1,31 @@
 """Build teacher sets: TTS (or forced-aligned real speech) -> viseme weights -> features -> re-solve.
 
-Per clip: speech with phone timings (an engine of :mod:`.speech.engines`, or
-:mod:`.speech.align` for a WAV + transcript), :class:`.viseme.VisemeModel` ARKit weights
-for the built-in rig, ``feat = RigLandmarks(rig).features(weights)``, and
-``weights_resolved = solver.solve_features(rl, feat)`` (checks that the features carry the
-motion: landmark RMSE in pixels and inner-lip-gap error are recorded per clip).
-
-Planning is a pure function of the seed (:func:`plan_phonetic`): clip ids, sentence and
-voice per clip, and the validation split (whole speakers held out) do not depend on the
-number of workers. The plan is saved as ``plan.json`` before the first clip, so a killed
-build re-run with the same arguments resumes exactly that plan (finished ids are skipped,
-other arguments are refused) even if the installed voices changed meanwhile. With flite
-(and festival) the resumed files are byte-identical to an uninterrupted build's; espeak-ng
-carries voice state between utterances and piper samples noise, so their audio differs
-slightly run to run. Workers are spawned processes (espeak-ng's library is not
+The per-clip work is in :mod:`.build_clips`, the plan (``plan.json``, the validation split)
+in :mod:`.build_plan`; this module drives a build. A killed build re-run with the same
+arguments resumes exactly its plan. With flite (and festival) the resumed files are
+byte-identical to an uninterrupted build's; espeak-ng carries voice state between
+utterances and piper samples noise, so their audio differs slightly run to run. Workers are spawned processes (espeak-ng's library is not
 thread-safe); only the main process writes to the set.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
 import os
 import random
-import re
 import sys
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.train_distill.teacher.store import n_frames_for
+from anytalk_rt.timebase import FPS
+from anytalk_rt.train_distill.teacher.build_clips import make_aligned_clip, make_phonetic_clip
+from anytalk_rt.train_distill.teacher.build_plan import (PLAN_FILE, VAL_FRACTION, BuildError, check_val_speakers,
+                                                         generate_texts, load_plan, load_text_file, plan_phonetic,
+                                                         save_plan, slug)
 from anytalk_rt.train_distill.teacher.store_writer import TeacherSetWriter
-
-FPS = 100
-SAMPLE_RATE = 16000
-MIN_S, MAX_S = 2.0, 12.0
-VAL_FRACTION = 0.10
-#: Share of clips per engine (renormalised over the engines present). Piper's neural voice
-#: generalised best in the prototype (DESIGN.md s. 7); formant voices add timbre variety.
-ENGINE_SHARE = {"piper": 0.35, "espeak": 0.25, "flite": 0.22, "festival": 0.18}
-VISEME_VERSION = "phonetic-v1"
-#: Per-process caches (rig, landmarks, engines, dictionary).
-_CACHE: dict[str, Any] = {}
-
-
-class BuildError(AnyTalkError):
-    """A teacher build cannot start (no engines, no sentences, bad corpus)."""
-
-
-@dataclass
-class ClipPlan:
-    """One planned clip: what to say, with which voice, and which split it belongs to."""
-
-    clip_id: str
-    text: str
-    voice: Any  # speech.engines.Voice (picklable dataclass)
-    split: str
-    alt_texts: list[str] = field(default_factory=list)
-    """Fallback texts (shorter/longer) tried in order when a take is outside 2-12 s."""
-
-
-# ------------------------------------------------------------------------------- planning
-def _slug(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.+]+", "-", s).strip("-") or "x"
-
-
-def voice_tag(voice) -> str:
-    """Short id fragment for a voice: ``joe-r1.10`` / ``en-us+f3-r175p50`` / ``slt-r0.90``."""
-    st = dict(voice.settings)
-    spk = voice.speaker.split(":", 1)[-1]
-    parts = [_slug(spk)]
-    for key, tag in (("length_scale", "r"), ("duration_stretch", "r"), ("rate", "r"),
-                     ("pitch", "p"), ("noise_scale", "n")):
-        if key in st and isinstance(st[key], (int, float)):
-            v = st[key]
-            parts.append(f"{tag}{v:.2f}" if isinstance(v, float) else f"{tag}{v}")
-    return "-".join(parts)
-
-
-#: How :func:`choose_val_speakers` picks the held-out speakers.
-VAL_MODES = ("gender", "per-engine")
-
-
-def check_val_speakers(spec: str) -> None:
-    """BuildError unless ``spec`` is a :data:`VAL_MODES` mode or a list of speaker ids."""
-    if spec not in VAL_MODES and not all(":" in s for s in _speaker_list(spec)):
-        raise BuildError(f"unknown --val-speakers {spec!r}: use {' or '.join(VAL_MODES)}, or "
-                         "speaker ids separated by commas (e.g. flite:rms,espeak:en-us+steph)")
-
-
-def _speaker_list(spec: str) -> list[str]:
-    return [s.strip() for s in spec.split(",") if s.strip()]
-
-
-def choose_val_speakers(voices: Sequence, rng: random.Random, mode: str = "gender") -> set[str]:
-    """Speakers held out for validation.
-
-    ``gender``: one female and one male speaker when available (any engines).
-    ``per-engine``: one speaker of every engine that has several, genders alternating,
-    so the held-out voices span engines (the gender pick can land on two espeak-ng
-    speakers). Either way, single-speaker engines (piper joe) stay in training.
-    Otherwise ``mode`` names the speakers, comma-separated (``engine:voice`` as in a
-    set's manifest): the same held-out voices whatever else a set holds, so sets with
-    other training voices can be compared on them.
-    """
-    check_val_speakers(mode)
-    if mode not in VAL_MODES:
-        named = set(_speaker_list(mode))
-        known = {v.speaker for v in voices}
-        missing = sorted(named - known)
-        if missing:
-            engine = missing[0].split(":")[0] + ":"
-            near = sorted(k for k in known if k.startswith(engine)) or sorted(known)  # same engine first
-            raise BuildError(f"--val-speakers: no voice of speaker {missing[0]!r} here (known: "
-                             f"{', '.join(near[:8])}{' ...' if len(near) > 8 else ''})")
-        return named
-    by_engine: dict[str, set[str]] = defaultdict(set)
-    gender: dict[str, str | None] = {}
-    for v in voices:
-        by_engine[v.engine].add(v.speaker)
-        gender.setdefault(v.speaker, v.gender)
-    out: set[str] = set()
-    if mode == "per-engine":
-        wants = ("female", "male")
-        for i, eng in enumerate(e for e in sorted(by_engine) if len(by_engine[e]) >= 2):
-            spk = sorted(by_engine[eng])
-            rng.shuffle(spk)
-            pick = next((s for s in spk if gender.get(s) == wants[i % 2]), spk[0])
-            out.add(pick)
-        return out
-    cands = sorted(s for e, sp in by_engine.items() if len(sp) >= 2 for s in sp)
-    rng.shuffle(cands)
-    for want in ("female", "male"):
-        for s in cands:
-            if gender.get(s) == want and s not in out:
-                out.add(s)
-                break
-    if not out and cands:
-        out.add(cands[0])
-    return out
-
-
-def _allocate(n: int, shares: dict[str, float]) -> dict[str, int]:
-    """Split n into integer counts proportional to shares (largest remainder)."""
-    tot = sum(shares.values())
-    raw = {k: n * v / tot for k, v in shares.items()}
-    out = {k: int(math.floor(x)) for k, x in raw.items()}
-    for k in sorted(raw, key=lambda k: (out[k] - raw[k], k))[: n - sum(out.values())]:
-        out[k] += 1
-    return out
-
-
-def _spread(voices: Sequence, n: int, rng: random.Random) -> list:
-    """n voices spread evenly over speakers, then over each speaker's variants."""
-    by_spk: dict[str, list] = defaultdict(list)
-    for v in voices:
-        by_spk[v.speaker].append(v)
-    spk = sorted(by_spk)
-    rng.shuffle(spk)
-    for s in spk:
-        rng.shuffle(by_spk[s])
-    out, k = [], 0
-    used: Counter = Counter()
-    while len(out) < n and spk:
-        s = spk[k % len(spk)]
-        out.append(by_spk[s][used[s] % len(by_spk[s])])
-        used[s] += 1
-        k += 1
-    return out
-
-
-def plan_phonetic(n_clips: int, voices: Sequence, texts: Sequence[str], seed: int = 0,
-                  val_speakers: str = "gender") -> list[ClipPlan]:
-    """Deterministic clip plan: ids, texts and voices, ~10 % of clips from held-out speakers
-    (chosen by :func:`choose_val_speakers` in mode ``val_speakers``)."""
-    if not voices:
-        raise BuildError("no TTS voices available: install piper-tts/espeak-ng/flite/festival "
-                         "or pass fewer --engines/--voices filters")
-    if not texts:
-        raise BuildError("no sentences to speak (empty text file?)")
-    rng = random.Random(seed)
-    val_spk = choose_val_speakers(voices, rng, val_speakers) if n_clips >= 5 else set()
-    train_v = [v for v in voices if v.speaker not in val_spk]
-    val_v = [v for v in voices if v.speaker in val_spk]
-    if not train_v:  # every speaker held out (tiny voice filter): train on them instead
-        train_v, val_v, val_spk = list(voices), [], set()
-    n_val = max(1, round(VAL_FRACTION * n_clips)) if val_v else 0
-    shares = {e: ENGINE_SHARE.get(e, 0.2) for e in sorted({v.engine for v in train_v})}
-    counts = _allocate(n_clips - n_val, shares)
-    assigned: list[tuple[Any, str]] = []
-    for eng in sorted(counts):
-        vs = [v for v in train_v if v.engine == eng]
-        assigned += [(v, "train") for v in _spread(vs, counts[eng], rng)]
-    assigned += [(v, "val") for v in _spread(val_v, n_val, rng)]
-    rng.shuffle(assigned)
-    order = list(range(len(texts)))
-    rng.shuffle(order)
-    plans = []
-    for i, (v, split) in enumerate(assigned):
-        t = [texts[order[(i + j) % len(texts)]] for j in range(3)]
-        alts = [_shorten(t[0]), t[0] + " " + t[1], t[1]]
-        plans.append(ClipPlan(f"{v.engine}-{voice_tag(v)}-{i:06d}", t[0], v, split, alts))
-    return plans
-
-
-def _shorten(text: str) -> str:
-    w = text.split()
-    return " ".join(w[: max(3, (2 * len(w)) // 3)])
-
-
-PLAN_FILE = "plan.json"
-
-
-def save_plan(path: Path, request: dict, plans: Sequence[ClipPlan]) -> None:
-    """Write the clip plan next to the set (atomically) so a resumed build follows it exactly."""
-    from anytalk_rt.atomic import atomic_write_text
-
-    data = {"format": "anytalk-teacher-plan", "version": 1, "request": request,
-            "clips": [{"clip_id": p.clip_id, "text": p.text, "alt_texts": p.alt_texts,
-                       "split": p.split, "voice": p.voice.to_dict()} for p in plans]}
-    atomic_write_text(path, json.dumps(data, indent=0) + "\n")
-
-
-def load_plan(path: Path, request: dict) -> list[ClipPlan]:
-    """The stored plan of an interrupted build; :class:`BuildError` if the request differs."""
-    from anytalk_rt.train_distill.teacher.speech.engine_base import Voice
-
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        old = data["request"]
-        plans = [ClipPlan(c["clip_id"], c["text"], Voice(id=c["voice"]["id"], engine=c["voice"]["engine"],
-                                                         speaker=c["voice"]["speaker"],
-                                                         gender=c["voice"].get("gender"),
-                                                         settings=c["voice"].get("settings", {})),
-                          c["split"], list(c.get("alt_texts", []))) for c in data["clips"]]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise BuildError(f"{path}: unreadable build plan ({exc}); delete the set directory and "
-                         "rebuild") from None
-    diff = [k for k in request if old.get(k) != request[k]]
-    if diff:
-        k = diff[0]
-        raise BuildError(f"{path.parent}: this set was planned with {k}={old.get(k)!r}, not "
-                         f"{request[k]!r}; re-run with the same arguments to resume, or use "
-                         "another --out")
-    return plans
-
-
-# ------------------------------------------------------------------------------- texts
-def load_text_file(path: str | os.PathLike) -> tuple[list[str], dict[str, Any]]:
-    """Sentences from a user text file (one per line); words not in the dictionary dropped.
-
-    Returns (sentences, report) where report counts the dropped words. Raises an
-    :class:`~anytalk_rt.errors.AnyTalkError` when the file is missing, unreadable, empty or
-    has no dictionary word (:func:`.speech.sentences.read_text_file`).
-    """
-    from anytalk_rt.train_distill.teacher.speech.sentences import read_text_file
-
-    res = read_text_file(path)
-    dropped = [w for ws in res.skipped_words.values() for w in ws]
-    return res.sentences, {"sentences": len(res.sentences), "dropped_words": len(dropped),
-                           "dropped_examples": dropped[:10], "dropped_lines": res.skipped_lines,
-                           "summary": res.report()}
-
-
-def generate_texts(n: int, seed: int) -> list[str]:
-    """n seeded sentences from the coverage-driven generator (2-12 s estimated each)."""
-    from anytalk_rt.train_distill.teacher.speech.sentences import generate_sentences
-
-    # 5-20 words: ~6 s on average, so 1,600 clips give the ~2.5-3 h the student needs.
-    return generate_sentences(n, seed=seed, min_words=5, max_words=20, min_seconds=MIN_S,
-                              max_seconds=MAX_S - 1.0)
-
-
-# ------------------------------------------------------------------------------- per clip
-def _rig_tools():
-    """(rig, RigLandmarks, SolverConfig) for the built-in rig, cached per process."""
-    if "rl" not in _CACHE:
-        from anytalk_rt.landmarks import RigLandmarks
-        from anytalk_rt.rig_io import load_rig
-        from anytalk_rt.solver_config import SolverConfig
-
-        rig = load_rig("builtin")
-        _CACHE.update(rig=rig, rl=RigLandmarks(rig), cfg=SolverConfig())
-    return _CACHE["rig"], _CACHE["rl"], _CACHE["cfg"]
-
-
-def teacher_arrays(phones: Sequence[tuple[str, float, float]], audio: np.ndarray, clip_id: str
-                   ) -> dict[str, Any]:
-    """Viseme weights, features, re-solved weights and check figures for one utterance."""
-    from anytalk_rt.arkit import ARKIT_52
-    from anytalk_rt.solver import solve_features
-    from anytalk_rt.train_distill.teacher import metrics
-    from anytalk_rt.train_distill.teacher.viseme import VisemeModel
-
-    rig, rl, cfg = _rig_tools()
-    n = n_frames_for(len(audio) / SAMPLE_RATE, FPS)
-    w = VisemeModel().animate(phones, audio, n, fps=FPS, variety=clip_id)
-    feat = rl.features(w)
-    res = solve_features(rl, feat, cfg)
-    wr = np.clip(np.asarray(res.weights, np.float32), 0.0, 1.0)
-    d = rl.talk_px(wr) - rl.talk_px(w)
-    rmse = float(np.sqrt((d ** 2).sum(-1).mean()))
-    jg = metrics.jaw_gap(rig)
-    gap_err = float(np.abs(metrics.inner_lip_gap(rl, wr) - metrics.inner_lip_gap(rl, w)).mean() / jg)
-    rep = metrics.phonetic_report(w, ARKIT_52, phones, FPS, rig)
-    rep_r = metrics.phonetic_report(wr, ARKIT_52, phones, FPS, rig, reference=w)
-    return {"weights": w, "feat": feat.astype(np.float32), "weights_resolved": wr,
-            "resolve": {"landmark_rmse_px": round(rmse, 4), "lip_gap_err_rel": round(gap_err, 5)},
-            "report": rep, "report_resolved": rep_r, "solver": dataclasses.asdict(cfg)}
-
-
-def _engine(name: str):
-    if name not in _CACHE.setdefault("engines", {}):
-        from anytalk_rt.train_distill.teacher.speech.engines import get_engine
-
-        _CACHE["engines"][name] = get_engine(name)
-    return _CACHE["engines"][name]
-
-
-def make_phonetic_clip(plan: ClipPlan) -> dict[str, Any]:
-    """Worker: synthesise one planned clip and compute its teacher arrays (or an error)."""
-    try:
-        eng = _engine(plan.voice.engine)
-        utt = None
-        for text in [plan.text] + list(plan.alt_texts):
-            u = eng.synthesize(text, plan.voice)
-            if MIN_S <= u.duration <= MAX_S and u.phones:
-                utt = u
-                break
-        if utt is None:
-            return {"clip_id": plan.clip_id, "error": "no take within 2-12 s"}
-        arr = teacher_arrays(utt.phones, utt.audio, plan.clip_id)
-        v = plan.voice
-        meta = {"source": "phonetic", "engine": v.engine, "voice": v.id, "speaker": v.speaker,
-                "gender": v.gender, "settings": dict(v.settings), "split": plan.split,
-                "text": utt.text, **arr["resolve"],
-                "provenance": {"viseme": VISEME_VERSION, "variety_seed": plan.clip_id,
-                               "solver": arr["solver"], "speech": _small_meta(utt.meta)}}
-        return {"clip_id": plan.clip_id, "audio": np.asarray(utt.audio, np.float32),
-                "phones": list(utt.phones), "meta": meta, **arr}
-    except AnyTalkError as exc:
-        return {"clip_id": plan.clip_id, "error": str(exc)}
-    except Exception as exc:  # an engine failing on one text must not stop a 1,600-clip build
-        return {"clip_id": plan.clip_id, "error": f"{type(exc).__name__}: {exc}"}
-
-
-def _small_meta(meta: dict) -> dict:
-    return {k: v for k, v in meta.items() if k != "raw_symbols"}
 
 
 def _init_worker() -> None:
@@ -547,45 +221,6 @@ def build_phonetic_set(out_dir: str | os.PathLike, clips: int = 1600,
 
 
 # ------------------------------------------------------------------------------- alignment
-#: Longest real-speech clip accepted (LibriSpeech utterances reach ~35 s).
-MAX_ALIGNED_S = 60.0
-
-
-def make_aligned_clip(task: tuple[str, str, str, str, str]) -> dict[str, Any]:
-    """Worker: align one corpus file (clip_id, audio path, transcript, speaker, split)."""
-    clip_id, path, text, speaker, split = task
-    try:
-        from anytalk_rt.train_distill.teacher.speech import align as A
-        from anytalk_rt.train_distill.teacher.speech.engine_base import to_16k
-
-        if not Path(path).exists():
-            return {"clip_id": clip_id, "error": f"{path}: listed in a transcript but missing"}
-        if not text.strip():
-            return {"clip_id": clip_id, "error": f"{path}: no transcript (add {Path(path).stem}.txt)"}
-        x, sr = A.read_wav(Path(path))
-        audio = to_16k(x, sr)
-        peak = float(np.abs(audio).max()) if audio.size else 0.0
-        if peak > 1.0:  # float files may exceed full scale: keep the store's [-1, 1] range
-            audio = audio / peak
-        duration = len(audio) / SAMPLE_RATE
-        if not MIN_S <= duration <= MAX_ALIGNED_S:
-            return {"clip_id": clip_id, "error": f"{path}: duration {duration:.1f} s outside "
-                                                 f"{MIN_S:.0f}-{MAX_ALIGNED_S:.0f} s"}
-        phones = A.align(audio, text, SAMPLE_RATE)
-        arr = teacher_arrays(phones, audio, clip_id)
-        meta = {"source": "align", "engine": "pocketsphinx", "voice": speaker, "speaker": speaker,
-                "gender": None, "settings": {}, "split": split, "text": text.strip(),
-                "source_file": str(path), **arr["resolve"],
-                "provenance": {"viseme": VISEME_VERSION, "variety_seed": clip_id,
-                               "solver": arr["solver"], "aligner": "pocketsphinx"}}
-        return {"clip_id": clip_id, "audio": np.asarray(audio, np.float32), "phones": list(phones),
-                "meta": meta, **arr}
-    except AnyTalkError as exc:
-        return {"clip_id": clip_id, "error": str(exc)}
-    except Exception as exc:  # one bad file must not stop the corpus
-        return {"clip_id": clip_id, "error": f"{path}: {type(exc).__name__}: {exc}"}
-
-
 def build_aligned_set(out_dir: str | os.PathLike, corpus: str | os.PathLike, clips: int | None = None,
                       seed: int = 0, workers: int = 1, progress: bool = True) -> BuildSummary:
     """Build (or resume) a teacher set from real speech: WAV + transcript, forced-aligned.
@@ -619,7 +254,7 @@ def build_aligned_set(out_dir: str | os.PathLike, corpus: str | os.PathLike, cli
             rel = a.relative_to(root).with_suffix("")
         except ValueError:
             rel = Path(a.stem)
-        cid = "align-" + _slug("-".join(rel.parts))[:140]
+        cid = "align-" + slug("-".join(rel.parts))[:140]
         if cid in seen_ids:  # two paths that slug alike
             cid = f"{cid[:132]}-{len(tasks):06d}"
         seen_ids.add(cid)

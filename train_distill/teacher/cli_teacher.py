@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from anytalk_rt.train_distill.teacher.build import BuildError, build_aligned_set, build_phonetic_set
+    from anytalk_rt.train_distill.teacher.build import build_aligned_set, build_phonetic_set
+    from anytalk_rt.train_distill.teacher.build_plan import BuildError
 
     if args.workers < 1:
         raise BuildError(f"--workers must be >= 1, got {args.workers}")
@@ -111,7 +112,7 @@ def _build(args: argparse.Namespace) -> int:
 
 def _build_video(args: argparse.Namespace) -> int:
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.train_distill.teacher.build import BuildError
+    from anytalk_rt.train_distill.teacher.build_plan import BuildError
     from anytalk_rt.train_distill.teacher.video.video_teacher import build_video_set, find_videos
 
     if not args.videos:

@@ -15,7 +15,7 @@ COMMANDS = ("anytalk-bundle", "anytalk-run", "anytalk-ingest")
 
 def add_parsers(sub) -> None:
     """Add the bundle sub-commands to ``teacher``'s sub-parsers."""
-    from anytalk_rt.train_distill.teacher.video.fanout import DEFAULT_COMMAND
+    from anytalk_rt.train_distill.teacher.video.fanout_clip import DEFAULT_COMMAND
 
     b = sub.add_parser("anytalk-bundle", help="write the CsF job bundle for a GPU host (stills, clips, driver)")
     b.add_argument("--rig", default="builtin", help="rig: .glb/.gltf, .npz, OBJ folder or 'builtin'")
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _bundle(args) -> int:
     from anytalk_rt.rig_io import load_rig
-    from anytalk_rt.train_distill.teacher.video.bundle import write_bundle
+    from anytalk_rt.train_distill.teacher.video.bundle_writer import write_bundle
 
     rig = load_rig(args.rig, landmark_vertices=args.landmark_vertices)
     s = write_bundle(args.out, rig, args.audio_dir, clips=args.clips, size=args.size, seed=args.seed,
@@ -85,7 +85,8 @@ def _run(args) -> int:
     import shlex
 
     from anytalk_rt.train_distill.teacher.video.bundle import Bundle
-    from anytalk_rt.train_distill.teacher.video.fanout import RunConfig, check_template, clip_values, format_command, pending_clips, run_bundle
+    from anytalk_rt.train_distill.teacher.video.fanout import pending_clips, run_bundle
+    from anytalk_rt.train_distill.teacher.video.fanout_clip import RunConfig, check_template, clip_values, format_command
 
     cfg = RunConfig(command=args.command, retries=args.retries, num_gpus=args.gpus, num_cpus=args.cpus,
                     timeout_s=args.timeout, cwd=args.cwd)
@@ -105,7 +106,7 @@ def _run(args) -> int:
 
 
 def _ingest(args) -> int:
-    from anytalk_rt.train_distill.teacher.video.fanout import ingest_bundle
+    from anytalk_rt.train_distill.teacher.video.bundle_ingest import ingest_bundle
 
     s = ingest_bundle(args.bundle, args.out, use_ray=args.ray, address=args.address,
                       progress=not args.quiet, num_cpus=args.local_cpus)
