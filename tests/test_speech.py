@@ -44,6 +44,17 @@ def test_tables_map_into_inventory(engine):
         assert target.split() and all(ph.is_phone(p) for p in target.split()), (engine, sym)
 
 
+
+def test_one_home_for_each_phone_set():
+    """The checks' classes are the categories narrowed on purpose; silence labels match any case."""
+    from anytalk_rt.train_distill.teacher.viseme import DIPHTHONG_TARGETS
+
+    assert ph.SCORED_OPEN_VOWELS == ph.OPEN_VOWELS - ph.DIPHTHONGS == {"AA", "AE", "AH", "AO"}
+    assert ph.SCORED_ROUNDED == ph.ROUNDED - {"AO", "AW"}
+    assert set(DIPHTHONG_TARGETS) == ph.DIPHTHONGS
+    assert all(ph.is_silence_label(x) for x in ("sil", "SIL", "sp", "SPN", "pau", ""))
+    assert not any(ph.is_silence_label(x) for x in ("S", "SH", "P"))
+
 def test_engine_specific_symbols():
     assert ph.to_arpabet("espeak", "tS") == ["CH"]
     assert ph.to_arpabet("espeak", "@L") == ["AH", "L"]

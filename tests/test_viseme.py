@@ -6,6 +6,7 @@ import pytest
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.train_distill.teacher import metrics as M
+from anytalk_rt.train_distill.teacher.speech.phones import SCORED_OPEN_VOWELS
 from anytalk_rt.train_distill.teacher.viseme import VisemeModel
 
 J = ARKIT_52.index("jawOpen")
@@ -49,7 +50,7 @@ def test_bilabial_seal_anticipation_and_smoothness(rig):
             # mouthClose is tied to the jaw: it cancels it (≈ jawOpen on facecap)
             k = int(round(0.5 * (s + e) * 100))
             assert w[k, C] == pytest.approx(w[k, J], abs=0.03) and w[k, J] > 0.02
-        if p in M.OPEN_VOWELS:
+        if p in SCORED_OPEN_VOWELS:
             k = int(round(0.5 * (s + e) * 100))
             assert g[k] >= M.OPEN_FRACTION, (p, g[k])
     # anticipation: 30 ms before each closure the lips are already closing, compared with the

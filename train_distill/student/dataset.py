@@ -21,15 +21,12 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.train_distill.student.augment import HOP, SR, Augmenter, speed_crop
+from anytalk_rt.train_distill.teacher.speech.phones import ARPABET, BILABIAL, SIL
 from anytalk_rt.train_distill.teacher.store import Clip, DatasetError, Phone, TeacherSet
 
-#: Phones whose frames get the closure (sealing) cue.
-BILABIAL_PHONES = frozenset({"P", "B", "M"})
 #: Frame classes of the auxiliary phone targets: silence first, then the 39 ARPABET phones
 #: (stress removed). Labels outside the list count as silence.
-PHONE_CLASSES = ("sil", "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY",
-                 "F", "G", "HH", "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R",
-                 "S", "SH", "T", "TH", "UH", "UW", "V", "W", "Y", "Z", "ZH")
+PHONE_CLASSES: tuple[str, ...] = (SIL,) + ARPABET
 _PHONE_INDEX = {p: i for i, p in enumerate(PHONE_CLASSES)}
 
 
@@ -85,7 +82,7 @@ def bilabial_mask(phones: Sequence[Phone], n_frames: int, fps: float = 100.0) ->
     t = np.arange(n_frames) / fps
     out = np.zeros(n_frames, bool)
     for label, a, b in phones:
-        if label.upper() in BILABIAL_PHONES:
+        if label.upper() in BILABIAL:  # the frames that get the closure (sealing) cue
             out |= (t >= a) & (t < b)
     return out
 

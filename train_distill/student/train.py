@@ -624,21 +624,21 @@ def focus_mask(phones: np.ndarray, radius: int, rounded: bool = False) -> np.nda
     (AA AE AH AO) within ``radius`` frames of a P/B/M frame (see ``TrainConfig.focus_weight``);
     with ``rounded`` also every frame of a rounded phone (UW UH OW OY W)."""
     from anytalk_rt.train_distill.student.dataset import PHONE_CLASSES
-    from anytalk_rt.train_distill.teacher.metrics import BILABIALS, OPEN_VOWELS, ROUNDED
+    from anytalk_rt.train_distill.teacher.speech.phones import BILABIAL, SCORED_OPEN_VOWELS, SCORED_ROUNDED
 
     idx = {p: i for i, p in enumerate(PHONE_CLASSES)}
 
     def any_of(names) -> np.ndarray:
         return phones[..., sorted(idx[p] for p in names)].sum(-1) > 0.5
 
-    bil = any_of(BILABIALS)
+    bil = any_of(BILABIAL)
     near = bil.copy()
     for k in range(1, radius + 1):
         near[:, k:] |= bil[:, :-k]
         near[:, :-k] |= bil[:, k:]
-    mask = bil | (any_of(OPEN_VOWELS) & near)
+    mask = bil | (any_of(SCORED_OPEN_VOWELS) & near)
     if rounded:
-        mask |= any_of(ROUNDED)
+        mask |= any_of(SCORED_ROUNDED)
     return mask.astype(np.float32)
 
 
@@ -661,9 +661,9 @@ def vowel_middle_mask(phones: np.ndarray, min_frames: int = 5, half: int = 1) ->
     one open vowel (AA AE AH AO) at least ``min_frames`` long (runs cut by the crop's edges
     included: their middle is a guess, but the vowel is open there too)."""
     from anytalk_rt.train_distill.student.dataset import PHONE_CLASSES
-    from anytalk_rt.train_distill.teacher.metrics import OPEN_VOWELS
+    from anytalk_rt.train_distill.teacher.speech.phones import SCORED_OPEN_VOWELS
 
-    open_ids = np.array([i for i, p in enumerate(PHONE_CLASSES) if p in OPEN_VOWELS])
+    open_ids = np.array([i for i, p in enumerate(PHONE_CLASSES) if p in SCORED_OPEN_VOWELS])
     cls = np.where(phones.max(-1) > 0.5, phones.argmax(-1), -1)
     return run_middles(cls, np.isin(cls, open_ids), min_frames, half)
 

@@ -34,15 +34,8 @@ import numpy as np
 
 from anytalk_rt.arkit import reorder_to
 from anytalk_rt.errors import RigError
-
-#: Phone classes used by the checks (ARPABET without stress). Fixed here so the metric's
-#: meaning does not change when the viseme model or the TTS adapters change.
-BILABIALS = frozenset({"P", "B", "M"})
-OPEN_VOWELS = frozenset({"AA", "AE", "AH", "AO"})
-ROUNDED = frozenset({"UW", "UH", "OW", "OY", "W"})
-VOWELS = frozenset({"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY",
-                    "UH", "UW"})
-SILENCE = frozenset({"sil", "sp", "spn", "pau", "SIL", ""})
+from anytalk_rt.train_distill.teacher.speech.phones import (BILABIAL, SCORED_OPEN_VOWELS, SCORED_ROUNDED, VOWELS,
+                                                          is_silence_label)
 
 CLOSED_FRACTION = 0.10
 OPEN_FRACTION = 0.25
@@ -52,11 +45,6 @@ SILENCE_MARGIN_S = 0.05
 #: Fastest weight change (units/s) still counted as "not moving" in silence.
 STILL_SPEED = 0.5
 INNER_UPPER, INNER_LOWER = 62, 66
-
-
-def is_silence(label: str) -> bool:
-    """True for silence / pause labels."""
-    return label in SILENCE or label.lower() in SILENCE
 
 
 def rig_landmarks(rig):
@@ -128,7 +116,7 @@ def _frame_labels(phones: Sequence[tuple[str, float, float]], n: int, fps: float
     lab = np.full(n, "sil", dtype=object)
     t = np.arange(n) / fps
     for p, s, e in phones:
-        lab[(t >= s) & (t < e)] = "sil" if is_silence(p) else p
+        lab[(t >= s) & (t < e)] = "sil" if is_silence_label(p) else p
     return lab
 
 
@@ -165,17 +153,17 @@ def phonetic_report(weights: np.ndarray, shape_names: Sequence[str],
     width = mouth_width(rl, w)
     base_width = float(mouth_width(rl, np.zeros((1, w.shape[1])))[0])
     closed_thr, open_thr = CLOSED_FRACTION * jg, OPEN_FRACTION * jg
-    bil = [(s, e) for p, s, e in phones if p in BILABIALS]
+    bil = [(s, e) for p, s, e in phones if p in BILABIAL]
     bil_gaps = [gap[_midframe(s, e, fps, n)] for s, e in bil]
     out["closure"] = {"n": len(bil), "pass": int(sum(g <= closed_thr for g in bil_gaps)),
                       "mean_gap_rel": float(np.mean(bil_gaps) / jg) if bil_gaps else None}
-    ov = [(s, e) for p, s, e in phones if p in OPEN_VOWELS and e - s >= MIN_VOWEL_S]
+    ov = [(s, e) for p, s, e in phones if p in SCORED_OPEN_VOWELS and e - s >= MIN_VOWEL_S]
     ov_gaps = [gap[_midframe(s, e, fps, n)] for s, e in ov]
     out["opening"] = {"n": len(ov), "pass": int(sum(g >= open_thr for g in ov_gaps)),
                       "mean_gap_rel": float(np.mean(ov_gaps) / jg) if ov_gaps else None}
-    rw = [width[_midframe(s, e, fps, n)] / base_width for p, s, e in phones if p in ROUNDED]
+    rw = [width[_midframe(s, e, fps, n)] / base_width for p, s, e in phones if p in SCORED_ROUNDED]
     ow = [width[_midframe(s, e, fps, n)] / base_width for p, s, e in phones
-          if p in VOWELS and p not in ROUNDED]
+          if p in VOWELS and p not in SCORED_ROUNDED]
     out["rounding"] = {"n": len(rw), "width_sum": float(np.sum(rw)),
                        "n_other": len(ow), "width_other_sum": float(np.sum(ow))}
     out["silence"] = _silence(w, gap, phones, fps, closed_thr)
@@ -187,7 +175,7 @@ def phonetic_report(weights: np.ndarray, shape_names: Sequence[str],
 def _silence(w: np.ndarray, gap: np.ndarray, phones, fps: float, closed_thr: float) -> dict:
     n = w.shape[0]
     lab = _frame_labels(phones, n, fps)
-    sil = np.array([is_silence(x) for x in lab])
+    sil = np.array([is_silence_label(x) for x in lab])
     # Runs of silence >= MIN_SILENCE_S, trimmed by SILENCE_MARGIN_S on sides that touch speech.
     use = np.zeros(n, bool)
     margin = int(round(SILENCE_MARGIN_S * fps))

@@ -17,6 +17,7 @@ def plot_clip(ts, clip_id: str, out: str | os.PathLike) -> Path:
     """Write a PNG of clip ``clip_id`` of teacher set ``ts``; returns the output path."""
     from anytalk_rt.arkit import arkit_name
     from anytalk_rt.train_distill.teacher import metrics
+    from anytalk_rt.train_distill.teacher.speech import phones as ph
 
     mpl = require("matplotlib", "teacher")
     mpl.use("Agg")
@@ -49,9 +50,9 @@ def plot_clip(ts, clip_id: str, out: str | os.PathLike) -> Path:
     for a in ax:
         for p, s, e in c.phones:
             if p != "sil":
-                a.axvspan(s, e, color="tab:orange" if p in metrics.BILABIALS else
-                          ("tab:blue" if p in metrics.OPEN_VOWELS else "0.9"),
-                          alpha=0.15 if p in metrics.BILABIALS | metrics.OPEN_VOWELS else 0.08, lw=0)
+                a.axvspan(s, e, color="tab:orange" if p in ph.BILABIAL else
+                          ("tab:blue" if p in ph.SCORED_OPEN_VOWELS else "0.9"),
+                          alpha=0.15 if p in ph.BILABIAL | ph.SCORED_OPEN_VOWELS else 0.08, lw=0)
     top = float(np.abs(c.audio).max() or 1.0)
     for p, s, e in c.phones:
         if p != "sil":

@@ -57,10 +57,9 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52
+from anytalk_rt.train_distill.teacher.speech.phones import BILABIAL, is_silence_label
 
 _IX = {n: i for i, n in enumerate(ARKIT_52)}
-SILENCES = frozenset({"sil", "sp", "spn", "pau", ""})
-BILABIALS = frozenset({"P", "B", "M"})
 #: Shapes whose opening effect the bilabial seal removes.
 OPENERS = ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight",
            "mouthFunnel", "mouthShrugUpper", "mouthStretchLeft", "mouthStretchRight")
@@ -79,8 +78,8 @@ JAW: dict[str, tuple[float, float]] = {
     "W": (0.08, 0.6), "Y": (0.08, 0.5), "HH": (0.25, 0.05),
     "sil": (0.0, 0.6),
 }
-# Diphthongs: (first half, second half) as monophthong targets.
-DIPHTHONGS: dict[str, tuple[str, str]] = {
+#: Each diphthong (``speech.phones.DIPHTHONGS``) as (first half, second half) monophthong targets.
+DIPHTHONG_TARGETS: dict[str, tuple[str, str]] = {
     "AW": ("AA", "UH"), "AY": ("AA", "IH"), "EY": ("EH", "IY"), "OW": ("OW1", "UH"),
     "OY": ("OW1", "IY"),
 }
@@ -191,7 +190,7 @@ def _segments(phones: Sequence[tuple[str, float, float]], duration: float
     segs = []
     t = 0.0
     for p, s, e in sorted(((str(p), float(s), float(e)) for p, s, e in phones), key=lambda x: x[1]):
-        p = "sil" if p in SILENCES or p.lower() in SILENCES else p
+        p = "sil" if is_silence_label(p) else p
         if e <= s:
             continue
         if s > t + 1e-4:
@@ -199,8 +198,8 @@ def _segments(phones: Sequence[tuple[str, float, float]], duration: float
         s = max(s, t)
         if e <= s:
             continue
-        if p in DIPHTHONGS:
-            a, b = DIPHTHONGS[p]
+        if p in DIPHTHONG_TARGETS:
+            a, b = DIPHTHONG_TARGETS[p]
             m = s + 0.5 * (e - s)
             segs += [(a, s, m), (b, m, e)]
         else:
@@ -318,7 +317,7 @@ class VisemeModel:
         seal = np.zeros(n_frames)
         press_env = np.zeros(n_frames)
         for i, p in enumerate(lab):
-            if p not in BILABIALS:
+            if p not in BILABIAL:
                 continue
             prev_mid = 0.5 * (s[i - 1] + e[i - 1]) if i > 0 else s[i] - antic
             nxt_mid = 0.5 * (s[i + 1] + e[i + 1]) if i + 1 < P else e[i] + release

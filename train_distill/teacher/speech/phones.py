@@ -12,6 +12,7 @@ Category decisions (they drive the viseme model, so they are written down here):
 * ``OPEN_VOWELS``: vowels whose jaw is open at least in their first half:
   AA AE AH AO AW AY. ``MID_VOWELS``: EH ER EY OW OY. ``CLOSE_VOWELS``: IH IY UH UW.
 * ``SPREAD``: IY IH EY (spread lips).
+* ``SCORED_OPEN_VOWELS`` / ``SCORED_ROUNDED``: the phonetic checks' narrower classes (below).
 """
 from __future__ import annotations
 
@@ -51,6 +52,19 @@ FRICATIVES = frozenset("F V TH DH S Z SH ZH HH".split())
 AFFRICATES = frozenset("CH JH".split())
 CONSONANTS = frozenset(ARPABET) - VOWELS
 SILENCE = frozenset([SIL])
+
+#: Labels that mean silence in a phone track from any source (the inventory's ``sil``, HTK-style
+#: aligners' ``sp``/``spn``, festival's ``pau``, an empty label), matched case-insensitively by
+#: :func:`is_silence_label`; ``SILENCE`` above is the inventory's own category.
+SILENCE_LABELS = frozenset({SIL, "sp", "spn", "pau", ""})
+
+# The phonetic checks (teacher metrics, training cues) score a phone at its middle frame, so
+# they use narrower classes than the articulation categories above, written out here so a check
+# keeps its meaning when a category changes:
+#: Open vowels the opening check scores: OPEN_VOWELS less AW and AY, whose jaw closes by their middle.
+SCORED_OPEN_VOWELS = frozenset("AA AE AH AO".split())
+#: Rounded phones the rounding figure scores: ROUNDED less AO (weak rounding) and AW (rounds only at its end).
+SCORED_ROUNDED = frozenset("UW UH OW OY W".split())
 
 ENGINES: tuple[str, ...] = ("piper", "espeak", "flite", "festival", "festival_mrpa", "pocketsphinx")
 
@@ -152,6 +166,11 @@ TABLES: dict[str, dict[str, str]] = {
 
 #: Symbols that no table knew, counted per (engine, symbol) over the process lifetime.
 unknown_symbols: Counter = Counter()
+
+
+def is_silence_label(label: str) -> bool:
+    """True for a label that means silence or a pause (:data:`SILENCE_LABELS`, any case)."""
+    return label in SILENCE_LABELS or label.lower() in SILENCE_LABELS
 
 
 def is_phone(p: str) -> bool:
