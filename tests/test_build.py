@@ -6,11 +6,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
+from anytalk_rt.crashpoint import ENV
 from anytalk_rt.train_distill.teacher.build_plan import BuildError, load_text_file, plan_phonetic
 from anytalk_rt.train_distill.teacher.speech.engine_base import Voice
 from anytalk_rt.train_distill.teacher.store import TeacherSet
@@ -115,22 +115,16 @@ def test_resume_after_sigkill_matches_uninterrupted_build(tmp_path):
     common = ["build", "--clips", "10", "--seed", "3", "--text", str(text), "--workers", "1",
               "--engines", "flite", "--quiet"]
     a, b = tmp_path / "a", tmp_path / "b"
-    proc = subprocess.Popen([sys.executable, "-m", "anytalk_rt", "teacher", *common, "--out", str(a)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    # The build kills itself (SIGKILL) at the 4th clip, after its npz is renamed into place
+    # and before its manifest line: the worst moment, reached exactly, with no timing.
+    proc = subprocess.run([sys.executable, "-m", "anytalk_rt", "teacher", *common, "--out", str(a)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", ENV: "teacher-set.npz-written:4"})
+    assert proc.returncode == -signal.SIGKILL
     man = a / "manifest.jsonl"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if man.exists() and man.read_bytes().count(b"\n") >= 3:
-            break
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "build finished before it could be killed"
-    n_before = man.read_bytes().count(b"\n")
-    assert 3 <= n_before < 10
-    r = _cli([*common, "--out", str(a)])
-    assert r.returncode == 0, r.stderr
+    assert man.read_bytes().count(b"\n") == 3 and len(list((a / "clips").glob("*.npz"))) == 4
+    r = _cli([*common[:-1], "--out", str(a)])
+    assert r.returncode == 0 and "repaired an interrupted build: orphan npz 1" in r.stderr, r.stderr
     r = _cli([*common, "--out", str(b)])
     assert r.returncode == 0, r.stderr
     ea = [json.loads(x) for x in man.read_text().splitlines()]

@@ -24,8 +24,8 @@ from test_bundle import build_small_bundle, make_corpus
 #: The CPU stand-in for CsF inference: renders the bundle's rig with known weights (a
 #: jaw/smile animation seeded by the clip id) at 25 fps with the clip's audio. Modes:
 #: FAIL_ONCE=<id> fails the first attempt of that clip; FAIL_ALWAYS=<id> always fails it;
-#: SHORT=<id> writes a video 10 frames too short; SLOW=<s> sleeps first. Every call is
-#: appended to STATE/calls.txt.
+#: SHORT=<id> writes a video 10 frames too short; HOLD=<id>,<id> writes STATE/<id>.pid and
+#: blocks until killed. Every call is appended to STATE/calls.txt.
 STANDIN = r'''
 import os, sys, time, zlib
 from pathlib import Path
@@ -35,8 +35,10 @@ n_frames = int(n_frames)
 state = Path(state)
 with open(state / "calls.txt", "a") as fh:
     fh.write(clip_id + "\n")
-if os.environ.get("SLOW"):
-    time.sleep(float(os.environ["SLOW"]))
+if clip_id in os.environ.get("HOLD", "").split(","):
+    (state / f"{clip_id}.pid").write_text(str(os.getpid()))
+    while True:  # a generation still running when its driver is killed
+        time.sleep(60)
 if os.environ.get("FAIL_ALWAYS") == clip_id:
     sys.exit(4)
 if os.environ.get("FAIL_ONCE") == clip_id and not (state / f"{clip_id}.failed").exists():
@@ -237,23 +239,51 @@ def test_ray_records_persistent_failures_and_bad_entries(local_ray, bundle):
         run_bundle(b, RunConfig(command=cmd, num_gpus=1), progress=False)
 
 
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie counts as gone: it can write nothing more)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _wait_for(cond, what: str, timeout: float = 120.0) -> None:
+    """Poll ``cond`` until it holds (an event, not a duration: the timeout only bounds a hang)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
 def test_ray_kill_mid_run_then_resume_loses_and_repeats_nothing(local_ray, bundle):
     """A driver process killed mid-run (SIGKILL); the resume finishes exactly the rest."""
     b, state, cmd = bundle
     clips = Bundle(b).clips
+    first, held = clips[0], clips[1:]
     address = local_ray.get_runtime_context().gcs_address
-    slow = f"env SLOW=0.6 {cmd}"  # the workers do not see this test's environment
+    # The workers do not see this test's environment: the hold goes into the command.
+    hold = f"env HOLD={','.join(c.clip_id for c in held)} {cmd}"
     proc = subprocess.Popen([sys.executable, "-m", "anytalk_rt", "teacher", "anytalk-run", str(b),
-                             "--command", slow, "--gpus", "0", "--address", address, "--quiet"],
+                             "--command", hold, "--gpus", "0", "--address", address, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    deadline = time.time() + 60
-    while time.time() < deadline and not any(c.output.exists() for c in clips):
-        time.sleep(0.1)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    time.sleep(1.5)  # let Ray reap the dead job's workers
+    pids = [state / f"{c.clip_id}.pid" for c in held]
+    try:
+        # Kill the driver once the first clip is finished and the others are mid-generation.
+        _wait_for(lambda: Bundle(b).video_ok(first)[0] and all(p.exists() for p in pids), "the run's state")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        # The held generations die with their Ray workers (PR_SET_PDEATHSIG): once they are
+        # gone nothing of the killed run can still write.
+        _wait_for(lambda: not any(_alive(int(p.read_text())) for p in pids), "the killed run's commands to die")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in pids:
+            if p.exists() and _alive(int(p.read_text())):
+                os.kill(int(p.read_text()), signal.SIGKILL)
     done_before = {c.clip_id for c in clips if Bundle(b).video_ok(c)[0]}
-    assert 1 <= len(done_before) < 3, proc.stdout.read().decode()[-2000:]
+    assert done_before == {first.clip_id}, proc.stdout.read().decode()[-2000:]
     calls_before = _calls(state)
     rep = run_bundle(b, RunConfig(command=cmd, num_gpus=0), progress=False)
     assert rep.already_done == len(done_before) and not rep.failed

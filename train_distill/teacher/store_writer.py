@@ -15,6 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from anytalk_rt.atomic import atomic_write_text
+from anytalk_rt.crashpoint import crash_point
 from anytalk_rt.rig import atomic_savez
 from anytalk_rt.timebase import FPS, SAMPLE_RATE
 from anytalk_rt.train_distill.teacher.store import (CLIP_DIR, CLIP_ID_RE, FORMAT, MANIFEST, SET_FILE,
@@ -152,6 +153,7 @@ class TeacherSetWriter:
             "provenance": np.array(json.dumps(prov, sort_keys=True)),
         })
         entry["sha256"] = sha256_file(path)
+        crash_point("teacher-set.npz-written")  # kill/resume tests: an npz with no manifest line yet
         line = json.dumps(entry, sort_keys=True) + "\n"
         with open(self.dir / MANIFEST, "a", encoding="utf-8") as fh:
             fh.write(line)
