@@ -14,13 +14,13 @@ import pytest
 
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.modelcard import ModelCard
-from anytalk_rt.runtime.live import (BLOCK_COST, CALL_COST, LivePipeline, algorithmic_latency_ms,
-                                     latency_budget_ms, latency_ms_for, measure_latency, plan_cost,
-                                     plan_live)
+from anytalk_rt.runtime.live import LivePipeline, measure_latency
+from anytalk_rt.runtime.live_plan import (BLOCK_COST, CALL_COST, algorithmic_latency_ms, latency_budget_ms,
+                                          latency_ms_for, plan_cost, plan_live)
 from anytalk_rt.runtime.postprocess import PostConfig
 from anytalk_rt.runtime.ringbuffer import RingBuffer
-from anytalk_rt.runtime.sinks import CsvRecorder
-from anytalk_rt.runtime.sources import WavSource
+from anytalk_rt.runtime.sinks.csv import CsvRecorder
+from anytalk_rt.runtime.wav_source import WavSource
 from fixtures_live import write_test_wav
 
 OFF = PostConfig(gains={}, smoothing_tau=None, gate=None, blinks=False)
@@ -70,7 +70,8 @@ def test_plan_from_card(lookahead, sr, k, sampling, block, res, alg):
     (20, 48000, 2, 8.0, "low-delay", 39.29),  # low latency: every other hop
 ])
 def test_plan_for_a_microphone(lookahead, sr, k, block, res, alg):
-    from anytalk_rt.runtime.sources import MicSource, WavSource
+    from anytalk_rt.runtime.mic_source import MicSource
+    from anytalk_rt.runtime.wav_source import WavSource
 
     card = _card(lookahead)
     assert MicSource.max_block_ms == 10.0 and WavSource.max_block_ms == 40.0
@@ -284,7 +285,7 @@ def test_cli_live_prints_the_plan(exported_model, tmp_path):
 
 # ---------------------------------------------------------------- blocks on the call grid
 def test_blocks_align_only_in_whole_hops_that_divide_the_call():
-    from anytalk_rt.runtime.live import blocks_align, hop_input_samples
+    from anytalk_rt.runtime.live_plan import blocks_align, hop_input_samples
 
     card = _card(50)
     assert hop_input_samples(card, 48000) == 480 and hop_input_samples(card, 22050) is None
@@ -324,21 +325,19 @@ def test_a_file_source_ends_its_blocks_on_the_grid(tmp_path):
     src.set_block_ms(10.0, phase=149)
     assert src.block_phase == 149
     src.start()
-    deadline = time.monotonic() + 5
-    while not src.finished and time.monotonic() < deadline:
-        src.ring.read()
-        time.sleep(0.001)
+    src._thread.join(5.0)  # speed 0 and a ring that holds the whole file: no reader needed
+    assert src.finished
     ends = _block_ends(src)
     assert ends[0] == 149 and ends[-1] == 14400
     assert all(e % 480 == 149 for e in ends[:-1]) and sorted(ends) == ends
     with pytest.raises(AnyTalkError, match="grid"):  # a pipe cannot keep a grid
-        from anytalk_rt.runtime.sources import StdinSource
+        from anytalk_rt.runtime.stdin_source import StdinSource
 
         StdinSource(16000, stream=open(wav, "rb")).set_block_ms(10.0, phase=3)
 
 
 def test_a_microphone_drops_the_head_of_its_first_block_to_reach_the_grid():
-    from anytalk_rt.runtime.sources import MicSource
+    from anytalk_rt.runtime.mic_source import MicSource
 
     mic = MicSource.__new__(MicSource)  # the callback and the grid arithmetic, no device
     mic.channels, mic.ring, mic.status_flags = 1, RingBuffer(48000), 0
