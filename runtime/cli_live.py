@@ -81,6 +81,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--livelink-subject", default="AnyTalk", help="Live Link subject name")
     out.add_argument("--livelink-device", default=None, metavar="UUID",
                      help="Live Link device UUID (default: random per run)")
+    out.add_argument("--merge-vmc", metavar="[HOST:]PORT", default=None,
+                     help="mouth-only merge: receive a face tracker's VMC stream on this port "
+                          "(host default 127.0.0.1) and forward it to the --protocol vmc target "
+                          "with only the mouth and jaw blendshapes replaced by ours (README "
+                          "'Merge with a face tracker')")
     out.add_argument("--record", metavar="OUT.csv", default=None,
                      help="also record the stream as Live Link Face CSV (wav2csv layout)")
 
@@ -229,6 +234,11 @@ def run(args: argparse.Namespace) -> int:
                                osc_mode=args.osc_mode, osc_address=args.osc_address,
                                livelink_subject=args.livelink_subject,
                                livelink_device=args.livelink_device) for p, t in targets]
+    if args.merge_vmc is not None:  # the VMC target gets the tracker's stream with our mouth
+        from anytalk_rt.runtime.vmc_relay import merge_relay_sinks
+
+        sinks = merge_relay_sinks(args.merge_vmc, targets, sinks, vmc_shapes=args.vmc_shapes,
+                                  bundle=not args.no_bundle)
     probe = None
     if args.measure_latency:
         probe = LatencyProbe()
