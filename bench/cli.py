@@ -1,7 +1,8 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student`` and ``live``.
+"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student``, ``live`` and ``relay``.
 
 ``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student`` and ``live`` are
-dispatched to :mod:`anytalk_rt.bench.student` / :mod:`anytalk_rt.bench.live` (their own
+dispatched to :mod:`anytalk_rt.bench.student` / :mod:`anytalk_rt.bench.live` /
+:mod:`anytalk_rt.bench.relay` (their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -47,6 +48,9 @@ _PLUGINS = {
                 "Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student)."),
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
+    "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
+              "Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
+              "(anytalk_rt.bench.relay)."),
 }
 
 
@@ -73,10 +77,10 @@ def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
 
 
 def _run_solver(args: argparse.Namespace) -> int:
+    from anytalk_rt.bench.solver import format_table, run_bench
+
     from anytalk_rt.rig_io import load_rig
     from anytalk_rt.solver_config import SolverConfig
-
-    from anytalk_rt.bench.solver import format_table, run_bench
 
     if args.clips < 1 or args.frames < 2:
         raise AnyTalkError("--clips must be >= 1 and --frames >= 2")

@@ -67,27 +67,40 @@ class MouthPatcher:
         return self._walk(buf, 0, n, values, 0)
 
     def _walk(self, buf: bytearray, start: int, end: int, values, depth: int) -> tuple[int, bool]:
-        if buf[start:start + 8] != _BUNDLE:
+        if not buf.startswith(_BUNDLE, start):
             return self._message(buf, start, end, values), True
         if depth > 8 or end - start < 16:
             return 0, False
+        # One flat loop over the elements (a tracker frame holds ~100): no slicing of
+        # elements that are not Blend/Val, one dict lookup for those that are.
+        unpack, cache, pack = _SIZE.unpack_from, self._cache, _FLOAT.pack_into
         pos, done = start + 16, 0
         while pos < end:
             if pos + 4 > end:
                 return done, False
-            (size,) = _SIZE.unpack_from(buf, pos)
+            size = unpack(buf, pos)[0]
             pos += 4
-            if size < 0 or size % 4 or pos + size > end:
+            stop = pos + size
+            if size < 0 or size % 4 or stop > end:
                 return done, False
-            k, ok = self._walk(buf, pos, pos + size, values, depth + 1)
-            done += k
-            if not ok:
-                return done, False
-            pos += size
+            if buf.startswith(_VAL, pos):
+                if size >= 32:
+                    slot = cache.get(bytes(buf[pos:stop - 4]))
+                    if slot is None:
+                        slot = self._slot(buf, pos, stop)
+                    if slot >= 0 and values is not None:
+                        pack(buf, stop - 4, values[slot])
+                        done += 1
+            elif buf.startswith(_BUNDLE, pos):
+                k, ok = self._walk(buf, pos, stop, values, depth + 1)
+                done += k
+                if not ok:
+                    return done, False
+            pos = stop
         return done, True
 
     def _message(self, buf: bytearray, start: int, end: int, values) -> int:
-        if end - start < 32 or buf[start:start + 20] != _VAL:
+        if end - start < 32 or not buf.startswith(_VAL, start):
             return 0
         slot = self._slot(buf, start, end)
         if slot < 0 or values is None:

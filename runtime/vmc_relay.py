@@ -99,6 +99,7 @@ class VmcMergeRelay(Sink):
         self.passed_own_mouth = 0  # tracker datagrams forwarded with their own mouth (ours stale)
         self.malformed = 0        # datagrams that are not valid OSC (forwarded as they are)
         self.own_frames = 0       # our own mouth frames sent while the tracker was silent
+        self.cpu_s = 0.0          # CPU time of the relay thread (set when it ends)
         self._ours: list[float] | None = None
         self._ours_at = float("-inf")
         self._tracker_at = float("-inf")
@@ -165,6 +166,12 @@ class VmcMergeRelay(Sink):
 
     # -- the tracker's datagrams (the relay thread)
     def _serve(self) -> None:
+        try:
+            self._relay_loop()
+        finally:
+            self.cpu_s = time.thread_time()  # this thread's CPU time, for bench relay
+
+    def _relay_loop(self) -> None:
         buf = bytearray(MAX_DATAGRAM)
         view = memoryview(buf)
         sock, patcher = self.sock, self.patcher
