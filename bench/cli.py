@@ -49,8 +49,8 @@ _PLUGINS = {
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
     "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
-              "Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
-              "(anytalk_rt.bench.relay)."),
+              ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
+               "(anytalk_rt.bench.relay).")),
 }
 
 
