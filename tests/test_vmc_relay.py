@@ -216,3 +216,26 @@ def test_merge_vmc_port_in_use_is_one_line_error(lowlatency_model, capsys):
         busy.close()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot listen" in err[0], err
+
+
+def test_mouth_set_for_a_model_with_its_own_names():
+    from anytalk_rt.runtime.vmc_mouth import MouthValues
+
+    names = ["aa", "ih", "blinkLeft", "mouthSmile_L", "custom", "browInnerUp"]
+    mv = MouthValues(names)
+    assert mv.keys == ["A", "I", "mouthSmileLeft"] and mv.send_names == ["A", "I", "mouthSmile_L"]
+    assert mv.slot("MouthSmileLeft") == 2 and mv.slot("ih") == 1 and mv.slot("Blink_L") is None
+    assert mv.slot("JawOpen") is None  # in the set, but the model lacks it: the tracker's stays
+    w = np.array([0.5, 1.5, 0.9, 0.25, 0.7, 0.1], np.float32)
+    assert mv.values(w) == [0.5, 1.0, 0.25]
+    assert MouthValues(names, "vrm").send_names == ["A", "I"]
+
+
+def test_bench_relay_reports_added_latency(lowlatency_model):
+    from anytalk_rt.bench.relay import run_bench
+
+    res = run_bench(seconds=0.5, rate=60, model=lowlatency_model)
+    assert res["sent"] == 30 and res["mouth_replaced_per_packet"] == 32
+    for part in ("relay", "direct", "added"):
+        assert set(res[part]) == {"p50_ms", "p95_ms", "p99_ms"}
+    assert res["our_frames"] > 0 and res["relayed_with_tracker_mouth"] == 0
