@@ -1,8 +1,8 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student``, ``live`` and ``files``.
+"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live`` and ``files`` are
-dispatched to :mod:`anytalk_rt.bench.student` / :mod:`~anytalk_rt.bench.live` /
-:mod:`~anytalk_rt.bench.files` (their own
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live``, ``files`` and
+``relay`` are dispatched to :mod:`anytalk_rt.bench.student` / :mod:`~anytalk_rt.bench.live` /
+:mod:`~anytalk_rt.bench.files` / :mod:`~anytalk_rt.bench.relay` (their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -51,6 +51,9 @@ _PLUGINS = {
     "files": ("wav2csv peak memory and speed, 1 minute vs 1 hour of audio",
               "Peak memory and speed of `anytalk-rt wav2csv` against the audio's length "
               "(anytalk_rt.bench.files)."),
+    "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
+              ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
+               "(anytalk_rt.bench.relay).")),
 }
 
 
@@ -77,10 +80,10 @@ def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
 
 
 def _run_solver(args: argparse.Namespace) -> int:
+    from anytalk_rt.bench.solver import format_table, run_bench
+
     from anytalk_rt.rig_io import load_rig
     from anytalk_rt.solver_config import SolverConfig
-
-    from anytalk_rt.bench.solver import format_table, run_bench
 
     if args.clips < 1 or args.frames < 2:
         raise AnyTalkError("--clips must be >= 1 and --frames >= 2")
