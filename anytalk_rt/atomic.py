@@ -17,7 +17,7 @@ from pathlib import Path
 _UMASK_LOCK = threading.Lock()
 
 
-def _new_file_mode(path: Path) -> int:
+def new_file_mode(path: Path) -> int:
     """Permission bits the finished file should get: those of the file it replaces, else
     what ``open()`` would give a new file (0666 less the umask). ``mkstemp`` makes 0600
     files, which other users (an engine's process, a shared machine) could not read."""
@@ -54,7 +54,7 @@ def atomic_target(path: str | os.PathLike, fsync: bool = False) -> Iterator[Path
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or Path("."))
     os.close(fd)
     try:
-        os.chmod(tmp, _new_file_mode(path))  # before the caller writes: its own chmod wins
+        os.chmod(tmp, new_file_mode(path))  # before the caller writes: its own chmod wins
         yield Path(tmp)
         if fsync:
             with open(tmp, "rb+") as fh:

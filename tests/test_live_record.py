@@ -92,3 +92,19 @@ def test_cli_live_keeps_streaming_when_the_recording_cannot_grow(exported_model,
     assert rec.stat().st_size <= limit and 0 < len(rows) < 120
     (stats,) = [s for s in summary["sinks"] if s["sink"].startswith("record")]
     assert stats["frames"] == len(rows) and "stopped" in stats
+
+
+def test_a_recording_honours_the_umask(tmp_path):
+    """--record files get the mode ``open()`` would give them (0666 less the umask), as
+    wav2csv and render files do, not mkstemp's private 0600 (issue 25.9)."""
+    old = os.umask(0o027)
+    try:
+        out = tmp_path / "take.csv"
+        rec = CsvRecorder(str(out), fps=60)
+        rec.bind(ARKIT_52)
+        for f in _frames(3):
+            rec.send(f)
+        rec.close()
+    finally:
+        os.umask(old)
+    assert (out.stat().st_mode & 0o777) == 0o640

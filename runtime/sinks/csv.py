@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52, LLF_VALUE_COUNT
+from anytalk_rt.atomic import new_file_mode
 from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, is_arkit_layout, stderr_warn
 
 
@@ -54,6 +55,7 @@ class CsvRecorder(Sink):
             fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
         except OSError as exc:
             raise OutputError(f"{self.path}: cannot write to '{parent}' ({exc.strerror or exc})") from exc
+        os.fchmod(fd, new_file_mode(self.path))  # mkstemp's 0600 -> what open() would give
         self._fd = fd
         self.warn = warn
         self._pending: list[str] = []  # whole lines not yet written
