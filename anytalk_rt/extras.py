@@ -20,6 +20,7 @@ OPTIONAL_PACKAGES: dict[str, tuple[str, str]] = {
     "meshopt": ("meshopt", "teacher"),
     "openfacefx": ("openfacefx", "teacher"),
     "ray": ("ray", "cluster"),
+    "websockets": ("websockets", "vtubestudio"),  # live --protocol vtubestudio
     "pytest": ("pytest", "test"),
 }
 

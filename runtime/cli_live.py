@@ -1,6 +1,8 @@
-"""``anytalk-rt live``: microphone / WAV / stdin -> blendshapes over VMC, OSC or Live Link.
+"""``anytalk-rt live``: microphone / WAV / stdin -> blendshapes over VMC, OSC, Live Link,
+iFacialMocap or VTube Studio's API.
 
-Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink`` pairs (both repeatable; one
+Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink|ifacialmocap|vtubestudio`` pairs
+(both repeatable; one
 ``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses that protocol's
 default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
 input level, fps, latency and late/dropped frames; Ctrl-C (or SIGTERM) stops cleanly
@@ -67,8 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out = parser.add_argument_group("outputs")
     out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],
                      help="send to this target (repeatable; pairs with --protocol)")
-    out.add_argument("--protocol", action="append", choices=("vmc", "osc", "livelink"), default=[],
-                     help="protocol of the matching --osc (repeatable; default vmc)")
+    out.add_argument("--protocol", action="append", default=[],
+                     choices=("vmc", "osc", "livelink", "ifacialmocap", "vtubestudio"),
+                     help="protocol of the matching --osc (repeatable; default vmc): vmc (VSeeFace, "
+                          "Warudo, VNyan; port 39539), osc (plain OSC; 9000), livelink (Unreal Live "
+                          "Link Face; 11111), ifacialmocap (iFacialMocap receivers: VSeeFace, VNyan, "
+                          "Warudo; 49983), vtubestudio (VTube Studio plugin API, websocket; 8001)")
     out.add_argument("--no-bundle", action="store_true",
                      help="VMC: one datagram per message instead of one OSC bundle per frame")
     out.add_argument("--vmc-shapes", choices=("both", "vrm", "arkit"), default="both",
@@ -81,6 +87,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--livelink-subject", default="AnyTalk", help="Live Link subject name")
     out.add_argument("--livelink-device", default=None, metavar="UUID",
                      help="Live Link device UUID (default: random per run)")
+    out.add_argument("--vts-map", metavar="FILE.json", default=None,
+                     help="VTube Studio: parameter mapping table replacing the built-in one "
+                          "(MouthOpen, MouthSmile, MouthX, CheekPuff, TongueOut; README)")
+    out.add_argument("--vts-weight", type=float, default=1.0, metavar="W",
+                     help="VTube Studio: blend weight 0..1 against its own face tracking (default 1)")
+    out.add_argument("--vts-face-found", action="store_true",
+                     help="VTube Studio: report the face as found (audio-only setups: no "
+                          "'tracking lost' animation)")
     out.add_argument("--record", metavar="OUT.csv", default=None,
                      help="also record the stream as Live Link Face CSV (wav2csv layout)")
 
@@ -228,7 +242,9 @@ def run(args: argparse.Namespace) -> int:
     sinks = [make_network_sink(p, t, args.fps, bundle=not args.no_bundle, vmc_shapes=args.vmc_shapes,
                                osc_mode=args.osc_mode, osc_address=args.osc_address,
                                livelink_subject=args.livelink_subject,
-                               livelink_device=args.livelink_device) for p, t in targets]
+                               livelink_device=args.livelink_device, vts_map=args.vts_map,
+                               vts_weight=args.vts_weight, vts_face_found=args.vts_face_found)
+             for p, t in targets]
     probe = None
     if args.measure_latency:
         probe = LatencyProbe()

@@ -34,8 +34,9 @@ import numpy as np
 from anytalk_rt.arkit import ARKIT_52, reorder_to
 from anytalk_rt.errors import AnyTalkError
 
-#: Default UDP port of each network protocol.
-DEFAULT_PORTS = {"vmc": 39539, "osc": 9000, "livelink": 11111}
+#: Default port of each network protocol (UDP; VTube Studio: its websocket API's TCP port).
+DEFAULT_PORTS = {"vmc": 39539, "osc": 9000, "livelink": 11111, "ifacialmocap": 49983,
+                 "vtubestudio": 8001}
 PROTOCOLS = tuple(DEFAULT_PORTS)
 
 Warn = Callable[[str], None]
