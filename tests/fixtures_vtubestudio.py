@@ -56,6 +56,8 @@ class FakeVtubeStudio:
         return {"errorID": 2, "message": text}
 
     def _handle(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+
         self._conns.append(ws)
         authed = False
         for raw in ws:
@@ -98,7 +100,10 @@ class FakeVtubeStudio:
                    "timestamp": int(time.time() * 1000), "requestID": rid,
                    "messageType": "APIError" if err else str(kind).replace("Request", "Response"),
                    "data": err or reply}
-            ws.send(json.dumps(out))
+            try:
+                ws.send(json.dumps(out))
+            except ConnectionClosed:  # the plugin hung up while we answered
+                return
 
     def _check_injection(self, data: dict, authed: bool) -> dict | None:
         if not authed:

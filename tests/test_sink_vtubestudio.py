@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import os
 import stat
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -173,3 +175,21 @@ def test_cli_vts_map_missing_is_a_one_line_error(capsys, tmp_path, lowlatency_mo
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --vts-map") and "cannot read" in err[0], err
+
+
+def test_cli_live_to_vtubestudio_and_ifacialmocap(fake_vts, lowlatency_model, live_wav, udp_receiver,
+                                                 tmp_path):
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "cfg"))
+    p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--input-wav", str(live_wav),
+                        "--model", str(lowlatency_model), "--json",
+                        "--osc", f"127.0.0.1:{fake_vts.port}", "--protocol", "vtubestudio",
+                        "--osc", f"127.0.0.1:{udp_receiver.port}", "--protocol", "ifacialmocap"],
+                       capture_output=True, text=True, env=env, timeout=120, check=False)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    vts, ifm = summary["sinks"]
+    assert vts["sink"] == f"vtubestudio ws://127.0.0.1:{fake_vts.port}" and vts["frames"] == summary["frames"]
+    assert fake_vts.injections() and fake_vts.problems == []
+    assert (tmp_path / "cfg" / "anytalk-rt" / "vtubestudio-token.json").is_file()
+    assert len(udp_receiver.wait_for(summary["frames"])) == summary["frames"] == ifm["packets"]
+    assert udp_receiver.packets[0][1].decode().endswith("|leftEye#0,0,0|")

@@ -1,11 +1,12 @@
 """What every live sink shares: the :class:`Frame`, the :class:`Sink` base class and the
 UDP transport.
 
-All network sinks send UDP datagrams from a non-blocking socket *connected* to the
+All UDP sinks send their datagrams from a non-blocking socket *connected* to the
 target, so an unreachable receiver shows up as an error on a later send (Linux
 reports ICMP port-unreachable as ``ECONNREFUSED``). Errors are counted and logged
 once per outage ("... unreachable, continuing" / "... reachable again"); they never
-stop the stream.
+stop the stream. (VTube Studio's sink speaks TCP websockets from its own thread instead:
+``sinks.vtubestudio``.)
 
 **Models with their own shape names** (retargeted rigs, ``docs/RETARGET.md``): the
 pipeline calls :meth:`Sink.bind` with the names of the frame's columns — the 52 ARKit
@@ -13,8 +14,9 @@ names for ARKit models, otherwise the model's own names in its own order. VMC th
 sends the model's names (VRM preset names such as ``aa``/``blinkLeft`` in their VRM0
 spelling ``A``/``Blink_L``; ``--vmc-shapes vrm`` keeps only the presets), plain OSC
 sends its own names (``single``: the model's order), the CSV recorder writes the
-plain layout (``time`` + the model's names) and Live Link refuses with a one-line
-error (it only carries the 52 ARKit shapes).
+plain layout (``time`` + the model's names), Live Link and iFacialMocap refuse with a
+one-line error (they only carry the 52 ARKit shapes) and VTube Studio needs a
+``--vts-map`` table over the model's names.
 
 Speed: every datagram of a frame is a precomputed byte template; per frame only the
 big-endian floats are written into it (one numpy scatter) and it is sent with one

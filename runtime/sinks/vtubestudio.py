@@ -194,7 +194,7 @@ class VtubeStudioSink(Sink):
                 last = values
             if last is None or self._stop.is_set():
                 continue
-            params = [{"id": pid, "value": round(float(v), 5), "weight": self.weight}
+            params = [{"id": pid, "value": round(v, 5) + 0.0, "weight": self.weight}  # no -0.0
                       for pid, v in zip(self.mapping.ids, last.tolist())]
             ws.send(request("InjectParameterDataRequest", "anytalk-inject",
                             {"faceFound": self.face_found, "mode": "set", "parameterValues": params}))
