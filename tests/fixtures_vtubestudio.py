@@ -27,10 +27,11 @@ KNOWN_PARAMS = frozenset({
 class FakeVtubeStudio:
     """Serves the API on 127.0.0.1:``port`` (0: a free one) until :meth:`stop`."""
 
-    def __init__(self, port: int = 0, token: str = "token-0123456789"):
+    def __init__(self, port: int = 0, token: str = "token-0123456789", deny: bool = False):
         from websockets.sync.server import serve
 
         self.token = token
+        self.deny = deny  # the user clicks "Deny" on every token request
         self.problems: list[str] = []
         self.messages: list[tuple[float, str, dict]] = []  # (arrival, messageType, data)
         self.token_requests = 0
@@ -82,6 +83,9 @@ class FakeVtubeStudio:
             elif kind == "AuthenticationTokenRequest":
                 if not names_ok:
                     err = self._problem(f"token request without plugin name/developer: {data}")
+                elif self.deny:
+                    self.token_requests += 1
+                    err = {"errorID": 50, "message": "User has denied API access for your plugin."}
                 else:
                     self.token_requests += 1
                     self.identity = (data["pluginName"], data["pluginDeveloper"])

@@ -127,6 +127,45 @@ def test_vts_revoked_token_is_replaced(fake_vts, tmp_path):
         sink.close()
 
 
+def test_vts_denied_plugin_is_not_asked_again(tmp_path):
+    vts = FakeVtubeStudio(deny=True)
+    log: list[str] = []
+    sink = _sink(vts.port, log, tokens=TokenStore(tmp_path / "t.json"))
+    try:
+        assert vts.wait_for(lambda: any("denied" in m for m in log))
+        for i in range(20):
+            sink.send(_frame(i, jaw=0.2))
+            time.sleep(0.02)
+        assert vts.token_requests == 1 and not vts.injections() and not sink.connected
+        assert not (tmp_path / "t.json").exists()
+    finally:
+        sink.close()
+        vts.stop()
+    assert not sink._thread.is_alive()
+
+
+_NO_WEBSOCKETS = """
+import importlib.abc, sys
+class _Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "websockets":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, _Block())
+from anytalk_rt.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_cli_without_websockets_names_the_extra(lowlatency_model, live_wav, tmp_path):
+    rec = tmp_path / "rec.csv"
+    p = subprocess.run([sys.executable, "-c", _NO_WEBSOCKETS, "live", "--input-wav", str(live_wav),
+                        "--model", str(lowlatency_model), "--protocol", "vtubestudio", "--record", str(rec)],
+                       capture_output=True, text=True, timeout=120, check=False)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1, p.stderr
+    assert "websockets" in err[0] and "anytalk-rt[vtubestudio]" in err[0] and not rec.exists()
+
+
 def test_vts_unknown_parameter_is_reported_once_and_streaming_goes_on(fake_vts, tmp_path):
     custom = tmp_path / "map.json"
     custom.write_text(json.dumps({"parameters": {

@@ -112,18 +112,21 @@ class VtubeStudioSink(Sink):
                     backoff = self.backoff_min
                     self.warn(f"{self.label} connected")
                     self._stream(ws)
-            except _Denied:
-                self.warn(f"{self.label}: the plugin was denied in VTube Studio; allow it there "
-                          f"(asking again in {self.backoff_max * 6:g} s)")
-                self._stop.wait(self.backoff_max * 6)
-                continue
+            except _Denied:  # asking again would pop the question up again: stay idle
+                self.warn(f"{self.label}: the plugin was denied in VTube Studio; nothing is sent "
+                          "to it in this run (run again and click \"Allow\")")
+                self.errors += 1
+                self._stop.wait()
+                break
             except (OSError, TimeoutError, WebSocketException, ValueError) as exc:
                 if self._stop.is_set():
                     break
                 self.errors += 1
                 if self.connected or not down_reported:
                     what = "lost" if self.connected else "unreachable"
-                    self.warn(f"{self.label} {what} ({type(exc).__name__}: {exc}); retrying")
+                    hint = "" if self.connected or self.connects else \
+                        " (is VTube Studio running with \"Start API (allow plugins)\" on, on this port?)"
+                    self.warn(f"{self.label} {what} ({type(exc).__name__}: {exc}){hint}; retrying")
                     down_reported = True
             finally:
                 self.connected = False
