@@ -2,9 +2,8 @@
 iFacialMocap or VTube Studio's API.
 
 Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink|ifacialmocap|vtubestudio`` pairs
-(both repeatable; one
-``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses that protocol's
-default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
+(both repeatable; one ``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses
+that protocol's default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
 input level, fps, latency and late/dropped frames; Ctrl-C (or SIGTERM) stops cleanly
 with a summary and exit code 0. A lost input device ends with ``error: ...`` (exit 2)
 unless ``--reconnect`` is given.
@@ -95,6 +94,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--vts-face-found", action="store_true",
                      help="VTube Studio: report the face as found (audio-only setups: no "
                           "'tracking lost' animation)")
+    out.add_argument("--merge-vmc", metavar="[HOST:]PORT", default=None,
+                     help="mouth-only merge: receive a face tracker's VMC stream on this port "
+                          "(host default 127.0.0.1) and forward it to the --protocol vmc target "
+                          "with only the mouth and jaw blendshapes replaced by ours (README "
+                          "'Merge with a face tracker')")
     out.add_argument("--record", metavar="OUT.csv", default=None,
                      help="also record the stream as Live Link Face CSV (wav2csv layout)")
 
@@ -245,6 +249,11 @@ def run(args: argparse.Namespace) -> int:
                                livelink_device=args.livelink_device, vts_map=args.vts_map,
                                vts_weight=args.vts_weight, vts_face_found=args.vts_face_found)
              for p, t in targets]
+    if args.merge_vmc is not None:  # the VMC target gets the tracker's stream with our mouth
+        from anytalk_rt.runtime.vmc_relay import merge_relay_sinks
+
+        sinks = merge_relay_sinks(args.merge_vmc, targets, sinks, vmc_shapes=args.vmc_shapes,
+                                  bundle=not args.no_bundle)
     probe = None
     if args.measure_latency:
         probe = LatencyProbe()
