@@ -189,10 +189,13 @@ def _format_for(requested: str | None, names: list[str], single_out: Path | None
     return requested
 
 
+def _say(msg: str, file=None) -> None:
+    """Print a line to ``file`` (stderr) when there is no progress bar to write around."""
+    print(msg, file=file or sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     """Convert every input; returns 0 if all converted, :data:`EXIT_FAILED` otherwise."""
-    from tqdm import tqdm
-
     from anytalk_rt.errors import AnyTalkError
 
     from anytalk_rt.runtime.audio_io import open_audio
@@ -228,16 +231,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {msg}", file=sys.stderr)
     for msg in notes:
         print(f"warning: {msg}", file=sys.stderr)
-    bar = tqdm(list(zip(files, outputs)), unit="file", disable=args.no_progress or len(files) < 2,
-               file=sys.stderr)
-    for src, dst in bar:
-        bar.set_postfix_str(src.name, refresh=False)
+    jobs = list(zip(files, outputs))
+    bar, say = None, _say
+    if len(files) >= 2 and not args.no_progress:
+        from tqdm import tqdm  # only for a batch: importing it costs a tenth of a second
+
+        bar, say = tqdm(jobs, unit="file", file=sys.stderr), tqdm.write
+    for src, dst in bar if bar is not None else jobs:
+        if bar is not None:
+            bar.set_postfix_str(src.name, refresh=False)
         try:
             dst.parent.mkdir(parents=True, exist_ok=True)  # --recursive subfolders
             with open_audio(src) as reader:
                 scaled = reader.fit_range()
                 if scaled:
-                    tqdm.write(f"warning: {scaled}", file=sys.stderr)
+                    say(f"warning: {scaled}", file=sys.stderr)
                 meta = {"source": src.name, "model": model.name, "duration_s": 0.0}
                 with curve_file(dst, fmt, names, args.fps, meta) as writer:
                     done = convert_stream(engine, reader, writer, args.fps, mapping)
@@ -245,8 +253,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f"wrote {dst} ({done.frames} frames at {args.fps:g} fps, {done.duration_s:.2f} s)")
         except AnyTalkError as exc:
             failed += 1
-            tqdm.write(f"error: {exc}", file=sys.stderr)
-    bar.close()
+            say(f"error: {exc}", file=sys.stderr)
+    if bar is not None:
+        bar.close()
     n_ok = len(files) - (failed - len(problems))
     if len(files) > 1 and not args.quiet:
         print(f"converted {n_ok} of {len(files)} file(s) -> {args.output}"
