@@ -15,6 +15,7 @@ import signal
 import sys
 
 from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.runtime.post_options import add_post_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,26 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--record", metavar="OUT.csv", default=None,
                      help="also record the stream as Live Link Face CSV (wav2csv layout)")
 
-    post = parser.add_argument_group("post-processing")
-    post.add_argument("--gain", action="append", metavar="GROUP=FACTOR", default=[],
-                      help="scale a shape group: all, jaw, lips, smile, frown, cheek, tongue, "
-                           "brow, eyes, nose (repeatable)")
-    post.add_argument("--no-gate", action="store_true", help="disable the silence gate")
-    post.add_argument("--gate-open-db", type=float, default=-45.0,
-                      help="silence gate opens at this input level, dBFS (default -45)")
-    post.add_argument("--gate-close-db", type=float, default=-55.0,
-                      help="...and closes below this level (default -55)")
-    post.add_argument("--gate-hold", type=float, default=0.2,
-                      help="seconds below the close level before closing (default 0.2)")
-    post.add_argument("--smoothing", type=float, default=30.0, metavar="MS",
-                      help="smoothing time constant in ms, closures never delayed (0 = off; default 30)")
-    post.add_argument("--no-blinks", action="store_true", help="no random blinks")
-    post.add_argument("--blink-interval", type=float, nargs=2, default=(2.0, 6.0),
-                      metavar=("MIN", "MAX"), help="seconds between blinks (default 2 6)")
-    post.add_argument("--blink-duration", type=float, default=0.25, help="blink length, s (default 0.25)")
-    post.add_argument("--blink-peak", type=float, default=2.0,
-                      help="blink ramp scale: the paper's ramp peaks at 0.5, 2 closes fully (default 2)")
-    post.add_argument("--seed", type=int, default=0, help="random seed for blinks")
+    add_post_arguments(parser, offline=False)
 
     run = parser.add_argument_group("run")
     run.add_argument("--reconnect", action="store_true",
@@ -178,21 +160,6 @@ def _source(args: argparse.Namespace):
     return MicSource(args.device, sample_rate=args.samplerate)
 
 
-def _post_config(args: argparse.Namespace):
-    from anytalk_rt.runtime.postprocess import GateConfig, PostConfig, parse_gains
-
-    gate = None
-    if not args.no_gate:
-        gate = GateConfig(open_db=args.gate_open_db, close_db=args.gate_close_db, hold=args.gate_hold)
-        gate.validate()
-    if args.smoothing < 0:
-        raise AnyTalkError(f"--smoothing must be >= 0 ms, got {args.smoothing:g}")
-    return PostConfig(gains=parse_gains(args.gain), smoothing_tau=args.smoothing / 1000.0 or None,
-                      gate=gate, blinks=not args.no_blinks, blink_seed=args.seed,
-                      blink_interval=tuple(args.blink_interval), blink_duration=args.blink_duration,
-                      blink_peak=args.blink_peak)
-
-
 def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
     raise KeyboardInterrupt
 
@@ -213,7 +180,9 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--samplerate must be a positive rate in Hz (e.g. 48000), got {args.samplerate}")
     if args.duration is not None and args.duration <= 0:
         raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
-    post = _post_config(args)
+    from anytalk_rt.runtime.postprocess import post_config_from_args
+
+    post = post_config_from_args(args)
     targets = _targets(args)
     if args.frames_per_call is not None and args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")

@@ -9,6 +9,10 @@ reported, one line). A file that fails prints one ``error:`` line and the others
 convert; the exit code is non-zero if any failed. Outputs are written atomically (never
 a partial file), in flat memory for audio of any length, and never over an input.
 A float file whose samples go beyond +-1 is scaled to a peak of 1, with one warning line.
+
+The curves go through live's post-processing chain with live's defaults (closure-preserving
+smoothing, silence gate; blinks only with ``--blinks``), so a ``live --input-wav F --record``
+take matches ``wav2csv F``; ``--raw`` writes the model's output as it is.
 """
 from __future__ import annotations
 
@@ -16,6 +20,8 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
+from anytalk_rt.runtime.post_options import add_post_arguments
 
 #: Exit code when at least one file of a batch failed (same as a user error).
 EXIT_FAILED = 2
@@ -44,6 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folders: convert the audio in their subfolders too (mirrored in OUT)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("-q", "--quiet", action="store_true", help="no 'wrote ...' / summary line")
+    add_post_arguments(parser, offline=True)
 
 
 def _collect_inputs(specs: list[str], recursive: bool) -> tuple[list[tuple[Path, Path]], list[str], list[str], bool]:
@@ -198,10 +205,12 @@ def run(args: argparse.Namespace) -> int:
     from anytalk_rt.runtime.audio_io import open_audio
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.file_convert import convert_stream
+    from anytalk_rt.runtime.postprocess import post_config_from_args
     from anytalk_rt.runtime.writers import FORMATS, curve_file
 
     if not (0 < args.fps <= 1000):
         raise AnyTalkError(f"--fps must be in (0, 1000], got {args.fps:g}")
+    post = post_config_from_args(args)
     entries, problems, notes, folder_given = _collect_inputs(args.inputs, args.recursive)
     if not entries:
         raise AnyTalkError("; ".join(problems) or "no input files given")
@@ -240,7 +249,11 @@ def run(args: argparse.Namespace) -> int:
                     tqdm.write(f"warning: {scaled}", file=sys.stderr)
                 meta = {"source": src.name, "model": model.name, "duration_s": 0.0}
                 with curve_file(dst, fmt, names, args.fps, meta) as writer:
-                    done = convert_stream(engine, reader, writer, args.fps, mapping)
+                    done = convert_stream(engine, reader, writer, args.fps, mapping, post)
+            if done.gate_opened is False:
+                tqdm.write(f"warning: {src}: the silence gate never opened (the input stays below "
+                           f"{post.gate.open_db:g} dBFS), so the mouth stays shut; lower --gate-open-db "
+                           "or give --no-gate", file=sys.stderr)
             if single and not args.quiet:
                 print(f"wrote {dst} ({done.frames} frames at {args.fps:g} fps, {done.duration_s:.2f} s)")
         except AnyTalkError as exc:

@@ -51,7 +51,7 @@ from anytalk_rt.runtime.frame_clock import CaptureClock, FrameResampler
 from anytalk_rt.runtime.latency_probe import LatencyProbe
 from anytalk_rt.runtime.live_plan import algorithmic_latency_ms, resampler_delay_ms
 from anytalk_rt.runtime.live_stats import LiveStats
-from anytalk_rt.runtime.postprocess import LevelMeter, PostConfig, PostProcessor
+from anytalk_rt.runtime.postprocess import PostChain, PostConfig
 from anytalk_rt.runtime.sinks.base import Frame, Sink, Warn, stderr_warn
 from anytalk_rt.runtime.sources import DeviceLost, Source
 
@@ -114,8 +114,10 @@ class LivePipeline:
         for sink in self.sinks:  # may refuse the layout (AnyTalkError) before anything starts
             sink.bind(self.names)
         self._missing = None if self._cols is None else (self._cols < 0)
-        self.post = PostProcessor(self.names, post or PostConfig())
-        self.meter = LevelMeter(source.sample_rate)
+        # The one post-processing chain (wav2csv runs the same on the same audio).
+        self.chain = PostChain(self.names, source.sample_rate,
+                               float(getattr(card, "lookahead_ms", 0.0)) / 1000.0, post or PostConfig())
+        self.post, self.meter = self.chain.processor, self.chain.meter
         self.clock = CaptureClock(source.sample_rate)
         self.reconnect = reconnect
         self.reconnect_timeout = reconnect_timeout
@@ -123,9 +125,7 @@ class LivePipeline:
         self.on_frame = on_frame
         self.stats = LiveStats(fps=self.fps, algorithmic_ms=algorithmic_latency_ms(engine, source, sampling),
                                late_margin_ms=late_margin_ms, sample_rate=source.sample_rate)
-        # The gate may look as far ahead as the model does (that audio is already in).
         self.stats.pending_s = self._pending_s()
-        self._gate_ahead = min(0.03, float(getattr(engine.card, "lookahead_ms", 0.0)) / 1000.0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._thread_cpu0: float | None = None  # inference thread CPU time at the first audio
@@ -145,10 +145,10 @@ class LivePipeline:
         if self._cols is not None:  # ARKit model in another column order
             weights = weights[:, np.maximum(self._cols, 0)]
             weights[:, self._missing] = 0.0
-        stats, sinks, post, meter = self.stats, self.sinks, self.post, self.meter
+        stats, sinks, chain = self.stats, self.sinks, self.chain
         late_ms = stats.algorithmic_ms + stats.late_margin_ms
         for j, t, w, pose_t in self.resampler.feed(times, weights, end):
-            w = post.process(t, w, meter.level(t - 0.01, t + self._gate_ahead))
+            w = chain.frame(t, w)
             frame = Frame(j, t, w, pose_t)
             for sink in sinks:
                 sink.send(frame)

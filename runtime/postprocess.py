@@ -1,4 +1,9 @@
-"""Live post-processing of blendshape frames, each stage optional.
+"""The post-processing chain of blendshape frames, one for ``live`` and ``wav2csv``.
+
+:class:`PostChain` (a level meter on the input audio + :class:`PostProcessor`) is what
+both paths run on their output frames, with the same defaults
+(:mod:`anytalk_rt.runtime.post_options`, where the reasons for them are given); only
+blinks differ: on in live, off offline unless asked for. Each stage is optional.
 
 Order per output frame: per-group gains -> closure-preserving smoothing -> silence
 gate -> clip to [0, 1] -> random blinks.
@@ -31,6 +36,7 @@ import numpy as np
 from anytalk_rt.arkit import arkit_name
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import blink_ramp, clip_unit
+from anytalk_rt.runtime import post_options as opt
 from anytalk_rt.timebase import FRAME_S
 from anytalk_rt.vrm_names import BLINK_NAMES, VOWEL_NAMES
 
@@ -195,11 +201,11 @@ class LevelMeter:
 class GateConfig:
     """Silence gate settings (dBFS and seconds)."""
 
-    open_db: float = -45.0  #: level at or above which the gate opens at once
-    close_db: float = -55.0  #: level below which the hold timer runs
-    hold: float = 0.20  #: seconds below ``close_db`` before the gate closes
-    attack: float = 0.02  #: seconds to fade the mouth back in
-    release: float = 0.10  #: seconds to relax the mouth to neutral
+    open_db: float = opt.GATE_OPEN_DB  #: level at or above which the gate opens at once
+    close_db: float = opt.GATE_CLOSE_DB  #: level below which the hold timer runs
+    hold: float = opt.GATE_HOLD_S  #: seconds below ``close_db`` before the gate closes
+    attack: float = opt.GATE_ATTACK_S  #: seconds to fade the mouth back in
+    release: float = opt.GATE_RELEASE_S  #: seconds to relax the mouth to neutral
 
     def validate(self) -> None:
         """Raise :class:`AnyTalkError` for inconsistent settings."""
@@ -250,7 +256,7 @@ class SilenceGate:
 class ClosureSmoother:
     """One-pole smoothing that never delays a movement towards mouth closure."""
 
-    def __init__(self, shape_names: Sequence[str], tau: float = 0.03):
+    def __init__(self, shape_names: Sequence[str], tau: float = opt.SMOOTHING_MS / 1000.0):
         if tau < 0:
             raise AnyTalkError(f"smoothing time constant must be >= 0 s, got {tau}")
         self.tau = float(tau)
@@ -292,8 +298,8 @@ class ClosureSmoother:
 class BlinkGenerator:
     """Random blinks on the audio clock: intervals uniform in ``interval`` seconds."""
 
-    def __init__(self, seed: int = 0, interval: tuple[float, float] = (2.0, 6.0),
-                 duration: float = 0.25, peak: float = 2.0):
+    def __init__(self, seed: int = 0, interval: tuple[float, float] = opt.BLINK_INTERVAL_S,
+                 duration: float = opt.BLINK_DURATION_S, peak: float = opt.BLINK_PEAK):
         lo, hi = interval
         if not (0 < lo <= hi) or duration <= 0 or peak < 0:
             raise AnyTalkError("blinks: need 0 < min interval <= max interval, duration > 0 "
@@ -318,16 +324,27 @@ class BlinkGenerator:
 # ---------------------------------------------------------------- the chain
 @dataclass
 class PostConfig:
-    """Which stages run and with what settings (``None`` disables a stage)."""
+    """Which stages run and with what settings (``None`` disables a stage); the defaults
+    are live's, :meth:`offline` the same without blinks, :meth:`raw` none at all."""
 
     gains: dict[str, float] = field(default_factory=dict)
-    smoothing_tau: float | None = 0.03
+    smoothing_tau: float | None = opt.SMOOTHING_MS / 1000.0
     gate: GateConfig | None = field(default_factory=GateConfig)
     blinks: bool = True
     blink_seed: int = 0
-    blink_interval: tuple[float, float] = (2.0, 6.0)
-    blink_duration: float = 0.25
-    blink_peak: float = 2.0
+    blink_interval: tuple[float, float] = opt.BLINK_INTERVAL_S
+    blink_duration: float = opt.BLINK_DURATION_S
+    blink_peak: float = opt.BLINK_PEAK
+
+    @classmethod
+    def offline(cls) -> "PostConfig":
+        """The defaults of file conversion: live's chain, blinks off."""
+        return cls(blinks=False)
+
+    @classmethod
+    def raw(cls) -> "PostConfig":
+        """No stage at all: frames pass as the model gave them, clipped to [0, 1]."""
+        return cls(gains={}, smoothing_tau=None, gate=None, blinks=False)
 
 
 class PostProcessor:
@@ -370,3 +387,63 @@ class PostProcessor:
             if b > 0:
                 w[self._blink_idx] = np.maximum(w[self._blink_idx], b)
         return w
+
+
+def post_config_from_args(args) -> PostConfig:
+    """:class:`PostConfig` from the options of :func:`~anytalk_rt.runtime.post_options.add_post_arguments`
+    (``live`` and ``wav2csv``); raises :class:`AnyTalkError` (one line) for bad values."""
+    if args.raw:
+        given = [flag for flag, on in (("--gain", bool(args.gain)), ("--blinks", bool(args.blinks)))
+                 if on]
+        if given:
+            raise AnyTalkError(f"--raw turns every post-processing stage off; leave out {' and '.join(given)}")
+        return PostConfig.raw()
+    gate = None
+    if not args.no_gate:
+        gate = GateConfig(open_db=args.gate_open_db, close_db=args.gate_close_db, hold=args.gate_hold)
+        gate.validate()
+    if not (args.smoothing >= 0 and math.isfinite(args.smoothing)):
+        raise AnyTalkError(f"--smoothing must be >= 0 ms, got {args.smoothing:g}")
+    blinks = args.blinks_default if args.blinks is None else bool(args.blinks)
+    return PostConfig(gains=parse_gains(args.gain), smoothing_tau=args.smoothing / 1000.0 or None,
+                      gate=gate, blinks=blinks, blink_seed=args.seed,
+                      blink_interval=tuple(args.blink_interval), blink_duration=args.blink_duration,
+                      blink_peak=args.blink_peak)
+
+
+class PostChain:
+    """The chain both ``live`` and ``wav2csv`` run: input level meter + :class:`PostProcessor`.
+
+    Feed the input audio with :meth:`push_audio` (mono, the input's own rate, in order)
+    and each output frame, in time order, with :meth:`frame`. The gate reads the loudest
+    10 ms hop from one hop before a frame to :data:`~anytalk_rt.runtime.post_options.GATE_AHEAD_S`
+    after it, capped by the model's lookahead (audio already heard when the frame exists),
+    so the same audio gives the same frames however it arrives.
+
+    Args:
+        shape_names: the frames' columns.
+        sample_rate: the input audio's rate.
+        lookahead_s: the model's lookahead (card ``lookahead_ms`` / 1000).
+        config: the stages (None: :class:`PostConfig` defaults, i.e. live's).
+        keep_s: input levels kept, s: at least the audio that can arrive ahead of the frames.
+    """
+
+    def __init__(self, shape_names: Sequence[str], sample_rate: int, lookahead_s: float,
+                 config: PostConfig | None = None, keep_s: float = 5.0):
+        self.processor = PostProcessor(shape_names, config)
+        self.meter = LevelMeter(sample_rate, keep_s=keep_s)
+        self.ahead = min(opt.GATE_AHEAD_S, max(0.0, float(lookahead_s)))
+
+    @property
+    def gate(self) -> SilenceGate | None:
+        """The silence gate (None when off)."""
+        return self.processor.gate
+
+    def push_audio(self, mono: np.ndarray) -> None:
+        """Add input samples (mono, continuing the stream) to the level meter."""
+        self.meter.push(mono)
+
+    def frame(self, t: float, weights: np.ndarray) -> np.ndarray:
+        """Post-process the output frame at audio time ``t`` (a new array)."""
+        level = self.meter.level(t - FRAME_S, t + self.ahead) if self.processor.gate is not None else 0.0
+        return self.processor.process(t, weights, level)
