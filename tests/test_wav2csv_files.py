@@ -112,14 +112,16 @@ def test_memory_is_flat_in_the_audio_length(tmp_path):
 
 
 def test_streamed_output_equals_the_offline_conversion(tmp_path):
-    """Block boundaries (decode blocks, model calls, resampling) leave no trace in the CSV."""
+    """Block boundaries (decode blocks, model calls, resampling) leave no trace in the CSV;
+    ``--raw`` is the engine's own output, untouched by the post-processing chain."""
     from anytalk_rt.runtime.engine import StreamingEngine
     from anytalk_rt.runtime.audio_io import read_audio, to_mono
     from anytalk_rt.runtime.writers import format_plain
 
     wav = _tone(tmp_path / "t.wav", 9.3, sr=44100)  # > 2 decode blocks, a non-16 kHz rate
     out = tmp_path / "t.csv"
-    assert _cli(wav, "-o", out, "--model", MODEL, "--format", "plain", "--fps", "30").returncode == 0
+    assert _cli(wav, "-o", out, "--model", MODEL, "--format", "plain", "--fps", "30",
+                "--raw").returncode == 0
     audio, sr = read_audio(wav)
     engine = StreamingEngine(MODEL)
     times, weights, _ = engine.convert(to_mono(audio), sr, 30)
