@@ -83,7 +83,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--livelink-device", default=None, metavar="UUID",
                      help="Live Link device UUID (default: random per run)")
     out.add_argument("--record", metavar="OUT.csv", default=None,
-                     help="also record the stream as Live Link Face CSV (wav2csv layout)")
+                     help="also record the stream as Live Link Face CSV (wav2csv layout; a take of "
+                          "--input-wav F matches 'wav2csv F')")
 
     add_post_arguments(parser, offline=False)
 

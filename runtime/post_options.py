@@ -36,8 +36,9 @@ BLINK_DURATION_S = 0.25  #: length of one blink, s
 BLINK_PEAK = 2.0  #: blink ramp scale (the paper's ramp peaks at 0.5; 2 closes the eyes)
 
 #: One line for ``--help`` of both commands: the two paths give the same curves.
-SAME_CHAIN_NOTE = ("live and wav2csv run the same post-processing chain with the same defaults, "
-                   "so 'live --input-wav F --record take.csv' matches 'wav2csv F --blinks'")
+SAME_CHAIN_NOTE = ("live and wav2csv run the same post-processing chain with the same defaults "
+                   "(blinks: on in live, off in wav2csv), so 'live --input-wav F --record take.csv' "
+                   "matches 'wav2csv F' ('wav2csv F --blinks' for the same blinks too)")
 
 
 def add_post_arguments(parser: argparse.ArgumentParser, *, offline: bool) -> None:
@@ -68,7 +69,7 @@ def add_post_arguments(parser: argparse.ArgumentParser, *, offline: bool) -> Non
                       help="random blinks (default: " + ("off for files" if offline else "on") + ")")
     post.add_argument("--blink-interval", type=float, nargs=2, default=BLINK_INTERVAL_S,
                       metavar=("MIN", "MAX"),
-                      help="seconds between blinks (default %g %g)" % BLINK_INTERVAL_S)
+                      help="seconds between blinks (default {:g} {:g})".format(*BLINK_INTERVAL_S))
     post.add_argument("--blink-duration", type=float, default=BLINK_DURATION_S,
                       help=f"blink length, s (default {BLINK_DURATION_S:g})")
     post.add_argument("--blink-peak", type=float, default=BLINK_PEAK,

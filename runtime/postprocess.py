@@ -337,12 +337,12 @@ class PostConfig:
     blink_peak: float = opt.BLINK_PEAK
 
     @classmethod
-    def offline(cls) -> "PostConfig":
+    def offline(cls) -> PostConfig:
         """The defaults of file conversion: live's chain, blinks off."""
         return cls(blinks=False)
 
     @classmethod
-    def raw(cls) -> "PostConfig":
+    def raw(cls) -> PostConfig:
         """No stage at all: frames pass as the model gave them, clipped to [0, 1]."""
         return cls(gains={}, smoothing_tau=None, gate=None, blinks=False)
 

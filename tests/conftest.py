@@ -33,7 +33,7 @@ RUNTIME_TEST_FILES = frozenset({
     "test_atomic.py", "test_audio_io.py", "test_builtin_models.py", "test_engine.py",
     "test_latency_probe.py", "test_layout.py", "test_live.py", "test_live_plan.py",
     "test_postprocess.py", "test_resample.py", "test_sinks.py", "test_wav2csv.py",
-    "test_base_install.py",
+    "test_base_install.py", "test_post_chain.py",
 })
 
 

@@ -19,7 +19,7 @@ BLINK = [LLF_SHAPE_ORDER.index("eyeBlinkLeft"), LLF_SHAPE_ORDER.index("eyeBlinkR
 
 def _cli(*args, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "anytalk_rt", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+                          check=False, capture_output=True, text=True, timeout=timeout)
 
 
 def _curves(path: Path) -> np.ndarray:
