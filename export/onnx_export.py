@@ -23,6 +23,7 @@ import numpy as np
 from anytalk_rt.atomic import atomic_write_bytes
 from anytalk_rt.errors import ModelError
 from anytalk_rt.modelcard import METADATA_KEY, ModelCard
+from anytalk_rt.timebase import SAMPLE_RATE
 
 OPSET = 17
 PARITY_ATOL = 1e-4
@@ -45,7 +46,7 @@ class ExportResult:
     int8_report: dict[str, Any] = field(default_factory=dict)
 
 
-def speech_like_signal(seconds: float = 4.0, sr: int = 16000, seed: int = 0) -> np.ndarray:
+def speech_like_signal(seconds: float = 4.0, sr: int = SAMPLE_RATE, seed: int = 0) -> np.ndarray:
     """Deterministic speech-like test audio: voiced harmonics, noise bursts, silences."""
     rng = np.random.default_rng(seed)
     n = int(seconds * sr)

@@ -57,6 +57,7 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52
+from anytalk_rt.timebase import SAMPLE_RATE
 from anytalk_rt.train_distill.teacher.speech.phones import BILABIAL, is_silence_label
 
 _IX = {n: i for i, n in enumerate(ARKIT_52)}
@@ -140,7 +141,6 @@ MIN_RAMP = 0.035
 MIN_RELEASE = 0.025
 #: Rise/fall time of mouthPress around a closure (s).
 PRESS_RAMP = 0.06
-SAMPLE_RATE = 16000
 
 
 @dataclass(frozen=True)

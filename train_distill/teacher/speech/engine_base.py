@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from anytalk_rt.timebase import SAMPLE_RATE
 from anytalk_rt.train_distill.teacher.speech import phones as ph
-
-SAMPLE_RATE = 16000
 
 Segment = tuple[str, float, float]
 
