@@ -1,4 +1,4 @@
-"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``.
+"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``, ``noise``.
 
 ``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live``, ``files`` and
 ``relay`` are dispatched to :mod:`anytalk_rt.bench.student` / :mod:`~anytalk_rt.bench.live` /
@@ -54,6 +54,9 @@ _PLUGINS = {
     "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
               ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
                "(anytalk_rt.bench.relay).")),
+    "noise": ("noise alone keeps the mouth still; speech under noise still moves it",
+              "Mouth stillness on keyboard, mouse, fan, breathing, music, game and babble noise, and "
+              "closure/opening of speech with music or babble under it (anytalk_rt.bench.noise)."),
 }
 
 
