@@ -54,7 +54,7 @@ _PLUGINS = {
     "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
               ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
                "(anytalk_rt.bench.relay).")),
-    "noise": ("noise alone keeps the mouth still; speech under noise still moves it",
+    "noise": ("does noise move the mouth; does speech under noise still move it",
               "Mouth stillness on keyboard, mouse, fan, breathing, music, game and babble noise, and "
               "closure/opening of speech with music or babble under it (anytalk_rt.bench.noise)."),
 }

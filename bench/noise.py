@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="built-in models to measure, comma separated (default default,lowlatency)")
     parser.add_argument("--model", default=None, help="also measure this .onnx model or model folder")
     parser.add_argument("--noises", type=_csv, default=None,
-                        help="case A noises (default: all of keyboard,mouse,fan,breathing,music,game,babble)")
+                        help="case A noises (default: all of keyboard,mouse,fan,breathing,music,game,babble,chorale "
+                             "that can be made here)")
     parser.add_argument("--levels", type=_floats, default=[-50.0, -35.0, -20.0],
                         help="case A noise levels, dBFS RMS (default -50,-35,-20; write --levels=-40,-30)")
     parser.add_argument("--seconds", type=float, default=8.0, help="case A clip length, s (default 8)")
@@ -58,9 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args: argparse.Namespace) -> list[str]:
-    from anytalk_rt.bench.noise_sources import NOISES
+    import sys
 
-    noises = list(NOISES) if args.noises is None else args.noises
+    from anytalk_rt.bench.noise_sources import NOISES, available
+
+    noises = args.noises
+    if noises is None:  # every noise that can be made here
+        noises = [n for n in NOISES if available(n) is None]
+        for n in NOISES:
+            if available(n):
+                print(f"note: skipping noise {n}: {available(n)}", file=sys.stderr)
     under = [] if args.under == ["none"] else args.under
     for n in noises + under:
         if n not in NOISES:
@@ -128,10 +136,10 @@ def _num(x: float | None, fmt: str) -> str:
 def format_tables(res: dict[str, Any]) -> str:
     """The two cases as text tables."""
     a = res["case_a"]
-    lines = [f"case A: noise alone, {a['seconds']:g} s per clip, through wav2csv's chain "
-             "(still = closed and < 0.5 units/s; * speech-like, may move the mouth)",
-             f"{'model':<11} {'noise':<11} {'level':>6} {'peak':>6} {'gate':>5} {'still':>7} "
-             f"{'max_gap':>8} {'max_speed':>9} {'raw_still':>9}"]
+    lines = [(f"case A: noise alone, {a['seconds']:g} s per clip, through wav2csv's chain "
+             "(still = closed and < 0.5 units/s; * speech-like, may move the mouth)"),
+             (f"{'model':<11} {'noise':<11} {'level':>6} {'peak':>6} {'gate':>5} {'still':>7} "
+             f"{'max_gap':>8} {'max_speed':>9} {'raw_still':>9}")]
     for r in a["rows"]:
         noise = r["noise"] + ("*" if r["speech_like"] else "")
         gate = {True: "open", False: "shut", None: "-"}[r["gate_opened"]]
@@ -140,9 +148,12 @@ def format_tables(res: dict[str, Any]) -> str:
                      f"{_num(r['max_speed'], '.2f'):>9} {_pct(r['raw_still']):>9}")
     b = res["case_b"]
     if b["rows"]:
-        lines += ["", f"case B: speech with noise under it at {b['snr_db']:g} dB SNR, {b['clips']} held-out "
-                      "TTS clips (lip_gap_r: against the clean teacher)",
+        lines += ["", (f"case B: speech with noise under it at {b['snr_db']:g} dB SNR, {b['clips']} held-out "
+                      "TTS clips (lip_gap_r: against the clean teacher)"),
                   f"{'model':<11} {'condition':<10} {'closure':>8} {'opening':>8} {'silence':>8} {'lip_gap_r':>9}"]
+        r0 = b["rows"][0]
+        lines.insert(len(lines) - 1, f"({r0['closure_n']} P/B/M, {r0['opening_n']} open vowels, "
+                                     f"{r0['silence_n']} pause frames per condition)")
         for r in b["rows"]:
             lines.append(f"{r['model']:<11} {r['condition']:<10} {_pct(r['closure']):>8} "
                          f"{_pct(r['opening']):>8} {_pct(r['silence']):>8} {_num(r['lip_gap_r'], '.3f'):>9}")

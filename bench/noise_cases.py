@@ -21,8 +21,9 @@ teacher's 100 fps. Figures are the project's own (:mod:`anytalk_rt.train_distill
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,6 @@ def convert(engine, audio: np.ndarray, wav: Path, raw: bool = False) -> tuple[np
     """Write ``audio`` to ``wav`` and convert it as ``wav2csv`` does (``raw``: ``--raw``);
     returns (F, N) weights at 100 fps and whether the silence gate ever opened."""
     import soundfile as sf
-
     from anytalk_rt.runtime.audio_io import open_audio
     from anytalk_rt.runtime.file_convert import convert_stream
     from anytalk_rt.runtime.postprocess import PostConfig
@@ -64,9 +64,10 @@ def convert(engine, audio: np.ndarray, wav: Path, raw: bool = False) -> tuple[np
 
 
 def _rig():
-    from anytalk_rt.builtin import RIG_ID
     from anytalk_rt.train_distill.student.evaluate import set_rig
     from anytalk_rt.train_distill.teacher import metrics as M
+
+    from anytalk_rt.builtin import RIG_ID
 
     rig, _ = set_rig(RIG_ID, None)
     return M.rig_landmarks(rig)
@@ -75,6 +76,7 @@ def _rig():
 def peak_hop_db(x: np.ndarray) -> float:
     """Loudest 10 ms hop in dBFS, as the silence gate's meter reads it."""
     from anytalk_rt.runtime.postprocess import rms_db
+
     from anytalk_rt.timebase import HOP
 
     return max((rms_db(x[i:i + HOP]) for i in range(0, len(x) - HOP + 1, HOP)), default=-120.0)
@@ -127,7 +129,7 @@ def speech_power(audio: np.ndarray, phones, sample_rate: int) -> float:
     mask = np.zeros(len(audio), bool)
     for p, s, e in phones:
         if not is_silence_label(p):
-            mask[int(s * sample_rate):int(math.ceil(e * sample_rate))] = True
+            mask[int(s * sample_rate):math.ceil(e * sample_rate)] = True
     x = np.asarray(audio, np.float64)[mask] if mask.any() else np.asarray(audio, np.float64)
     return float(np.mean(x * x)) if x.size else 0.0
 

@@ -24,12 +24,16 @@ RMS level in dBFS with the silence gate's own meter
   (:func:`~anytalk_rt.train_distill.teacher.speech.sentences.generate_sentences`),
   summed. Speech-like on purpose: alone it *should* move the mouth; the bench uses it
   under speech (case B) and reports it alone for information only.
+* ``chorale`` — music a package ships: J. S. Bach's chorale BWV 66.6 from the score
+  corpus of ``music21`` (``pip install music21``; docs/SOURCES.md), its four voices
+  rendered here with additive tones at 90 bpm and looped. Left out of the default list
+  with a note when music21 is not installed.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -136,7 +140,7 @@ def music(seconds: float, rng: np.random.Generator) -> np.ndarray:
     chords = ((0, 4, 7), (7, 11, 14), (9, 12, 16), (5, 9, 12))
     bar = 4 * beat
     n_bar = int(bar * _SR)
-    for b in range(int(math.ceil(seconds / bar))):
+    for b in range(math.ceil(seconds / bar)):
         ch = chords[b % 4]
         at = int(b * bar * _SR)
         for semi in ch:
@@ -182,9 +186,10 @@ def game(seconds: float, rng: np.random.Generator) -> np.ndarray:
 
 def babble(seconds: float, rng: np.random.Generator, talkers: int = 4) -> np.ndarray:
     """``talkers`` TTS voices reading generated sentences, summed (needs a TTS engine)."""
-    from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.train_distill.teacher.speech.engines import available_engines
     from anytalk_rt.train_distill.teacher.speech.sentences import generate_sentences
+
+    from anytalk_rt.errors import AnyTalkError
 
     engines = available_engines(quiet=True)
     if not engines:
@@ -211,10 +216,43 @@ def babble(seconds: float, rng: np.random.Generator, talkers: int = 4) -> np.nda
     return out
 
 
+def chorale(seconds: float, rng: np.random.Generator) -> np.ndarray:
+    """Bach's chorale BWV 66.6 (music21's corpus) rendered with additive tones, looped."""
+    from music21 import corpus
+
+    score = corpus.parse("bach/bwv66.6")
+    beat = 60.0 / 90.0
+    notes = [(float(n.offset) * beat, float(n.quarterLength) * beat, float(p.frequency))
+             for n in score.flatten().notes for p in n.pitches]
+    length = max(s + d for s, d, _ in notes)
+    out = np.zeros(int(seconds * _SR), np.float32)
+    start = -rng.uniform(0, length / 2)  # a seeded place in the piece
+    while start < seconds:
+        for s, d, f in notes:
+            at = start + s
+            if at + d > 0 and at < seconds:
+                tone = 0.15 * _tone(f, int(d * _SR), 4)
+                tone[-min(len(tone), 160):] *= np.linspace(1, 0, min(len(tone), 160), dtype=np.float32)
+                if at < 0:
+                    tone, at = tone[int(-at * _SR):], 0.0
+                _add(out, int(at * _SR), tone)
+        start += length + 0.5
+    return out
+
+
+def available(name: str) -> str | None:
+    """Why noise ``name`` cannot be made here (None: it can)."""
+    import importlib.util
+
+    if name == "chorale" and importlib.util.find_spec("music21") is None:
+        return "the chorale noise needs music21 (pip install music21)"
+    return None
+
+
 #: Noise name -> generator (see the module docstring).
 NOISES: dict[str, Callable[[float, np.random.Generator], np.ndarray]] = {
     "keyboard": keyboard, "mouse": mouse, "fan": fan, "breathing": breathing,
-    "music": music, "game": game, "babble": babble,
+    "music": music, "game": game, "babble": babble, "chorale": chorale,
 }
 #: Noises that are speech: the mouth may follow them, so case A reports them for information.
 SPEECH_LIKE = ("babble",)
@@ -236,6 +274,9 @@ def make_noise(name: str, seconds: float, seed: int, cache: Path | None = None) 
 
     if name not in NOISES:
         raise AnyTalkError(f"unknown noise {name!r}; choose from {', '.join(NOISES)}")
+    why = available(name)
+    if why:
+        raise AnyTalkError(f"{why}, or leave {name} out of --noises/--under")
     path = cache / f"{name}-{seconds:g}s-seed{seed}.npy" if cache is not None else None
     if path is not None and path.is_file():
         return np.load(path)
