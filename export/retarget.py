@@ -146,7 +146,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
     if cfg.audio_pass:
         t0 = time.perf_counter()
-        solved.pred_feats = predict_features(source, ts, solved.ids, progress)
+        solved.pred_feats, solved.pred_gates = predict_features(source, ts, solved.ids, progress)
         timings["audio_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     feat2bs, fit = fit_feat2bs(source, solved, rl, cfg, progress)

@@ -16,6 +16,7 @@ import numpy as np
 
 from anytalk_rt.errors import ModelError
 from anytalk_rt.export.retarget_config import RetargetConfig
+from anytalk_rt.export.retarget_post import combine, frame_windows, gates_weights, graph_windows, post_taps
 from anytalk_rt.export.retarget_solve import SolvedSet
 from anytalk_rt.landmarks import N_TALK, TALK_LANDMARKS, RigLandmarks
 from anytalk_rt.train_distill.teacher.rig_checks import opening_per_shape
@@ -45,18 +46,19 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     std = source.feat_std.detach().cpu().numpy().astype(np.float32).reshape(-1)
     train = [i for i, s in enumerate(solved.splits) if s != "val"] or list(range(len(solved.ids)))
     val = [i for i, s in enumerate(solved.splits) if s == "val"]
-    sources = [solved.feats] + ([solved.pred_feats] if solved.pred_feats else [])
-    X = np.concatenate([f[i].reshape(len(f[i]), -1) for f in sources for i in train]) / std
-    Y = np.concatenate([solved.weights[i] for _f in sources for i in train])
-    S = np.concatenate([_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps)
-                        for _f in sources for i in train])
-    if len(X) > cfg.max_frames:
-        keep = np.sort(rng.choice(len(X), cfg.max_frames, replace=False))
-        X, Y, S = X[keep], Y[keep], S[keep]
-    Xt, Yt = torch.from_numpy(X.astype(np.float32)), torch.from_numpy(Y.astype(np.float32))
-    St = torch.from_numpy(S.astype(np.float32))
-    still_a, still_b = _rest_pairs(solved, train, cfg)
-    Ra, Rb = torch.from_numpy(still_a / std), torch.from_numpy(still_b / std)
+    taps = post_taps(source)
+    # Every training row is a window of K frames of X combined as the graph does after
+    # Feat2BS (retarget_post): the teacher's features per frame, the audio pass's through
+    # the gate and the weight FIR, as the run's own Feat2BS was trained.
+    X, I, C, Y, S, Mid, RI, RC = _training_rows(solved, train, taps, gates_weights(source), cfg)
+    X = X / std
+    if len(I) > cfg.max_frames:
+        keep = np.sort(rng.choice(len(I), cfg.max_frames, replace=False))
+        I, C, Y, S, Mid = I[keep], C[keep], Y[keep], S[keep], Mid[keep]
+    Xt = torch.from_numpy(X.astype(np.float32))
+    It, Ct, Yt = torch.from_numpy(I), torch.from_numpy(C), torch.from_numpy(Y.astype(np.float32))
+    St, Mt = torch.from_numpy(S.astype(np.float32)), torch.from_numpy(Mid.astype(np.float32))
+    Ri, Rc = torch.from_numpy(RI), torch.from_numpy(RC)  # (P, 2, K) rest pairs (t, t+1)
     opening = opening_per_shape(rl)
     gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
     jaw = float(max(opening.max(), 1e-6))
@@ -71,10 +73,19 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         net[2].weight.mul_(0.1)
         mean = Yt.mean(0).clamp(1e-3, 1 - 1e-3)
         net[2].bias.copy_(torch.log(mean / (1 - mean)))
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    groups = [{"params": net[2].parameters(), "scale": 1.0}]
+    if cfg.hidden_lr_scale > 0:
+        groups.append({"params": net[0].parameters(), "scale": float(cfg.hidden_lr_scale)})
+    else:
+        net[0].requires_grad_(False)
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=1e-4)
 
-    def loss_fn(xb, yb, sb, pair):
-        pred = torch.sigmoid(net(xb))
+    def out(rows_i, rows_c):
+        """Graph output (..., N) of windows ``rows_i`` / ``rows_c`` (..., K)."""
+        return combine(torch.sigmoid(net(Xt[rows_i])), rows_c)
+
+    def loss_fn(ib, cb, yb, sb, mb, pair):
+        pred = out(ib, cb)
         lw = torch.mean((pred - yb) ** 2)
         ll = torch.mean(((pred - yb) @ B) ** 2)
         gap_p = gap0 + pred @ Ot
@@ -85,8 +96,13 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
             m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
             under = torch.relu(gap_t - gap_p) / jaw
             total = total + cfg.open_weight * (m * under ** 2).sum() / m.sum().clamp_min(1.0)
+        if cfg.close_weight > 0:  # the check's middle frames: L1, so near misses still pull
+            allow = torch.clamp((gap0 + yb @ Ot) / jaw, min=cfg.close_target)
+            wide = torch.relu(gap_p / jaw - allow)
+            total = total + cfg.close_weight * (wide * mb).sum() / mb.sum().clamp_min(1.0)
         if pair is not None:
-            still = (torch.sigmoid(net(Rb[pair])) - torch.sigmoid(net(Ra[pair]))).abs().sum(-1).mean()
+            w2 = out(Ri[pair], Rc[pair])
+            still = (w2[:, 1] - w2[:, 0]).abs().sum(-1).mean()
             total = total + cfg.still_weight * still
         return total, lw, ll
 
@@ -98,11 +114,11 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     while step < steps:
         lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
         for g in opt.param_groups:
-            g["lr"] = lr
-        idx = torch.from_numpy(rng.integers(0, len(Xt), cfg.batch))
-        pair = (torch.from_numpy(rng.integers(0, len(Ra), max(cfg.batch // 4, 1)))
-                if cfg.still_weight > 0 and len(Ra) else None)
-        loss, lw, ll = loss_fn(Xt[idx], Yt[idx], St[idx], pair)
+            g["lr"] = lr * g["scale"]
+        idx = torch.from_numpy(rng.integers(0, len(It), cfg.batch))
+        pair = (torch.from_numpy(rng.integers(0, len(Ri), max(cfg.batch // 4, 1)))
+                if cfg.still_weight > 0 and len(Ri) else None)
+        loss, lw, ll = loss_fn(It[idx], Ct[idx], Yt[idx], St[idx], Mt[idx], pair)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -117,50 +133,100 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         if step % 50 == 0:
             bar.set_postfix(loss=f"{last[0]:.2e}", refresh=False)
     bar.close()
-    stats: dict[str, Any] = {"steps": step, "train_frames": int(len(Xt)), "fit_seconds":
+    stats: dict[str, Any] = {"steps": step, "train_frames": int(len(It)), "fit_seconds":
                              round(time.perf_counter() - t0, 2), "final_loss": last[0],
                              "final_weight_mse": last[1], "final_landmark_mse": last[2]}
     stats["audio_pass"] = bool(solved.pred_feats)
     with torch.no_grad():  # what the two cues act on, measured on the training frames
-        if len(Ra):
-            stats["rest_pairs"] = int(len(Ra))
-            stats["rest_motion"] = float((torch.sigmoid(net(Rb)) - torch.sigmoid(net(Ra))).abs().sum(-1).mean())
+        if len(Ri):
+            stats["rest_pairs"] = int(len(Ri))
+            w2 = out(Ri, Rc)
+            stats["rest_motion"] = float((w2[:, 1] - w2[:, 0]).abs().sum(-1).mean())
         gap_t = gap0 + Yt @ Ot
         m = gap_t >= cfg.open_min * jaw
         if bool(m.any()):
-            gap_p = gap0 + torch.sigmoid(net(Xt[m])) @ Ot
+            gap_p = gap0 + out(It[m], Ct[m]) @ Ot
             stats["under_opening_rel"] = float(torch.relu(gap_t[m] - gap_p).mean() / jaw)
     for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
         if not val or not feats:
             continue
-        Xv = np.concatenate([feats[i].reshape(len(feats[i]), -1) for i in val]) / std
-        Yv = np.concatenate([solved.weights[i] for i in val])
-        with torch.no_grad():
-            pv = torch.sigmoid(net(torch.from_numpy(Xv.astype(np.float32)))).numpy()
+        pv, Yv = [], []
+        for i in val:
+            f = feats[i].reshape(len(feats[i]), -1) / std
+            gate = solved.pred_gates[i] if (label and gates_weights(source) and solved.pred_gates) else None
+            wi, wc = graph_windows(len(f), taps, gate) if label else frame_windows(len(f), len(taps))
+            with torch.no_grad():
+                w = torch.sigmoid(net(torch.from_numpy(f.astype(np.float32))))
+                pv.append(combine(w[torch.from_numpy(wi)], torch.from_numpy(wc)).numpy())
+            Yv.append(solved.weights[i])
+        pv, Yv = np.concatenate(pv), np.concatenate(Yv)
         # held-out clips: weights from (teacher | predicted) features vs the solve of the teacher's
         stats[f"val_{label}weight_mse"] = float(np.mean((pv - Yv) ** 2))
         stats[f"val_{label}lip_gap_corr"] = _corr(rl.inner_lip_gap(pv), rl.inner_lip_gap(Yv))
     return net, stats
 
 
-def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Audio-pass features (flattened) of consecutive frames (t, t+1) where the teacher rests.
+def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, gated: bool,
+                   cfg: RetargetConfig) -> tuple[np.ndarray, ...]:
+    """The fit's frames and windows (:mod:`~anytalk_rt.export.retarget_post`).
+
+    Returns ``X`` (M, 28) every frame's features (teacher's, then the audio pass's),
+    ``index``/``coef`` (R, K) one window into ``X`` per training row, the rows' solved
+    weights ``Y`` (R, N), P/B/M mask ``S`` (R,) and P/B/M middle mask (R,), and the rest pairs' windows
+    ``(P, 2, K)`` (audio-pass rows t and t+1 where the teacher rests).
+    """
+    k = len(taps)
+    X, I, C, Y, S, Mid, RI, RC = [], [], [], [], [], [], [], []
+    base = 0
+    sources = [(solved.feats, False)] + ([(solved.pred_feats, True)] if solved.pred_feats else [])
+    for feats, audio in sources:
+        for i in clips:
+            f = feats[i].reshape(len(feats[i]), -1)
+            n = len(f)
+            if audio:
+                gate = solved.pred_gates[i] if (gated and solved.pred_gates) else None
+                wi, wc = graph_windows(n, taps, gate)
+                t = _rest_starts(solved, i, cfg)
+                RI.append(np.stack([wi[t], wi[t + 1]], 1) + base)
+                RC.append(np.stack([wc[t], wc[t + 1]], 1))
+            else:
+                wi, wc = frame_windows(n, k)
+            X.append(f)
+            I.append(wi + base)
+            C.append(wc)
+            Y.append(solved.weights[i])
+            S.append(_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps))
+            Mid.append(_bilabial_middles(solved.phones[i], len(solved.weights[i]), solved.fps))
+            base += n
+    RI = np.concatenate(RI) if RI else np.zeros((0, 2, k), np.int64)
+    RC = np.concatenate(RC).astype(np.float32) if RC else np.zeros((0, 2, k), np.float32)
+    return (np.concatenate(X), np.concatenate(I), np.concatenate(C).astype(np.float32),
+            np.concatenate(Y), np.concatenate(S), np.concatenate(Mid), RI, RC)
+
+
+def _rest_starts(solved: SolvedSet, i: int, cfg: RetargetConfig) -> np.ndarray:
+    """Frames t of clip ``i`` where the teacher rests at t and t+1.
 
     A frame rests when no teacher talk landmark is displaced by more than ``rest_eps`` within
     ``rest_dilate`` frames of it: the training's speech-gate target
-    (:func:`~anytalk_rt.train_distill.student.loss_masks.gate_target`) is 0. Empty arrays without the audio pass.
+    (:func:`~anytalk_rt.train_distill.student.loss_masks.gate_target`) is 0.
     """
     from anytalk_rt.train_distill.student.loss_masks import gate_target
 
+    rest = gate_target(np.asarray(solved.feats[i])[None], cfg.rest_eps, cfg.rest_dilate)[0] < 0.5
+    return np.flatnonzero(rest[:-1] & rest[1:])
+
+
+def _rest_pairs(solved: SolvedSet, clips: Sequence[int], cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Audio-pass features (flattened) of consecutive frames (t, t+1) where the teacher rests
+    (:func:`_rest_starts`). Empty arrays without the audio pass."""
     empty = np.zeros((0, N_TALK * 2), np.float32)
     if not solved.pred_feats:
         return empty, empty
     a, b = [], []
     for i in clips:
-        f, pred = solved.feats[i], solved.pred_feats[i]
-        rest = gate_target(np.asarray(f)[None], cfg.rest_eps, cfg.rest_dilate)[0] < 0.5
-        both = np.flatnonzero(rest[:-1] & rest[1:])
-        flat = pred.reshape(len(pred), -1)
+        both = _rest_starts(solved, i, cfg)
+        flat = solved.pred_feats[i].reshape(len(solved.pred_feats[i]), -1)
         a.append(flat[both])
         b.append(flat[both + 1])
     if not a:
@@ -178,12 +244,24 @@ def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
     return out
 
 
-def predict_features(source, ts, ids: Sequence[str], progress: bool = True) -> list[np.ndarray]:
-    """The run's Audio2Feat features (F,14,2) of each clip's audio, F = the teacher's frames."""
+def _bilabial_middles(phones, n: int, fps: float, half: int = 1) -> np.ndarray:
+    """(n,) 1.0 on the frame the closure check reads in each P/B/M segment (its midpoint) +-``half``."""
+    out = np.zeros(n, np.float32)
+    for p, s, e in phones:
+        if p in ("P", "B", "M") and n:
+            m = int(min(max(round(0.5 * (s + e) * fps), 0), n - 1))
+            out[max(m - half, 0):m + half + 1] = 1.0
+    return out
+
+
+def predict_features(source, ts, ids: Sequence[str], progress: bool = True
+                     ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The run's Audio2Feat features (F,14,2) of each clip's audio, F = the teacher's frames,
+    and its speech gate (F,) in [0, 1] (ones without a gate)."""
     import torch
     from tqdm import tqdm
 
-    out = []
+    feats, gates = [], []
     with torch.no_grad():
         for cid in tqdm(list(ids), desc="audio", unit="clip", disable=not progress, leave=False):
             clip = ts.clip(cid)
@@ -191,9 +269,11 @@ def predict_features(source, ts, ids: Sequence[str], progress: bool = True) -> l
                 raise ModelError(f"{ts.dir}: clip {cid} is {clip.sample_rate} Hz but the student takes "
                                  f"{source.cfg.sample_rate} Hz")
             pcm = torch.from_numpy(np.ascontiguousarray(clip.audio, np.float32))[None]
-            feat, _ = source(pcm, n_frames=len(clip.feat))
-            out.append(feat[0].numpy().astype(np.float32))
-    return out
+            feat, _, gate_logit = source(pcm, n_frames=len(clip.feat), return_gate=True)
+            feats.append(feat[0].numpy().astype(np.float32))
+            gates.append(torch.sigmoid(gate_logit[0]).numpy().astype(np.float32) if gate_logit is not None
+                         else np.ones(len(clip.feat), np.float32))
+    return feats, gates
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float | None:

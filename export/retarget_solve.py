@@ -42,6 +42,8 @@ class SolvedSet:
     """Phonetic reports of the set's own ``weights_resolved`` on its (built-in) rig."""
     pred_feats: list[np.ndarray] = field(default_factory=list)
     """Audio2Feat's features of each clip's audio (empty without the audio pass)."""
+    pred_gates: list[np.ndarray] = field(default_factory=list)
+    """Audio2Feat's speech gate (F,) of each clip's audio (empty without the audio pass)."""
 
 
 
