@@ -147,6 +147,9 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         if bool(m.any()):
             gap_p = gap0 + out(It[m], Ct[m]) @ Ot
             stats["under_opening_rel"] = float(torch.relu(gap_t[m] - gap_p).mean() / jaw)
+        mid = Mt > 0
+        if bool(mid.any()):  # what the closure hinge acts on: the fit's gap where the check looks
+            stats["closure_gap_rel"] = float((gap0 + out(It[mid], Ct[mid]) @ Ot).mean() / jaw)
     for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
         if not val or not feats:
             continue

@@ -45,8 +45,8 @@ def graph_windows(n: int, taps: np.ndarray, gate: np.ndarray | None) -> tuple[np
     """Windows of one clip's ``n`` frames as the graph combines them after Feat2BS.
 
     ``index[t, j] = t - K + 1 + j`` (clamped at 0) and ``coef[t, j] = taps[j] * gate[t - K + 1 + j]``,
-    0 before the first frame (the offline graph's zero history). ``gate`` (n,) in [0, 1],
-    or ``None`` when the graph does not gate the weights.
+    0 before the first frame (there the graph has its lead-in frames of the padded audio,
+    near rest). ``gate`` (n,) in [0, 1], or ``None`` when the graph does not gate the weights.
     """
     k = len(taps)
     src = np.arange(n, dtype=np.int64)[:, None] - (k - 1) + np.arange(k, dtype=np.int64)[None, :]
