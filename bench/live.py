@@ -116,6 +116,8 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
                                        "cpu_percent_audio_other",
                                        "send_p50_ms", "send_p95_ms", "send_p99_ms", "late", "dropped")}
         result["drift_frames"] = live["drift_frames"]
+        for k in ("cpu_parts", "wakeups_per_s", "idle_wakeups_per_s"):
+            result[k] = live[k]
         result["realtime_frames"] = live["frames"]
         result["realtime_seconds"] = live["wall_seconds"]
         result["clock_drift_ms"] = live["clock_drift_ms"]
@@ -140,6 +142,17 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
             result["simulated_cpu_s_per_audio_min"] = round(
                 stats.cpu_percent() / 100 * stats.wall_seconds() / simulate_minutes, 3)
     return result
+
+
+def breakdown_line(res: dict) -> str:
+    """The CPU breakdown per part (% of one core): the audio thread, then the inference
+    thread's parts (:mod:`anytalk_rt.runtime.live_parts`)."""
+    p = res["cpu_parts"]
+    inner = ", ".join(f"{k} {p[k]:.2f}" for k in ("capture", "resample", "inference", "post", "sinks",
+                                                    "other", "wakeups"))
+    return (f"CPU by part (% of a core): audio thread {res['cpu_percent_audio_other']:.2f}; "
+            f"inference thread: {inner} ({res['wakeups_per_s']:g} wake-ups/s with audio, "
+            f"{res['idle_wakeups_per_s']:g}/s without)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -169,5 +182,6 @@ def run(args: argparse.Namespace) -> int:
           f"a separate process, {res['cpu_percent_probe']:.1f}%); late {res['late']}, dropped {res['dropped']}; "
           f"drift {res['drift_frames']} frames"
           + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))
+    print(breakdown_line(res))
     print(f"source: {res['source']}; model: {res['model']}", file=sys.stderr)
     return 0

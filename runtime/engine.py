@@ -430,10 +430,20 @@ class StreamingEngine:
 
     def push(self, samples, sample_rate: int | None = None) -> Frames:
         """Add audio ((T,) or (T, C), any length and rate); return the frames now complete."""
+        return self._stream.feed(self.to_model_rate(samples, sample_rate), self.frames_per_call)
+
+    def to_model_rate(self, samples, sample_rate: int | None = None) -> np.ndarray:
+        """The first half of :meth:`push`: audio -> mono float32 at the model's rate (the
+        stream's resampler advances). Feed the result to :meth:`push_model_rate`; the live
+        loop calls the halves apart to time them."""
         sr = self.card.sample_rate if sample_rate is None else int(sample_rate)
         if sr <= 0:
             raise AudioError(f"sample rate must be positive, got {sample_rate}")
-        x = self._to_model_rate(_as_mono_float(samples), sr)
+        return self._to_model_rate(_as_mono_float(samples), sr)
+
+    def push_model_rate(self, x: np.ndarray) -> Frames:
+        """The second half of :meth:`push`: model-rate samples from :meth:`to_model_rate`
+        into the graph; returns the frames now complete."""
         return self._stream.feed(x, self.frames_per_call)
 
     def flush(self) -> Frames:

@@ -49,6 +49,7 @@ from anytalk_rt.arkit import ARKIT_52, reorder_to
 from anytalk_rt.errors import AnyTalkError, ModelError
 from anytalk_rt.runtime.frame_clock import CaptureClock, FrameResampler
 from anytalk_rt.runtime.latency_probe import LatencyProbe
+from anytalk_rt.runtime.live_parts import CAPTURE, INFERENCE, OTHER, POST, RESAMPLE, SINKS, PartTimer
 from anytalk_rt.runtime.live_plan import algorithmic_latency_ms, resampler_delay_ms
 from anytalk_rt.runtime.live_stats import LiveStats
 from anytalk_rt.runtime.postprocess import LevelMeter, PostConfig, PostProcessor
@@ -102,7 +103,7 @@ class LivePipeline:
                  reconnect_timeout: float | None = 30.0, late_margin_ms: float = 50.0,
                  warn: Warn = stderr_warn,
                  on_frame: Callable[[Frame, float], None] | None = None,
-                 sampling: str = "linear"):
+                 sampling: str = "linear", parts: PartTimer | None = None):
         self.source = source
         self.engine = engine
         self.sinks = list(sinks)
@@ -129,6 +130,7 @@ class LivePipeline:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._thread_cpu0: float | None = None  # inference thread CPU time at the first audio
+        self.parts = parts  # CPU per part of the loop (bench live), None = not timed
 
     def _pending_s(self) -> float:
         """Audio at the end of the input that frames wait for (lookahead + resampler)."""
@@ -145,14 +147,18 @@ class LivePipeline:
         if self._cols is not None:  # ARKit model in another column order
             weights = weights[:, np.maximum(self._cols, 0)]
             weights[:, self._missing] = 0.0
-        stats, sinks, post, meter = self.stats, self.sinks, self.post, self.meter
+        stats, sinks, post, meter, parts = self.stats, self.sinks, self.post, self.meter, self.parts
         late_ms = stats.algorithmic_ms + stats.late_margin_ms
         for j, t, w, pose_t in self.resampler.feed(times, weights, end):
             w = post.process(t, w, meter.level(t - 0.01, t + self._gate_ahead))
             frame = Frame(j, t, w, pose_t)
+            if parts is not None:
+                parts.mark(POST)
             for sink in sinks:
                 sink.send(frame)
             sent = time.monotonic()
+            if parts is not None:
+                parts.mark(SINKS)
             stats.frames += 1
             captured = self.clock.wall_of(pose_t)  # from the sample whose pose is shown
             if captured is not None:
@@ -162,6 +168,8 @@ class LivePipeline:
                     stats.late += 1
             if self.on_frame is not None:
                 self.on_frame(frame, sent)
+            if parts is not None:
+                parts.mark(OTHER)
         if self.post.gate is not None:
             self.stats.gate_open = self.post.gate.is_open
 
@@ -192,13 +200,17 @@ class LivePipeline:
     def _loop(self) -> None:
         src = self.source
         sr = src.sample_rate
-        needed = getattr(self.engine, "samples_needed", None)
+        engine, parts = self.engine, self.parts
+        needed = getattr(engine, "samples_needed", None)
+        split = hasattr(engine, "to_model_rate") and hasattr(engine, "push_model_rate")
         while not self._stop.is_set():
             ring = src.ring
             # Sleep until the engine's next graph call can run (one wake-up per call).
             if not src.finished:
                 want = needed(sr) if needed is not None else 1
                 if ring.available < want and not ring.wait(0.1, want):
+                    if parts is not None:
+                        parts.idle += 1
                     if self._stop.is_set():
                         break
                     if not src.finished:
@@ -208,10 +220,15 @@ class LivePipeline:
                             if not self._handle_loss(exc):
                                 break
                         continue
+            if parts is not None:
+                parts.begin()
             blk = ring.read(reuse=True)  # everything below copies what it keeps
             if blk is None:
+                if parts is not None:
+                    parts.mark(OTHER)
+                    parts.end()
                 if src.finished and ring.available == 0:
-                    self._emit(self.engine.flush(), end=self.stats.audio_seconds)
+                    self._emit(engine.flush(), end=self.stats.audio_seconds)
                     self.stats.flushed = True
                     self.stats.finished_reason = "end of input"
                     break
@@ -230,7 +247,19 @@ class LivePipeline:
             self.stats.input_db = self.meter.latest
             self.stats.audio_seconds = blk.end / sr
             self.stats.overrun_samples = ring.overrun_samples
-            self._emit(self.engine.push(mono, sr))
+            if parts is None:
+                self._emit(engine.push(mono, sr))
+                continue
+            parts.mark(CAPTURE)
+            if split:
+                x = engine.to_model_rate(mono, sr)
+                parts.mark(RESAMPLE)
+                result = engine.push_model_rate(x)
+            else:
+                result = engine.push(mono, sr)
+            parts.mark(INFERENCE)
+            self._emit(result)
+            parts.end()
 
     def _run(self) -> None:
         try:
@@ -308,22 +337,24 @@ class LivePipeline:
 # ---------------------------------------------------------------- latency measurement
 def measure_latency(source: Source, engine, fps: float = 60.0, duration: float | None = None,
                     post: PostConfig | None = None, extra_sinks: Sequence[Sink] = (),
-                    sampling: str = "linear") -> dict:
+                    sampling: str = "linear", breakdown: bool = True) -> dict:
     """Run ``source`` through the pipeline into a loopback Live Link receiver.
 
     Returns the run summary plus ``p50_ms``/``p95_ms``/``p99_ms`` of capture-to-arrival
     latency measured at the receiving socket, ``send_p50_ms``... of capture-to-send,
     ``algorithmic_ms``, ``cpu_percent`` (this process, % of one core: the receiver runs
     in a child process, as a receiving app would, and its own CPU is
-    ``cpu_percent_probe``) and ``drift_frames``.
+    ``cpu_percent_probe``), ``drift_frames`` and, with ``breakdown``, ``cpu_parts``: the
+    inference thread's CPU per part of its loop (:mod:`anytalk_rt.runtime.live_parts`).
     """
     from anytalk_rt.runtime.sinks.livelink import LiveLinkSink
 
     probe = LatencyProbe()
+    parts = PartTimer() if breakdown else None
     try:
         sink = LiveLinkSink("127.0.0.1", probe.port, fps=fps, subject="latency-probe")
         pipe = LivePipeline(source, engine, [sink, *extra_sinks], fps=fps, post=post,
-                            on_frame=probe.on_frame, sampling=sampling)
+                            on_frame=probe.on_frame, sampling=sampling, parts=parts)
         probe.attach(pipe)
         stats = pipe.run(duration=duration)
         time.sleep(0.05)  # let the last datagrams land
@@ -342,5 +373,9 @@ def measure_latency(source: Source, engine, fps: float = 60.0, duration: float |
     # audio thread (file pacer or PortAudio callback), audio-server client, status display
     rest = out["cpu_percent_runtime"] - out["cpu_percent_inference"]
     out["cpu_percent_audio_other"] = round(max(0.0, rest), 2)
+    if parts is not None:
+        out["cpu_parts"] = parts.percent(stats.inference_cpu_s, wall)
+        out["wakeups_per_s"] = round(parts.bursts / wall, 1) if wall > 0 else 0.0
+        out["idle_wakeups_per_s"] = round(parts.idle / wall, 1) if wall > 0 else 0.0
     out["input_latency_ms"] = round(1000.0 * float(getattr(source, "input_latency_s", 0.0)), 2)
     return out
