@@ -339,8 +339,15 @@ class StreamResampler:
     def reset(self) -> None:
         """Forget all input; the next sample is time zero again."""
         ntaps = 1 if self._identity else self._d.ntaps
-        # Zeros stand in for the signal before time zero (input indices -Q .. -1).
-        self._buf = np.zeros(ntaps, dtype=np.float64)
+        # Zeros stand in for the signal before time zero (input indices -Q .. -1). The
+        # pending input lives at the front of one preallocated float64 store (_buf is a
+        # view of its used part): a call copies its chunk in and moves the kept tail
+        # down, with the same assignment routine the rest of the live loop uses, instead
+        # of a float64 conversion and a concatenation (after a sleep each distinct numpy
+        # routine costs 20-50 µs the first time).
+        self._store = np.zeros(max(ntaps, 4096), dtype=np.float64)
+        self._len = ntaps
+        self._buf = self._store[:ntaps]
         self._buf_start = -ntaps
         self._n_in = 0
         self._n_out = 0
@@ -353,20 +360,35 @@ class StreamResampler:
         self._n_out = n_end
         # Drop input no future output needs: keep from hi(n_out) - Q + 1 on.
         keep_from = (self._n_out * d.down + d.half) // d.up - (d.ntaps - 1)
-        cut = min(max(0, keep_from - self._buf_start), len(self._buf))
+        cut = min(max(0, keep_from - self._buf_start), self._len)
         if cut:
-            self._buf = self._buf[cut:]
+            keep = self._len - cut
+            self._store[:keep] = self._store[cut:self._len]  # overlap-safe (numpy copies)
+            self._len = keep
+            self._buf = self._store[:keep]
             self._buf_start += cut
         return y
 
+    def _append(self, x: np.ndarray) -> None:
+        """Copy samples (any real dtype, converted to float64) after the pending input."""
+        end = self._len + len(x)
+        if end > len(self._store):
+            grown = np.zeros(max(end, 2 * len(self._store)), dtype=np.float64)
+            grown[:self._len] = self._store[:self._len]
+            self._store = grown
+        self._store[self._len:end] = x
+        self._len = end
+        self._buf = self._store[:end]
+
     def process(self, chunk: np.ndarray) -> np.ndarray:
         """Feed mono samples (any length); return the newly completed output (float64)."""
-        chunk = np.asarray(chunk, dtype=np.float64).reshape(-1)
+        if self._identity or type(chunk) is not np.ndarray or chunk.ndim != 1:
+            chunk = np.asarray(chunk, dtype=np.float64).reshape(-1)
         self._n_in += len(chunk)
         if self._identity:
             return chunk.copy()
         if len(chunk):
-            self._buf = np.concatenate([self._buf, chunk])
+            self._append(chunk)
         d = self._d
         # Output n is complete once input hi(n) = (n*down + K)//up has arrived:
         # n*down + K < n_in*up  <=>  n < (n_in*up - K) / down.
@@ -383,9 +405,9 @@ class StreamResampler:
         n_total = output_length(self._n_in, self.sr_in, self.sr_out)
         if n_total > self._n_out:
             last_hi = ((n_total - 1) * d.down + d.half) // d.up
-            need = last_hi + 1 - (self._buf_start + len(self._buf))
+            need = last_hi + 1 - (self._buf_start + self._len)
             if need > 0:
-                self._buf = np.concatenate([self._buf, np.zeros(need)])
+                self._append(np.zeros(need))
         y = self._emit_until(n_total)
         self.reset()
         return y

@@ -310,3 +310,27 @@ def test_long_clip_through_the_builtin_default_runs_whole_body_steps_per_call():
     assert len(ref) == math.ceil(len(x) / 160)
     idx, w, _, _ = _stream(eng, x, 8000)
     assert np.array_equal(idx, np.arange(len(ref))) and np.abs(w - ref.weights).max() <= 1e-5
+
+
+def test_push_halves_equal_push_and_the_finite_check(lowlatency_model):
+    """``to_model_rate`` + ``push_model_rate`` (the live loop times them apart) give push's
+    frames; NaN/Inf are refused and huge finite samples
+    are not."""
+    x = _clip(0.8)
+    x48 = np.repeat(x, 3)  # 48 kHz: the resampler runs
+    a, b = StreamingEngine(lowlatency_model), StreamingEngine(lowlatency_model)
+    pa, pb = [], []
+    for i in range(0, len(x48), 1440):
+        pa.append(a.push(x48[i:i + 1440], 48000))
+        pb.append(b.push_model_rate(b.to_model_rate(x48[i:i + 1440], 48000)))
+    wa = np.concatenate([p.weights for p in pa])
+    wb = np.concatenate([p.weights for p in pb])
+    assert len(wa) > 0 and np.array_equal(wa, wb)
+    for bad in (np.inf, -np.inf, np.nan):
+        y = x[:1600].copy()
+        y[7] = bad
+        with pytest.raises(AudioError, match="NaN or Inf"):
+            a.to_model_rate(y, 16000)
+    a.reset()
+    huge = np.full(1600, 3e19, np.float32)  # finite: accepted as it is
+    assert np.array_equal(a.to_model_rate(huge, 16000), huge)

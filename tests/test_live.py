@@ -363,6 +363,11 @@ def test_bench_live_reports_the_issue_keys(lowlatency_model, tmp_path):
     assert 0 < res["cpu_percent_inference"] <= res["cpu_percent_runtime"] <= res["cpu_percent"]
     assert res["cpu_percent_audio_other"] == pytest.approx(
         res["cpu_percent_runtime"] - res["cpu_percent_inference"], abs=0.02)
+    # the breakdown per part of the inference thread adds up to its share
+    assert set(res["cpu_parts"]) == {"capture", "resample", "inference", "post", "sinks", "other", "wakeups"}
+    assert sum(res["cpu_parts"].values()) == pytest.approx(res["cpu_percent_inference"], abs=0.05)
+    assert res["cpu_parts"]["inference"] > 0 and res["cpu_parts"]["sinks"] > 0
+    assert res["wakeups_per_s"] > 10  # a graph call per 20 ms for the low-latency model
     # the paced WAV is planned as the microphone it stands in for, unless told otherwise
     assert res["max_block_ms"] == 10.0 and res["block_ms"] <= 10.0
     assert res["blocks_on_call_grid"] is True  # the paced WAV keeps the call grid like a microphone

@@ -1,0 +1,56 @@
+"""The live loop's CPU breakdown per part (``bench live``): PartTimer and a real run."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from anytalk_rt.runtime.live import LivePipeline
+from anytalk_rt.runtime.live_parts import CAPTURE, INFERENCE, PARTS, POST, PartTimer
+from anytalk_rt.runtime.wav_source import WavSource
+from fixtures_live import write_test_wav
+
+
+def _busy(seconds: float) -> None:
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+
+
+def test_part_timer_splits_a_burst_by_wall_time_and_leaves_the_rest_to_wakeups():
+    pt = PartTimer()
+    pt.begin()
+    _busy(0.02)
+    pt.mark(CAPTURE)
+    _busy(0.06)
+    pt.mark(INFERENCE)
+    pt.end()
+    cpu = sum(pt.cpu_ns) / 1e9
+    assert cpu == pytest.approx(0.08, rel=0.5)
+    assert pt.cpu_ns[INFERENCE] == pytest.approx(3 * pt.cpu_ns[CAPTURE], rel=0.35)
+    assert pt.cpu_ns[POST] == 0 and pt.bursts == 1
+    pct = pt.percent(thread_cpu_s=cpu + 0.01, wall_s=1.0)
+    assert list(pct) == [*PARTS, "wakeups"]
+    assert pct["wakeups"] == pytest.approx(1.0, abs=0.01)  # 10 ms of 1 s outside the burst
+    assert pct["inference"] == pytest.approx(100 * pt.cpu_ns[INFERENCE] / 1e9, abs=1e-3)
+
+
+def test_a_timed_pipeline_charges_every_part_and_sends_the_same_frames(lowlatency_model, tmp_path):
+    from anytalk_rt.runtime.engine import StreamingEngine
+
+    wav = write_test_wav(tmp_path / "a.wav", 1.0, sr=48000)
+    got = {}
+    for timed in (False, True):
+        frames = []
+        parts = PartTimer() if timed else None
+        pipe = LivePipeline(WavSource(wav, speed=10), StreamingEngine(lowlatency_model), [],
+                            warn=lambda m: None, parts=parts,
+                            on_frame=lambda fr, sent, out=frames: out.append(fr.weights.tobytes()))
+        stats = pipe.run()
+        got[timed] = frames
+    assert stats.frames == 60 and got[True] == got[False]
+    assert parts.bursts >= 2
+    pct = parts.percent(stats.inference_cpu_s, stats.wall_seconds())
+    for name in ("capture", "resample", "inference", "post", "other"):
+        assert pct[name] > 0, name
+    assert sum(pct.values()) == pytest.approx(100 * stats.inference_cpu_s / stats.wall_seconds(), rel=0.02)
