@@ -218,7 +218,11 @@ class RingBuffer:
                 return None
         begin = self._read
         self._read += n
-        self._signal(self._space_ready)
+        if self._space_ready.locked():  # a writer may wait for room (wait_space)
+            # Only this reader releases it, so a locked lock cannot be released under us;
+            # releasing an unlocked one would raise (and an exception per 30 ms read costs
+            # several µs on a thread that just woke up).
+            self._signal(self._space_ready)
         return Block(out, begin, self._wall_of(begin + n))
 
     def _wall_of(self, end_index: int) -> float:
