@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--file-blocks", action="store_true",
                         help="plan the paced WAV as 'live --input-wav' does (blocks up to 40 ms) "
                              "instead of as the microphone it stands in for (blocks up to 10 ms)")
+    parser.add_argument("--vmc", default=None, metavar="HOST:PORT",
+                        help="also send VMC (as 'live --protocol vmc' does) to this receiver; "
+                             "its cost shows in the 'sinks' part of the CPU breakdown")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -90,7 +93,7 @@ def _synthetic_wav(folder: Path) -> Path:
 def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
               simulate_minutes: float = 10.0, fps: float = 60.0, frames_per_call: int | None = None,
               block_ms: float | None = None, resampler: str | None = None,
-              sampling: str | None = None, file_blocks: bool = False) -> dict:
+              sampling: str | None = None, file_blocks: bool = False, vmc: str | None = None) -> dict:
     """Run both measurements; returns the JSON-able result (see the module docstring)."""
     from anytalk_rt.errors import AnyTalkError
     from anytalk_rt.runtime.engine import StreamingEngine
@@ -110,7 +113,14 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
         plan = plan_live(engine.card, source.sample_rate, frames_per_call, block_ms, resampler,
                          sampling=sampling, max_block_ms=max_block, can_align=source.can_align)
         plan.apply(engine, source)
-        live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling)
+        extra = []
+        if vmc is not None:
+            from anytalk_rt.runtime.sinks.base import parse_target
+            from anytalk_rt.runtime.sinks.vmc import VmcSink
+
+            extra.append(VmcSink(*parse_target(vmc, "vmc")))
+        live = measure_latency(source, engine, fps=fps, duration=seconds, sampling=plan.sampling,
+                               extra_sinks=extra)
         result = {k: live[k] for k in ("p50_ms", "p95_ms", "p99_ms", "algorithmic_ms", "cpu_percent",
                                        "cpu_percent_runtime", "cpu_percent_probe", "cpu_percent_inference",
                                        "cpu_percent_audio_other",
@@ -131,6 +141,7 @@ def run_bench(model=None, input_wav=None, device=None, seconds: float = 10.0,
                              "algorithmic_ms": plan.budget_ms}
         result["model"] = str(engine.model_path)
         result["source"] = source.name
+        result["sinks"] = [st["sink"] for st in live["sinks"]]
         if simulate_minutes > 0:
             sim_src = WavSource(wav, loop=True, speed=0, max_seconds=simulate_minutes * 60)
             plan.apply(engine, sim_src)  # a new stream, the same blocks (and grid)
@@ -166,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
     res = run_bench(model, args.input, args.device, args.seconds, args.simulate_minutes, args.fps,
                     args.frames_per_call, args.block_ms, None if args.resampler == "auto" else args.resampler,
-                    None if args.frame_sampling == "auto" else args.frame_sampling, args.file_blocks)
+                    None if args.frame_sampling == "auto" else args.frame_sampling, args.file_blocks,
+                    args.vmc)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -183,5 +195,5 @@ def run(args: argparse.Namespace) -> int:
           f"drift {res['drift_frames']} frames"
           + (f" over {res['simulated_minutes']:g} simulated minutes" if "simulated_minutes" in res else ""))
     print(breakdown_line(res))
-    print(f"source: {res['source']}; model: {res['model']}", file=sys.stderr)
+    print(f"source: {res['source']}; sinks: {', '.join(res['sinks'])}; model: {res['model']}", file=sys.stderr)
     return 0

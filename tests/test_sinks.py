@@ -302,3 +302,28 @@ def test_livelink_packet_equals_bytes_built_by_hand(udp_receiver):
             + bytes.fromhex("00007530") + bytes.fromhex("000003e9")  # 30000 / 1001
             + bytes.fromhex("3d") + b"".join(floats))
     assert raw == want
+
+
+def test_float_template_pack_gives_fill_s_bytes_and_vmc_sends_them():
+    """The per-frame path (Python floats through one struct.pack) gives the bytes of the
+    numpy scatter (:meth:`FloatTemplate.fill`), for evenly and unevenly spaced slots and
+    for every VMC shape set, ARKit frames and a model's own names."""
+    from anytalk_rt.arkit import ARKIT_52
+    from anytalk_rt.runtime.sinks.base import Frame
+    from anytalk_rt.runtime.sinks.osc import FloatTemplate
+    from anytalk_rt.runtime.sinks.vmc import VmcSink
+
+    rng = np.random.default_rng(5)
+    for parts in ([b"ab", None, None, b"cdef", None], [None, b"xy", None], [b"#bundle\0", b"", None]):
+        t = FloatTemplate(parts)
+        v = rng.random(t.n).astype(np.float32)
+        assert t.pack(v.tolist()) == bytes(t.fill(v))
+    for shapes in ("both", "vrm", "arkit"):
+        for names in (list(ARKIT_52), ["aa", "ih", "blinkLeft", "Custom", "ou"]):
+            sink = VmcSink("127.0.0.1", 9, shapes=shapes, warn=lambda m: None)
+            sink.bind(names)
+            for i in range(20):
+                w = (rng.random(len(names)) * 1.4 - 0.2).astype(np.float32)  # clipped on the way
+                fr = Frame(i, i / 60, w)
+                assert sink._bundle_tmpl.pack(sink.value_list(fr)) == bytes(sink._bundle_tmpl.fill(sink.values(fr)))
+            sink.close()

@@ -71,12 +71,39 @@ class FloatTemplate:
         self.n = len(pos)
         self._pos = (np.asarray(pos, dtype=np.int64)[:, None] + np.arange(4)).reshape(-1)
         self._be = np.zeros(self.n, dtype=">f4")
+        # The same datagram as one struct.pack of (constant run, float, ...): what
+        # :meth:`pack` fills from a list of Python floats.
+        merged: list[bytes | None] = []
+        for p in parts:
+            if p is not None and merged and merged[-1] is not None:
+                merged[-1] += p
+            elif p is None or p:
+                merged.append(p)
+        self._struct = struct.Struct(">" + "".join("f" if p is None else f"{len(p)}s" for p in merged))
+        self._args = [0.0 if p is None else bytes(p) for p in merged]
+        slots = [i for i, p in enumerate(merged) if p is None]
+        step = slots[1] - slots[0] if len(slots) > 1 else 1
+        # floats at evenly spaced places (every other one, or all in a row): one list slice
+        even = bool(slots) and slots == list(range(slots[0], slots[-1] + 1, step))
+        self._slots = slice(slots[0], slots[-1] + 1, step) if even else slots
 
     def fill(self, values: np.ndarray) -> memoryview:
         """Patch ``values`` (n,) in; returns a view of the datagram (valid until the next fill)."""
         self._be[:] = values
         self.buf[self._pos] = self._be.view(np.uint8)
         return memoryview(self.buf)
+
+    def pack(self, values: list[float]) -> bytes:
+        """The datagram for ``values`` (n Python floats, float32 on the wire as in
+        :meth:`fill`; the same bytes): no numpy call, which costs tens of µs for each
+        distinct routine the first time after the live loop's sleep (fill's scatter)."""
+        args, slots = self._args, self._slots
+        if type(slots) is slice:
+            args[slots] = values
+        else:
+            for i, v in zip(slots, values):
+                args[i] = v
+        return self._struct.pack(*args)
 
 
 def bundle_parts(messages: Sequence[Sequence[bytes | None]]) -> list[bytes | None]:

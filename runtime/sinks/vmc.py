@@ -74,6 +74,17 @@ class VmcSink(UdpSink):
         clip_unit(w[self._cols] if not (self.arkit and self.use_arkit) else w, v[k:])
         return v
 
+    def value_list(self, frame: Frame) -> list[float]:
+        """:meth:`values` as Python floats (the per-frame path: :meth:`FloatTemplate.pack`)."""
+        w = frame.weights
+        v = self._values
+        if not self.use_vrm:
+            clip_unit(w[self._cols] if not (self.arkit and self.use_arkit) else w, v)
+            return v.tolist()
+        k = len(VMC_PRESETS)
+        clip_unit(w if self.use_arkit else w[self._cols], v[k:])
+        return vrm0_presets_list(w.tolist()) + v[k:].tolist()
+
     def messages(self, frame: Frame) -> list[bytes]:
         """The encoded OSC messages for one frame (Val..., Apply)."""
         raw = self.values(frame).astype(">f4").tobytes()
@@ -83,7 +94,7 @@ class VmcSink(UdpSink):
 
     def send(self, frame: Frame) -> None:
         if self.bundle:
-            self.target.send(self._bundle_tmpl.fill(self.values(frame)))
+            self.target.send(self._bundle_tmpl.pack(self.value_list(frame)))
         else:
             for m in self.messages(frame):
                 self.target.send(m)
