@@ -375,6 +375,20 @@ def test_bench_live_reports_the_issue_keys(lowlatency_model, tmp_path):
     assert res["max_block_ms"] == 40.0 and res["block_ms"] > 10.0
 
 
+def test_bench_live_vmc_adds_a_vmc_sink(lowlatency_model, tmp_path, udp_receiver):
+    from anytalk_rt.bench.live import run_bench
+
+    wav = write_test_wav(tmp_path / "b.wav", 1.0, sr=16000)
+    res = run_bench(lowlatency_model, wav, seconds=0.5, simulate_minutes=0,
+                    vmc=f"127.0.0.1:{udp_receiver.port}")
+    assert res["sinks"][0].startswith("livelink") and res["sinks"][1] == f"vmc 127.0.0.1:{udp_receiver.port}"
+    packets = udp_receiver.wait_for(10)
+    assert len(packets) >= 10
+    ref = VmcSink("127.0.0.1", udp_receiver.port)
+    assert OscBundle(packets[0]).num_contents == len(ref.names) + 1  # Val..., Apply
+    ref.close()
+
+
 def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(lowlatency_model, udp_receiver):
     pcm = (np.sin(np.arange(16000) / 8.0) * 8000).astype("<i2").tobytes()  # 1 s at 16 kHz
     p = subprocess.run([sys.executable, "-m", "anytalk_rt", "live", "--stdin-rate", "16000",
