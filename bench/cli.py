@@ -1,7 +1,7 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student`` and ``live``.
+"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student``, ``live`` and ``quality``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student`` and ``live`` are
-dispatched to :mod:`anytalk_rt.bench.student` / :mod:`anytalk_rt.bench.live` (their own
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live`` and ``quality``
+are dispatched to :mod:`anytalk_rt.bench.student` / ``live`` / ``quality`` (their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -47,6 +47,9 @@ _PLUGINS = {
                 "Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student)."),
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
+    "quality": ("lips on real recorded speech: models beside a loudness jaw and pylipsync",
+                "Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
+                "(anytalk_rt.bench.quality; clips in docs/SOURCES.md)."),
 }
 
 
