@@ -23,6 +23,7 @@ clips are never used to train or tune anything.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -86,7 +87,9 @@ def build_set(clips, work: Path, workers: int = 1) -> Path:
     if not (corpus / ".complete").exists():
         write_corpus(clips, corpus)
         (corpus / ".complete").write_text("ok\n", encoding="utf-8")
-    build_aligned_set(set_dir, corpus, workers=workers, progress=False)
+    # The build's per-file warnings go to stdout (tqdm.write): keep stdout for the table/JSON.
+    with contextlib.redirect_stdout(sys.stderr):
+        build_aligned_set(set_dir, corpus, workers=workers, progress=False)
     return set_dir
 
 

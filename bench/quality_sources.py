@@ -40,7 +40,7 @@ ASTERISK_TXT = Path("/usr/share/doc/asterisk-core-sounds-en/core-sounds-en.txt.g
 ALSA_DIR = Path("/usr/share/sounds/alsa")
 #: The pocketsphinx sdist whose test data is read (``pip download`` names it so).
 POCKETSPHINX_SDIST = "pocketsphinx-5.1.1.tar.gz"
-ASTERISK_MIN_S, ASTERISK_MAX_S, ASTERISK_CLIPS = 3.0, 25.0, 40
+ASTERISK_MIN_S, ASTERISK_MAX_S, ASTERISK_CLIPS = 3.0, 25.0, 56
 PAD_S = 0.5
 SOURCES = ("asterisk", "alsa", "pocketsphinx")
 _DIGITS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
@@ -109,7 +109,8 @@ def asterisk_clips(limit: int = ASTERISK_CLIPS) -> list[RealClip]:
         if not ASTERISK_MIN_S <= info.duration <= ASTERISK_MAX_S:
             continue
         x, sr = sf.read(path, dtype="float32")
-        out.append(RealClip(f"asterisk-{key}", "asterisk", "allison", words, _pad(_mono(x), sr), sr,
+        name = "asterisk-" + key.replace("/", "-")  # some prompts live in sub-folders
+        out.append(RealClip(name, "asterisk", "allison", words, _pad(_mono(x), sr), sr,
                             f"asterisk-core-sounds-en-wav:{path}"))
         if len(out) >= limit:
             break

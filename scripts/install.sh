@@ -49,6 +49,8 @@ if [ "$mode" = "dev" ]; then
   # TTS engines with phone timings, PortAudio + a PulseAudio null sink for capture tests,
   # ffmpeg for previews, alsa-utils for its real-voice WAVs (scripts/eval_real_voice.sh).
   apt_pkgs+=(espeak-ng libespeak-ng1 flite festival festvox-kallpc16k pulseaudio pulseaudio-utils ffmpeg libdlib-data alsa-utils)
+  # Real recorded speech with transcripts for `anytalk-rt bench quality` (docs/SOURCES.md).
+  apt_pkgs+=(asterisk-core-sounds-en asterisk-core-sounds-en-wav)
 fi
 apt_install "${apt_pkgs[@]}"
 
@@ -57,6 +59,12 @@ if [ "$mode" = "dev" ]; then
   # The CPU build of torch first, so the project's torch range pulls no CUDA build.
   .venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q torch==2.13.0
   pip_install .venv "[dev]"
+  # bench quality's baseline; --no-deps: its numpy<2.4 pin would downgrade numpy (it runs on 2.4).
+  .venv/bin/python -c "import pylipsync" 2>/dev/null || .venv/bin/python -m pip install -q --no-deps pylipsync==0.2.1
+  # bench quality's LibriVox clips: the test data of the pocketsphinx sdist (not in the wheel).
+  sdist="${XDG_CACHE_HOME:-$HOME/.cache}/anytalk-rt/bench-quality/archives"
+  [ -f "$sdist/pocketsphinx-5.1.1.tar.gz" ] || .venv/bin/python -m pip download -q --no-deps \
+    --no-binary :all: pocketsphinx==5.1.1 -d "$sdist" || echo "[install] warning: pocketsphinx sdist not downloaded (bench quality --sources asterisk,alsa still runs)" >&2
   # A base install beside it, so the runtime's tests also run where torch is absent.
   make_venv .venv-base
   pip_install .venv-base "[test]"

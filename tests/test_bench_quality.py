@@ -1,0 +1,71 @@
+"""``bench quality``: runs end to end on two real clips, its JSON has the fields; bad input is one line."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ALSA = Path("/usr/share/sounds/alsa/Front_Center.wav")
+
+
+@pytest.mark.skipif(not ALSA.is_file(), reason="needs Debian's alsa-utils recordings")
+def test_bench_quality_runs_and_reports_every_field(tmp_path):
+    pytest.importorskip("pocketsphinx")
+    from anytalk_rt.cli import main
+
+    out = tmp_path / "rep.json"
+    argv = ["bench", "quality", "--work", str(tmp_path / "w"), "--sources", "alsa", "--max-clips", "2",
+            "--model", "default", "--no-pylipsync", "--levels", "--out", str(out)]
+    assert main(argv) == 0
+    rep = json.loads(out.read_text())
+    assert rep["n_clips"] == 2 and rep["seconds"] > 4 and rep["speakers"] == ["alsa"]
+    assert set(rep["levels"]) == {"as recorded", "-42 dBFS", "-24 dBFS", "-6 dBFS"}
+    for rows in rep["levels"].values():
+        assert set(rows) == {"default", "loudness-jaw"}
+        for r in rows.values():
+            for k in ("closure", "opening", "silence", "rounding"):
+                assert {"fraction", "pass", "n"} <= set(r[k]), k
+            assert r["closure"]["n"] == 0  # "front center", "front left": no P/B/M
+            assert r["opening"]["n"] >= 1 and r["silence"]["n"] > 0
+            assert "mean_narrowing" in r["rounding"]
+            assert r["jerk"]["relative_to_teacher"] > 0
+            assert -1 <= r["lip_gap_pearson"] <= 1
+    assert rep["levels"]["-6 dBFS"]["default"]["clipped_sample_fraction"] >= 0
+    assert set(rep["by_speaker"]["default"]) == {"alsa"}
+    # A second run reuses the cached aligned set.
+    assert main(argv) == 0
+
+
+def test_level_scaling_hits_the_target():
+    from anytalk_rt.bench.quality import scale_to_level
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.zeros(8000), 0.3 * rng.standard_normal(16000), np.zeros(8000)]).astype(np.float32)
+    y = scale_to_level(x, [("sil", 0.0, 0.5), ("AA", 0.5, 1.5), ("sil", 1.5, 2.0)], 16000, -24.0)
+    rms = np.sqrt(np.mean(y[8000:24000].astype(np.float64) ** 2))
+    assert 20 * np.log10(rms) == pytest.approx(-24.0, abs=0.01)
+    assert not np.any(y[:8000])
+
+
+def test_spoken_text_keeps_only_exact_transcripts():
+    from anytalk_rt.bench.quality_sources import spoken_text
+
+    assert spoken_text("Please press 1, then the pound key.") == "please press one then the pound key"
+    assert spoken_text("dial 500 now") is None  # several readings of "500"
+    assert spoken_text("[ascending tones]") is None
+
+
+def test_missing_source_is_one_line_exit_2(tmp_path):
+    cmd = [sys.executable, "-m", "anytalk_rt.cli", "bench", "quality", "--sources", "pocketsphinx",
+           "--archives", str(tmp_path), "--work", str(tmp_path / "w")]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pip download" in lines[0] and "pocketsphinx" in lines[0]
+    assert not (tmp_path / "w").exists()  # nothing written before the error
+    p = subprocess.run(cmd[:6] + ["nope"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "unknown nope" in p.stderr
