@@ -48,8 +48,8 @@ _PLUGINS = {
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
     "quality": ("lips on real recorded speech: models beside a loudness jaw and pylipsync",
-                "Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
-                "(anytalk_rt.bench.quality; clips in docs/SOURCES.md)."),
+                ("Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
+                 "(anytalk_rt.bench.quality; clips in docs/SOURCES.md).")),
 }
 
 

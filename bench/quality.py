@@ -28,8 +28,9 @@ import hashlib
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -174,9 +175,10 @@ def _summary(reps: list[dict], rnd: tuple[int, int], gaps: list[tuple[np.ndarray
 
 def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, Any]:
     """Score every animator at every level on every clip of the set (the JSON report)."""
-    from anytalk_rt.builtin import builtin_rig
     from anytalk_rt.train_distill.teacher import metrics as M
     from anytalk_rt.train_distill.teacher.store import TeacherSet
+
+    from anytalk_rt.builtin import builtin_rig
 
     ts = TeacherSet(set_dir)
     rl = M.rig_landmarks(builtin_rig())
@@ -187,6 +189,7 @@ def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, A
     t_rig = [M.to_rig_weights(c.weights, ts.shape_names, rl.rig) for c in clips]
     report: dict[str, Any] = {
         "set": str(set_dir), "n_clips": len(clips), "seconds": round(sum(c.duration for c in clips), 2),
+        "recorded_seconds": round(sum(c.duration for c in clips) - 2 * PAD_S * len(clips), 2),
         "speakers": sorted(set(speaker.values())),
         "teacher": _summary(t_reps, (0, 0), None), "levels": {}, "by_speaker": {}}
     for level in levels:
@@ -226,10 +229,11 @@ def _num(x: float | None, fmt: str) -> str:
 
 def format_table(rep: dict[str, Any]) -> str:
     """The human-readable table of a :func:`measure` report."""
-    lines = [f"bench quality: {rep['n_clips']} real clips, {rep['seconds']:.1f} s, "
-             f"speakers: {', '.join(rep['speakers'])}",
-             f"{'level':12s} {'animator':14s} {'closure':>8s} {'opening':>8s} {'silence':>8s} "
-             f"{'rounding':>8s} {'narrow':>7s} {'jerk/t':>7s} {'gap r':>6s}"]
+    head = (f"bench quality: {rep['n_clips']} real clips, {rep['recorded_seconds']:.1f} s recorded, "
+            f"speakers: {', '.join(rep['speakers'])}")
+    cols = (f"{'level':12s} {'animator':14s} {'closure':>8s} {'opening':>8s} {'silence':>8s} "
+            f"{'rounding':>8s} {'narrow':>7s} {'jerk/t':>7s} {'gap r':>6s}")
+    lines = [head, cols]
     t = rep["teacher"]
     lines.append(f"{'-':12s} {'teacher':14s} {_pct(t['closure']):>8s} {_pct(t['opening']):>8s} "
                  f"{_pct(t['silence']):>8s} {'':>8s} {_num(t['rounding']['mean_narrowing'], '{:7.3f}'):>7s} "
@@ -249,8 +253,9 @@ def format_table(rep: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Gather the clips, align them (cached), measure every animator, print table or JSON."""
-    from anytalk_rt.atomic import atomic_write_text
     from anytalk_rt.bench.quality_sources import SOURCES, gather
+
+    from anytalk_rt.atomic import atomic_write_text
 
     sources = [s.strip() for s in args.sources.split(",") if s.strip()]
     bad = [s for s in sources if s not in SOURCES]

@@ -97,7 +97,8 @@ def asterisk_clips(limit: int = ASTERISK_CLIPS) -> list[RealClip]:
     if not ASTERISK_TXT.is_file():
         raise _missing(str(ASTERISK_TXT), "install it with: apt-get install asterisk-core-sounds-en")
     out: list[RealClip] = []
-    lines = gzip.open(ASTERISK_TXT, "rt", encoding="utf-8", errors="replace").read().splitlines()
+    with gzip.open(ASTERISK_TXT, "rt", encoding="utf-8", errors="replace") as fh:
+        lines = fh.read().splitlines()
     prompts = sorted((k.strip(), t.strip()) for k, _, t in (ln.partition(":") for ln in lines)
                      if t and not k.startswith(";"))
     for key, text in prompts:

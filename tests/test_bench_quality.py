@@ -62,10 +62,10 @@ def test_spoken_text_keeps_only_exact_transcripts():
 def test_missing_source_is_one_line_exit_2(tmp_path):
     cmd = [sys.executable, "-m", "anytalk_rt.cli", "bench", "quality", "--sources", "pocketsphinx",
            "--archives", str(tmp_path), "--work", str(tmp_path / "w")]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "pip download" in lines[0] and "pocketsphinx" in lines[0]
     assert not (tmp_path / "w").exists()  # nothing written before the error
-    p = subprocess.run(cmd[:6] + ["nope"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(cmd[:6] + ["nope"], capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == 2 and "unknown nope" in p.stderr
