@@ -175,6 +175,7 @@ def _summary(reps: list[dict], rnd: tuple[int, int], gaps: list[tuple[np.ndarray
 
 def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, Any]:
     """Score every animator at every level on every clip of the set (the JSON report)."""
+    from anytalk_rt.bench.quality_sources import PAD_S
     from anytalk_rt.train_distill.teacher import metrics as M
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
