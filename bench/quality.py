@@ -26,7 +26,6 @@ import argparse
 import contextlib
 import hashlib
 import json
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -56,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default: WORK/archives)")
     parser.add_argument("--work", default=None, metavar="DIR",
                         help="cache of the corpus and the aligned teacher set "
-                             "(default: ~/.cache/anytalk-rt/bench-quality)")
+                             "(default: $ANYTALK_CACHE/bench-quality, ~/.cache/anytalk-rt/bench-quality)")
     parser.add_argument("--max-clips", type=int, default=None, help="use only the first N clips")
     parser.add_argument("--levels", action="store_true",
                         help="also run with speech at -42, -24 and -6 dBFS")
@@ -68,10 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _work_dir(arg: str | None) -> Path:
-    if arg:
-        return Path(arg)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "anytalk-rt" / "bench-quality"
+    from anytalk_rt.builtin import cache_dir
+
+    return Path(arg) if arg else cache_dir() / "bench-quality"
 
 
 def build_set(clips, work: Path, workers: int = 1) -> Path:

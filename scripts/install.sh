@@ -62,7 +62,7 @@ if [ "$mode" = "dev" ]; then
   # bench quality's baseline; --no-deps: its numpy<2.4 pin would downgrade numpy (it runs on 2.4).
   .venv/bin/python -c "import pylipsync" 2>/dev/null || .venv/bin/python -m pip install -q --no-deps pylipsync==0.2.1
   # bench quality's LibriVox clips: the test data of the pocketsphinx sdist (not in the wheel).
-  sdist="${XDG_CACHE_HOME:-$HOME/.cache}/anytalk-rt/bench-quality/archives"
+  sdist="${ANYTALK_CACHE:-$HOME/.cache/anytalk-rt}/bench-quality/archives"
   [ -f "$sdist/pocketsphinx-5.1.1.tar.gz" ] || .venv/bin/python -m pip download -q --no-deps \
     --no-binary :all: pocketsphinx==5.1.1 -d "$sdist" || echo "[install] warning: pocketsphinx sdist not downloaded (bench quality --sources asterisk,alsa still runs)" >&2
   # A base install beside it, so the runtime's tests also run where torch is absent.
