@@ -1,7 +1,9 @@
-"""``anytalk-rt bench``: benchmarks with sub-commands ``solver``, ``student``, ``live`` and ``quality``.
+"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``, ``quality``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live`` and ``quality``
-are dispatched to :mod:`anytalk_rt.bench.student` / ``live`` / ``quality`` (their own
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live``, ``files``,
+``relay`` and ``quality`` are dispatched to :mod:`anytalk_rt.bench.student` /
+:mod:`~anytalk_rt.bench.live` / :mod:`~anytalk_rt.bench.files` / :mod:`~anytalk_rt.bench.relay` /
+:mod:`~anytalk_rt.bench.quality` (their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -16,7 +18,7 @@ from anytalk_rt.errors import AnyTalkError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the ``solver``, ``student`` and ``live`` benchmarks."""
+    """Register the ``solver``, ``student``, ``live`` and ``files`` benchmarks."""
     sub = parser.add_subparsers(dest="bench", metavar="BENCH")
     p = sub.add_parser("solver", help="synthetic round trip: homography + fast vs Adam solver",
                        description="Synthetic clips on a rig: random speech weights -> landmarks "
@@ -47,6 +49,12 @@ _PLUGINS = {
                 "Student speed: onnxruntime vs PyTorch (anytalk_rt.bench.student)."),
     "live": ("live pipeline latency, CPU and frame-clock drift",
              "Capture-to-packet latency, CPU and drift of `anytalk-rt live` (anytalk_rt.bench.live)."),
+    "files": ("wav2csv peak memory and speed, 1 minute vs 1 hour of audio",
+              "Peak memory and speed of `anytalk-rt wav2csv` against the audio's length "
+              "(anytalk_rt.bench.files)."),
+    "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
+              ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
+               "(anytalk_rt.bench.relay).")),
     "quality": ("lips on real recorded speech: models beside a loudness jaw and pylipsync",
                 ("Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
                  "(anytalk_rt.bench.quality; clips in docs/SOURCES.md).")),
@@ -76,10 +84,10 @@ def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
 
 
 def _run_solver(args: argparse.Namespace) -> int:
+    from anytalk_rt.bench.solver import format_table, run_bench
+
     from anytalk_rt.rig_io import load_rig
     from anytalk_rt.solver_config import SolverConfig
-
-    from anytalk_rt.bench.solver import format_table, run_bench
 
     if args.clips < 1 or args.frames < 2:
         raise AnyTalkError("--clips must be >= 1 and --frames >= 2")

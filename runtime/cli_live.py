@@ -1,8 +1,9 @@
-"""``anytalk-rt live``: microphone / WAV / stdin -> blendshapes over VMC, OSC or Live Link.
+"""``anytalk-rt live``: microphone / WAV / stdin -> blendshapes over VMC, OSC, Live Link,
+iFacialMocap or VTube Studio's API.
 
-Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink`` pairs (both repeatable; one
-``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses that protocol's
-default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
+Targets are ``--osc HOST:PORT --protocol vmc|osc|livelink|ifacialmocap|vtubestudio`` pairs
+(both repeatable; one ``--protocol`` applies to every ``--osc``; ``--protocol`` alone uses
+that protocol's default target; nothing at all sends VMC to 127.0.0.1:39539). A one-line status shows
 input level, fps, latency and late/dropped frames; Ctrl-C (or SIGTERM) stops cleanly
 with a summary and exit code 0. A lost input device ends with ``error: ...`` (exit 2)
 unless ``--reconnect`` is given.
@@ -15,6 +16,7 @@ import signal
 import sys
 
 from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.runtime.post_options import add_post_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,8 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out = parser.add_argument_group("outputs")
     out.add_argument("--osc", action="append", metavar="HOST:PORT", default=[],
                      help="send to this target (repeatable; pairs with --protocol)")
-    out.add_argument("--protocol", action="append", choices=("vmc", "osc", "livelink"), default=[],
-                     help="protocol of the matching --osc (repeatable; default vmc)")
+    out.add_argument("--protocol", action="append", default=[],
+                     choices=("vmc", "osc", "livelink", "ifacialmocap", "vtubestudio"),
+                     help="protocol of the matching --osc (repeatable; default vmc): vmc (VSeeFace, "
+                          "Warudo, VNyan; port 39539), osc (plain OSC; 9000), livelink (Unreal Live "
+                          "Link Face; 11111), ifacialmocap (iFacialMocap receivers: VSeeFace, VNyan, "
+                          "Warudo; 49983), vtubestudio (VTube Studio plugin API, websocket; 8001)")
     out.add_argument("--no-bundle", action="store_true",
                      help="VMC: one datagram per message instead of one OSC bundle per frame")
     out.add_argument("--vmc-shapes", choices=("both", "vrm", "arkit"), default="both",
@@ -81,29 +87,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--livelink-subject", default="AnyTalk", help="Live Link subject name")
     out.add_argument("--livelink-device", default=None, metavar="UUID",
                      help="Live Link device UUID (default: random per run)")
+    out.add_argument("--vts-map", metavar="FILE.json", default=None,
+                     help="VTube Studio: parameter mapping table replacing the built-in one "
+                          "(MouthOpen, MouthSmile, MouthX, CheekPuff, TongueOut; README)")
+    out.add_argument("--vts-weight", type=float, default=1.0, metavar="W",
+                     help="VTube Studio: blend weight 0..1 against its own face tracking (default 1)")
+    out.add_argument("--vts-face-found", action="store_true",
+                     help="VTube Studio: report the face as found (audio-only setups: no "
+                          "'tracking lost' animation)")
+    out.add_argument("--merge-vmc", metavar="[HOST:]PORT", default=None,
+                     help="mouth-only merge: receive a face tracker's VMC stream on this port "
+                          "(host default 127.0.0.1) and forward it to the --protocol vmc target "
+                          "with only the mouth and jaw blendshapes replaced by ours (README "
+                          "'Merge with a face tracker')")
     out.add_argument("--record", metavar="OUT.csv", default=None,
-                     help="also record the stream as Live Link Face CSV (wav2csv layout)")
+                     help="also record the stream as Live Link Face CSV (wav2csv layout; a take of "
+                          "--input-wav F matches 'wav2csv F')")
 
-    post = parser.add_argument_group("post-processing")
-    post.add_argument("--gain", action="append", metavar="GROUP=FACTOR", default=[],
-                      help="scale a shape group: all, jaw, lips, smile, frown, cheek, tongue, "
-                           "brow, eyes, nose (repeatable)")
-    post.add_argument("--no-gate", action="store_true", help="disable the silence gate")
-    post.add_argument("--gate-open-db", type=float, default=-45.0,
-                      help="silence gate opens at this input level, dBFS (default -45)")
-    post.add_argument("--gate-close-db", type=float, default=-55.0,
-                      help="...and closes below this level (default -55)")
-    post.add_argument("--gate-hold", type=float, default=0.2,
-                      help="seconds below the close level before closing (default 0.2)")
-    post.add_argument("--smoothing", type=float, default=30.0, metavar="MS",
-                      help="smoothing time constant in ms, closures never delayed (0 = off; default 30)")
-    post.add_argument("--no-blinks", action="store_true", help="no random blinks")
-    post.add_argument("--blink-interval", type=float, nargs=2, default=(2.0, 6.0),
-                      metavar=("MIN", "MAX"), help="seconds between blinks (default 2 6)")
-    post.add_argument("--blink-duration", type=float, default=0.25, help="blink length, s (default 0.25)")
-    post.add_argument("--blink-peak", type=float, default=2.0,
-                      help="blink ramp scale: the paper's ramp peaks at 0.5, 2 closes fully (default 2)")
-    post.add_argument("--seed", type=int, default=0, help="random seed for blinks")
+    add_post_arguments(parser, offline=False)
 
     run = parser.add_argument_group("run")
     run.add_argument("--reconnect", action="store_true",
@@ -178,21 +179,6 @@ def _source(args: argparse.Namespace):
     return MicSource(args.device, sample_rate=args.samplerate)
 
 
-def _post_config(args: argparse.Namespace):
-    from anytalk_rt.runtime.postprocess import GateConfig, PostConfig, parse_gains
-
-    gate = None
-    if not args.no_gate:
-        gate = GateConfig(open_db=args.gate_open_db, close_db=args.gate_close_db, hold=args.gate_hold)
-        gate.validate()
-    if args.smoothing < 0:
-        raise AnyTalkError(f"--smoothing must be >= 0 ms, got {args.smoothing:g}")
-    return PostConfig(gains=parse_gains(args.gain), smoothing_tau=args.smoothing / 1000.0 or None,
-                      gate=gate, blinks=not args.no_blinks, blink_seed=args.seed,
-                      blink_interval=tuple(args.blink_interval), blink_duration=args.blink_duration,
-                      blink_peak=args.blink_peak)
-
-
 def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
     raise KeyboardInterrupt
 
@@ -213,7 +199,9 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--samplerate must be a positive rate in Hz (e.g. 48000), got {args.samplerate}")
     if args.duration is not None and args.duration <= 0:
         raise AnyTalkError(f"--duration must be > 0 seconds, got {args.duration:g}")
-    post = _post_config(args)
+    from anytalk_rt.runtime.postprocess import post_config_from_args
+
+    post = post_config_from_args(args)
     targets = _targets(args)
     if args.frames_per_call is not None and args.frames_per_call < 1:
         raise AnyTalkError(f"--frames-per-call must be >= 1, got {args.frames_per_call}")
@@ -228,7 +216,14 @@ def run(args: argparse.Namespace) -> int:
     sinks = [make_network_sink(p, t, args.fps, bundle=not args.no_bundle, vmc_shapes=args.vmc_shapes,
                                osc_mode=args.osc_mode, osc_address=args.osc_address,
                                livelink_subject=args.livelink_subject,
-                               livelink_device=args.livelink_device) for p, t in targets]
+                               livelink_device=args.livelink_device, vts_map=args.vts_map,
+                               vts_weight=args.vts_weight, vts_face_found=args.vts_face_found)
+             for p, t in targets]
+    if args.merge_vmc is not None:  # the VMC target gets the tracker's stream with our mouth
+        from anytalk_rt.runtime.vmc_relay import merge_relay_sinks
+
+        sinks = merge_relay_sinks(args.merge_vmc, targets, sinks, vmc_shapes=args.vmc_shapes,
+                                  bundle=not args.no_bundle)
     probe = None
     if args.measure_latency:
         probe = LatencyProbe()
