@@ -94,10 +94,10 @@ def build_set(clips, work: Path, workers: int = 1) -> Path:
 
 def scale_to_level(audio: np.ndarray, phones, sample_rate: int, dbfs: float) -> np.ndarray:
     """``audio`` scaled so its RMS over the speech phones is ``dbfs``, clipped to +-1."""
-    from anytalk_rt.train_distill.teacher.metrics import is_silence
+    from anytalk_rt.train_distill.teacher.speech.phones import is_silence_label
 
     idx = [np.arange(int(s * sample_rate), min(len(audio), int(e * sample_rate)))
-           for p, s, e in phones if not is_silence(p)]
+           for p, s, e in phones if not is_silence_label(p)]
     x = audio[np.concatenate(idx)] if idx else audio
     rms = float(np.sqrt(np.mean(x.astype(np.float64) ** 2))) if x.size else 0.0
     if rms <= 0:
@@ -108,6 +108,7 @@ def scale_to_level(audio: np.ndarray, phones, sample_rate: int, dbfs: float) -> 
 def rounding_vs_teacher(rl, w_rig: np.ndarray, t_rig: np.ndarray, phones, fps: float) -> tuple[int, int]:
     """(passed, counted) rounded vowels: teacher narrows below neutral, animator >= half as much."""
     from anytalk_rt.train_distill.teacher import metrics as M
+    from anytalk_rt.train_distill.teacher.speech.phones import SCORED_ROUNDED
 
     n = min(len(w_rig), len(t_rig))
     if n == 0:
@@ -116,7 +117,7 @@ def rounding_vs_teacher(rl, w_rig: np.ndarray, t_rig: np.ndarray, phones, fps: f
     ws, wt = M.mouth_width(rl, w_rig[:n]) / base, M.mouth_width(rl, t_rig[:n]) / base
     passed = counted = 0
     for p, s, e in phones:
-        if p not in M.ROUNDED:
+        if p not in SCORED_ROUNDED:
             continue
         i = M._midframe(s, e, fps, n)
         nt, ns = 1.0 - wt[i], 1.0 - ws[i]
