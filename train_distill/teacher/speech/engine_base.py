@@ -132,6 +132,15 @@ def to_16k(audio: np.ndarray, sr: int) -> np.ndarray:
     return np.clip(y, -1.0, 1.0).astype(np.float32)
 
 
+def reproducibility(reason: str = "") -> dict[str, Any]:
+    """Utterance meta saying whether its audio is a function of (text, voice) alone.
+
+    ``reason`` (empty when it is) says why not; the build copies both keys into each clip's
+    provenance so a set records which clips a rebuild would give byte-identical.
+    """
+    return {"reproducible": True} if not reason else {"reproducible": False, "not_reproducible": reason}
+
+
 def finalize_phones(segments: list[Segment], duration: float) -> list[Segment]:
     """Make phone segments contiguous and exactly cover ``[0, duration]``.
 

@@ -2,18 +2,30 @@
 
 The library keeps global state and is not thread-safe: one process uses it at a time
 (build workers are processes) and calls in this process are serialised by a lock.
+
+Reproducibility: the library carries synthesis state from one utterance to the next (the
+same text and voice said twice in one process differs in length and samples, so a build's
+audio depended on which clips a worker had spoken before), and breathy variants draw
+noise from libc ``rand()``. Where ``os.fork`` exists each utterance is therefore spoken
+in a forked child of the initialised, never-used library, with ``rand()`` seeded from the
+text and voice: the result is a function of (text, voice) alone. Elsewhere it is spoken
+in process and the utterance says it is not byte-reproducible.
 """
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import hashlib
+import os
+import pickle
 import threading
 from collections import Counter
 
 import numpy as np
 
 from anytalk_rt.train_distill.teacher.speech import phones as ph
-from anytalk_rt.train_distill.teacher.speech.engine_base import Engine, Utterance, Voice, finalize_phones, to_16k, voice_id
+from anytalk_rt.train_distill.teacher.speech.engine_base import (Engine, Utterance, Voice, finalize_phones,
+                                                                  reproducibility, to_16k, voice_id)
 
 _AUDIO_OUTPUT_SYNCHRONOUS = 2
 _INIT_PHONEME_EVENTS = 0x0001
@@ -49,6 +61,26 @@ class _VoiceStruct(ctypes.Structure):
                 ("identifier", ctypes.c_char_p), ("gender", ctypes.c_ubyte),
                 ("age", ctypes.c_ubyte), ("variant", ctypes.c_ubyte), ("xx1", ctypes.c_ubyte),
                 ("score", ctypes.c_int), ("spare", ctypes.c_void_p)]
+
+
+#: Utterances are spoken in a forked child of the untouched library (see the module docstring).
+FORK_ISOLATED = hasattr(os, "fork")
+NOT_REPRODUCIBLE = ("" if FORK_ISOLATED else
+                    "espeak-ng carries state between utterances and os.fork is missing here")
+
+
+def _seed(*parts) -> int:
+    """A 31-bit seed from the utterance's text and voice (stable across runs and machines)."""
+    h = hashlib.sha256("\0".join(str(p) for p in parts).encode("utf-8")).digest()
+    return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
+
+
+def _libc_srand(seed: int) -> None:
+    """Seed libc ``rand()``, which espeak-ng's breath noise draws from (no-op without libc)."""
+    try:
+        ctypes.CDLL(None).srand(ctypes.c_uint(seed))
+    except (OSError, AttributeError):  # pragma: no cover - no C library symbols here
+        pass
 
 
 _CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctypes.c_int,
@@ -115,20 +147,56 @@ class _Lib:
         return out
 
     def synth(self, text: str, spec: str, rate: int, pitch: int, rng: int):
+        """(audio float32, events) for ``text``; from the pristine library state where possible."""
         with self._lock:
-            if self.lib.espeak_SetVoiceByName(spec.encode()) != 0:
-                raise ValueError(f"espeak-ng has no voice {spec!r}")
-            self.lib.espeak_SetParameter(_RATE, int(rate), 0)
-            self.lib.espeak_SetParameter(_PITCH, int(pitch), 0)
-            self.lib.espeak_SetParameter(_RANGE, int(rng), 0)
-            self._chunks, self._events = [], []
-            data = text.encode("utf-8")
-            self.lib.espeak_Synth(data, len(data) + 1, 0, _POS_CHARACTER, 0,
-                                  _CHARS_UTF8 | _ENDPAUSE, None, None)
-            self.lib.espeak_Synchronize()
-            audio = (np.concatenate(self._chunks) if self._chunks
-                     else np.zeros(0, np.int16)).astype(np.float32) / 32768.0
-            return audio, list(self._events)
+            if FORK_ISOLATED:
+                return self._synth_forked(text, spec, rate, pitch, rng)
+            return self._synth_here(text, spec, rate, pitch, rng)
+
+    def _synth_forked(self, text: str, spec: str, rate: int, pitch: int, rng: int):
+        # The parent never synthesises, so every child starts from the same state.
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # child: speak, send the result, exit without Python clean-up
+            code = 0
+            try:
+                os.close(r)
+                try:
+                    res = ("ok", self._synth_here(text, spec, rate, pitch, rng))
+                except Exception as exc:  # sent back and raised in the parent
+                    res = ("error", exc)
+                with os.fdopen(w, "wb") as fh:
+                    pickle.dump(res, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            except BaseException:
+                code = 1
+            finally:
+                os._exit(code)
+        os.close(w)
+        with os.fdopen(r, "rb") as fh:
+            data = fh.read()
+        _, status = os.waitpid(pid, 0)
+        if not data:
+            raise OSError(f"espeak-ng failed on voice {spec!r} (child exit status {status})")
+        kind, res = pickle.loads(data)
+        if kind == "error":
+            raise res
+        return res
+
+    def _synth_here(self, text: str, spec: str, rate: int, pitch: int, rng: int):
+        _libc_srand(_seed(text, spec, rate, pitch, rng))
+        if self.lib.espeak_SetVoiceByName(spec.encode()) != 0:
+            raise ValueError(f"espeak-ng has no voice {spec!r}")
+        self.lib.espeak_SetParameter(_RATE, int(rate), 0)
+        self.lib.espeak_SetParameter(_PITCH, int(pitch), 0)
+        self.lib.espeak_SetParameter(_RANGE, int(rng), 0)
+        self._chunks, self._events = [], []
+        data = text.encode("utf-8")
+        self.lib.espeak_Synth(data, len(data) + 1, 0, _POS_CHARACTER, 0,
+                              _CHARS_UTF8 | _ENDPAUSE, None, None)
+        self.lib.espeak_Synchronize()
+        audio = (np.concatenate(self._chunks) if self._chunks
+                 else np.zeros(0, np.int16)).astype(np.float32) / 32768.0
+        return audio, list(self._events)
 
 
 class EspeakEngine(Engine):
@@ -199,4 +267,4 @@ class EspeakEngine(Engine):
                          engine=self.name, voice=voice, speaker=voice.speaker, text=text,
                          words=words,
                          meta={"source_sample_rate": sr, "raw_symbols": [t for t, _, _ in segs],
-                               "unknown_symbols": dict(unknown)})
+                               "unknown_symbols": dict(unknown), **reproducibility(NOT_REPRODUCIBLE)})

@@ -8,7 +8,8 @@ import tempfile
 from collections import Counter
 
 from anytalk_rt.train_distill.teacher.speech import phones as ph
-from anytalk_rt.train_distill.teacher.speech.engine_base import Engine, Utterance, Voice, finalize_phones, to_16k, voice_id
+from anytalk_rt.train_distill.teacher.speech.engine_base import (Engine, Utterance, Voice, finalize_phones,
+                                                                  reproducibility, to_16k, voice_id)
 
 _GENDER = {"kal_diphone": "male", "ked_diphone": "male", "rab_diphone": "male",
            "don_diphone": "male"}
@@ -134,4 +135,5 @@ class FestivalEngine(Engine):
                          engine=self.name, voice=voice, speaker=voice.speaker, text=text,
                          meta={"source_sample_rate": int(sr), "phoneset": phoneset,
                                "raw_symbols": [n for n, _, _ in segs],
-                               "unknown_symbols": dict(unknown)})
+                               "unknown_symbols": dict(unknown),
+                               **reproducibility()})  # a fresh festival process per utterance: no state carried

@@ -8,7 +8,8 @@ import tempfile
 from collections import Counter
 
 from anytalk_rt.train_distill.teacher.speech import phones as ph
-from anytalk_rt.train_distill.teacher.speech.engine_base import Engine, Utterance, Voice, finalize_phones, to_16k, voice_id
+from anytalk_rt.train_distill.teacher.speech.engine_base import (Engine, Utterance, Voice, finalize_phones,
+                                                                  reproducibility, to_16k, voice_id)
 
 # Full-domain voices and what is known about them; kal (8 kHz) is skipped for kal16.
 _SPEAKERS = {"kal16": "male", "awb": "male", "rms": "male", "slt": "female"}
@@ -99,4 +100,5 @@ class FliteEngine(Engine):
                          engine=self.name, voice=voice, speaker=voice.speaker, text=text,
                          meta={"source_sample_rate": int(sr), "raw_symbols": [n for n, _, _ in segs],
                                "reported_end": ends[-1][1] if ends else 0.0,
-                               "unknown_symbols": dict(unknown)})
+                               "unknown_symbols": dict(unknown),
+                               **reproducibility()})  # a fresh flite process per utterance: no state carried
