@@ -2,10 +2,17 @@
 
 The per-clip work is in :mod:`.build_clips`, the plan (``plan.json``, the validation split)
 in :mod:`.build_plan`; this module drives a build. A killed build re-run with the same
-arguments resumes exactly its plan. With flite (and festival) the resumed files are
-byte-identical to an uninterrupted build's; espeak-ng carries voice state between
-utterances and piper samples noise, so their audio differs slightly run to run. Workers are spawned processes (espeak-ng's library is not
-thread-safe); only the main process writes to the set.
+arguments resumes exactly its plan. Workers are spawned processes (espeak-ng's library is
+not thread-safe); only the main process writes to the set, in plan order.
+
+Reproducible: every clip is a function of its plan entry alone (text, voice, clip id), not
+of the clips built before it in a worker or of the number of workers, so two builds with
+the same arguments (and resumed builds) give byte-identical npz files and manifests on the
+same machine and package versions. flite and festival run a fresh process per utterance;
+espeak-ng speaks each utterance in a forked child of its untouched library; piper's noise
+is drawn from a generator seeded by text and voice (see the engine modules). Each manifest
+line says ``reproducible`` and, where an engine cannot promise it, ``not_reproducible``
+(why not).
 """
 from __future__ import annotations
 

@@ -86,7 +86,7 @@ def make_phonetic_clip(plan: ClipPlan) -> dict[str, Any]:
         v = plan.voice
         meta = {"source": "phonetic", "engine": v.engine, "voice": v.id, "speaker": v.speaker,
                 "gender": v.gender, "settings": dict(v.settings), "split": plan.split,
-                "text": utt.text, **arr["resolve"],
+                "text": utt.text, **arr["resolve"], **_reproducible(utt.meta),
                 "provenance": {"viseme": VISEME_VERSION, "variety_seed": plan.clip_id,
                                "solver": arr["solver"], "speech": _small_meta(utt.meta)}}
         return {"clip_id": plan.clip_id, "audio": np.asarray(utt.audio, np.float32),
@@ -95,6 +95,14 @@ def make_phonetic_clip(plan: ClipPlan) -> dict[str, Any]:
         return {"clip_id": plan.clip_id, "error": str(exc)}
     except Exception as exc:  # an engine failing on one text must not stop a 1,600-clip build
         return {"clip_id": plan.clip_id, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def _reproducible(meta: dict) -> dict:
+    """Manifest fields: is this clip's npz byte-identical in a rebuild, and if not, why not."""
+    if meta.get("reproducible", False):
+        return {"reproducible": True}
+    return {"reproducible": False,
+            "not_reproducible": meta.get("not_reproducible", "the engine does not say it is")}
 
 
 def _small_meta(meta: dict) -> dict:
@@ -130,7 +138,7 @@ def make_aligned_clip(task: tuple[str, str, str, str, str]) -> dict[str, Any]:
         arr = teacher_arrays(phones, audio, clip_id)
         meta = {"source": "align", "engine": "pocketsphinx", "voice": speaker, "speaker": speaker,
                 "gender": None, "settings": {}, "split": split, "text": text.strip(),
-                "source_file": str(path), **arr["resolve"],
+                "source_file": str(path), **arr["resolve"], "reproducible": True,
                 "provenance": {"viseme": VISEME_VERSION, "variety_seed": clip_id,
                                "solver": arr["solver"], "aligner": "pocketsphinx"}}
         return {"clip_id": clip_id, "audio": np.asarray(audio, np.float32), "phones": list(phones),

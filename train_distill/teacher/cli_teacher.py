@@ -25,7 +25,14 @@ def _csv(s: str) -> list[str]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``teacher`` sub-commands."""
     sub = parser.add_subparsers(dest="teacher_cmd", metavar="ACTION")
-    b = sub.add_parser("build", help="build (or resume) a teacher set")
+    b = sub.add_parser("build", help="build (or resume) a teacher set", description=(
+        "Build (or resume) a teacher set. Reproducible: each clip depends on its plan entry "
+        "only (not on --workers or on the clips built before it), so two builds with the same "
+        "arguments on the same machine and package versions give byte-identical clips and "
+        "manifests (piper noise is seeded from text and voice; espeak-ng speaks each utterance "
+        "from a fresh library state; flite and festival run a fresh process each). Every "
+        "manifest line records 'reproducible' and, where an engine cannot promise it, "
+        "'not_reproducible' with the reason."))
     b.add_argument("--source", choices=("phonetic", "align", "video"), default="phonetic",
                    help="phonetic: TTS with phone timings; align: real WAV+TXT via forced alignment; "
                         "video: frontal talking-head videos of the rig")
