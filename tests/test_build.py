@@ -107,8 +107,8 @@ def test_cli_empty_text_file_fails_cleanly(tmp_path):
 
 
 def test_resume_after_sigkill_matches_uninterrupted_build(tmp_path):
-    # flite is bit-deterministic; espeak-ng (voice state carried between utterances) and
-    # piper (random sampling) are not, so byte-identical files can only be asked of flite.
+    # flite alone keeps this test fast; every engine's reproducibility (piper, espeak-ng
+    # included, one or two workers) is tested in test_build_reproducible.py.
     if "flite" not in fast_engines_available():
         pytest.skip("flite not installed")
     text = write_test_sentences(tmp_path / "s.txt")

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from fixtures_teacher import write_test_sentences
 
 A = "Bob made a big map of the warm pool by the mill."
@@ -70,7 +69,7 @@ def test_two_builds_give_identical_manifests_whatever_the_workers(tmp_path):
     if not {"piper", "espeak"} & set(engines):
         pytest.skip("neither piper nor espeak-ng installed (the engines that were not reproducible)")
     text = write_test_sentences(tmp_path / "s.txt")
-    kw = dict(clips=8, engines=engines, seed=0, text_file=text, progress=False)
+    kw = {"clips": 8, "engines": engines, "seed": 0, "text_file": text, "progress": False}
     # one worker twice in one process (engine state carried over), then two spawned workers
     for d, workers in (("a", 1), ("b", 1), ("c", 2)):
         build_phonetic_set(tmp_path / d, workers=workers, **kw)
@@ -80,3 +79,20 @@ def test_two_builds_give_identical_manifests_whatever_the_workers(tmp_path):
     assert [(e["clip_id"], e["sha256"]) for e in ea] == [(e["clip_id"], e["sha256"]) for e in ec]
     assert (tmp_path / "a" / "manifest.jsonl").read_bytes() == (tmp_path / "c" / "manifest.jsonl").read_bytes()
     assert all(e["reproducible"] is True and "not_reproducible" not in e for e in ea)
+
+
+def test_aligned_builds_are_reproducible_too(tmp_path):
+    import soundfile as sf
+    from anytalk_rt.train_distill.teacher.build import build_aligned_set
+
+    eng = _engine("espeak")
+    corpus = tmp_path / "corpus" / "spk1"
+    corpus.mkdir(parents=True)
+    for i, text in enumerate((A, B)):
+        sf.write(corpus / f"u{i}.wav", eng.synthesize(text, eng.voices()[i]).audio, 16000)
+        (corpus / f"u{i}.txt").write_text(text)
+    for d in "ab":
+        build_aligned_set(tmp_path / d, tmp_path / "corpus", progress=False)
+    ea, eb = _entries(tmp_path / "a"), _entries(tmp_path / "b")
+    assert len(ea) >= 1 and ea == eb  # (a take pocketsphinx rejects is skipped in both)
+    assert all(e["reproducible"] is True for e in ea)

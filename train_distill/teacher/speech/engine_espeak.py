@@ -163,11 +163,11 @@ class _Lib:
                 os.close(r)
                 try:
                     res = ("ok", self._synth_here(text, spec, rate, pitch, rng))
-                except Exception as exc:  # sent back and raised in the parent
+                except (OSError, ValueError) as exc:  # sent back and raised in the parent
                     res = ("error", exc)
                 with os.fdopen(w, "wb") as fh:
                     pickle.dump(res, fh, protocol=pickle.HIGHEST_PROTOCOL)
-            except BaseException:
+            except BaseException:  # noqa: BLE001 - the child must reach os._exit whatever happens
                 code = 1
             finally:
                 os._exit(code)

@@ -75,7 +75,7 @@ def noise_as_inputs(model) -> list[str]:
 
 def noise_seed(text: str, voice_id_: str) -> int:
     """The piper noise seed of an utterance: a hash of its voice id and text."""
-    h = hashlib.sha256(f"{voice_id_}\0{text}".encode("utf-8")).digest()
+    h = hashlib.sha256(f"{voice_id_}\0{text}".encode()).digest()
     return int.from_bytes(h[:8], "little")
 
 
@@ -107,7 +107,7 @@ class _SeededSession:
                 for k, name in enumerate(self.noise_inputs)}
             try:
                 return self.session.run(output_names, {**feed, **noise})
-            except Exception:  # noqa: BLE001 - onnxruntime raises its own types: too little noise?
+            except Exception:  # onnxruntime raises its own types; too little noise fails a Reshape
                 if attempt == 3:
                     raise
                 size *= 4
