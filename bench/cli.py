@@ -1,8 +1,8 @@
-"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``.
+"""``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``, ``noise``,
+``retarget``.
 
-``solver`` lives in :mod:`anytalk_rt.bench.solver`; ``student``, ``live``, ``files`` and
-``relay`` are dispatched to :mod:`anytalk_rt.bench.student` / :mod:`~anytalk_rt.bench.live` /
-:mod:`~anytalk_rt.bench.files` / :mod:`~anytalk_rt.bench.relay` (their own
+``solver`` lives in :mod:`anytalk_rt.bench.solver`; the others are dispatched to
+``anytalk_rt.bench.<name>`` (:data:`_PLUGINS`; their own
 ``add_arguments``/``run``). Modules are imported only as far as needed to build their
 options; heavy work happens in ``run``.
 """
@@ -54,6 +54,12 @@ _PLUGINS = {
     "relay": ("latency the live --merge-vmc relay adds to a face tracker's packets",
               ("Added latency (p50/p99) and CPU of the mouth-only VMC merge relay "
                "(anytalk_rt.bench.relay).")),
+    "noise": ("does noise move the mouth; does speech under noise still move it",
+              "Mouth stillness on keyboard, mouse, fan, breathing, music, game and babble noise, and "
+              "closure/opening of speech with music or babble under it (anytalk_rt.bench.noise)."),
+    "retarget": ("retarget the rig zoo end to end: landmark error, closure/opening/stillness, time",
+                 "Retarget transformed and renamed copies of the built-in head (and --rig files) "
+                 "end to end, one line per rig (anytalk_rt.bench.retarget)."),
 }
 
 
