@@ -28,7 +28,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("export", "anytalk_rt.export.cli_export", "export a trained run to ONNX with its model card"),
     ("render", "anytalk_rt.train_distill.teacher.video.cli_render", "render a rig animation to video"),
     ("retarget", "anytalk_rt.export.cli_retarget", "retarget the student to a new rig"),
-    ("bench", "anytalk_rt.bench.cli", "benchmarks: solver, student, live, quality"),
+    ("bench", "anytalk_rt.bench.cli", "benchmarks: solver, student, live, files, relay, noise, retarget, quality"),
 ]
 
 
