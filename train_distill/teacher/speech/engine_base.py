@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from anytalk_rt.timebase import SAMPLE_RATE
 from anytalk_rt.train_distill.teacher.speech import phones as ph
-
-SAMPLE_RATE = 16000
 
 Segment = tuple[str, float, float]
 
@@ -130,6 +129,15 @@ def to_16k(audio: np.ndarray, sr: int) -> np.ndarray:
     g = gcd(SAMPLE_RATE, sr)
     y = resample_poly(x.astype(np.float64), SAMPLE_RATE // g, sr // g)
     return np.clip(y, -1.0, 1.0).astype(np.float32)
+
+
+def reproducibility(reason: str = "") -> dict[str, Any]:
+    """Utterance meta saying whether its audio is a function of (text, voice) alone.
+
+    ``reason`` (empty when it is) says why not; the build copies both keys into each clip's
+    provenance so a set records which clips a rebuild would give byte-identical.
+    """
+    return {"reproducible": True} if not reason else {"reproducible": False, "not_reproducible": reason}
 
 
 def finalize_phones(segments: list[Segment], duration: float) -> list[Segment]:
