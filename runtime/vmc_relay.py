@@ -32,7 +32,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from anytalk_rt.runtime.sinks.base import (
     DEFAULT_PORTS,
@@ -85,13 +85,14 @@ class VmcMergeRelay(Sink):
     def __init__(self, listen_host: str, listen_port: int, host: str = "127.0.0.1",
                  port: int = DEFAULT_PORTS["vmc"], shapes: str = "both", bundle: bool = True,
                  tracker_timeout: float = TRACKER_TIMEOUT_S, audio_timeout: float = AUDIO_TIMEOUT_S,
-                 warn: Warn = stderr_warn):
+                 warn: Warn = stderr_warn, clock: Callable[[], float] = time.monotonic):
         if shapes not in ("both", "vrm", "arkit"):
             raise AnyTalkError(f"--vmc-shapes {shapes!r}: choose both, vrm or arkit")
         self.label = f"vmc {host}:{port} (merging the tracker on {listen_host}:{listen_port})"
         self.shapes = shapes
         self.bundle = bool(bundle)
         self.tracker_timeout = float(tracker_timeout)
+        self._clock = clock  # seconds; injectable so tests decide when a stream has stopped
         self.audio_timeout = float(audio_timeout)
         self.frames = 0
         self.relayed = 0          # tracker datagrams forwarded
@@ -150,7 +151,7 @@ class VmcMergeRelay(Sink):
     # -- our frames (the pipeline thread)
     def send(self, frame: Frame) -> None:
         ours = self.mouth.values(frame.weights)
-        now = time.monotonic()
+        now = self._clock()
         self._ours, self._ours_at = ours, now  # one reference swap: the relay thread reads it whole
         self.frames += 1
         if now - self._tracker_at > self.tracker_timeout:
@@ -182,25 +183,26 @@ class VmcMergeRelay(Sink):
                 continue
             except OSError:
                 break
-            now = time.monotonic()
+            now = self._clock()
             self._tracker_at = now
             ours = self._ours if now - self._ours_at <= self.audio_timeout else None
             if patcher is not self.patcher:  # re-bound to another layout
                 patcher = self.patcher
             k, ok = patcher.patch(buf, n, ours)
-            with self._lock:
-                self.target.send(view[:n])
+            # Counted before the send: whoever has received the datagram sees it counted.
             self.relayed += 1
             self.replaced += k
             if not ok:
                 self.malformed += 1
             if ours is None:
                 self.passed_own_mouth += 1
+            with self._lock:
+                self.target.send(view[:n])
 
     @property
     def tracker_active(self) -> bool:
         """Whether a tracker datagram arrived within ``tracker_timeout``."""
-        return time.monotonic() - self._tracker_at <= self.tracker_timeout
+        return self._clock() - self._tracker_at <= self.tracker_timeout
 
     def close(self) -> None:
         """Stop relaying; close both sockets."""

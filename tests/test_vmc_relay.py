@@ -65,11 +65,26 @@ def _frame(seed: int = 0) -> Frame:
     return Frame(0, 0.0, np.random.default_rng(seed).uniform(0, 1, 52).astype(np.float32))
 
 
+class ManualClock:
+    """The relay's clock in these tests: time moves only when a test moves it, so a loaded
+    machine's stalls can never look like a stream that stopped."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
 @pytest.fixture
 def rig():
-    """(relay, receiver standing in for the app, tracker socket)."""
+    """(relay, receiver standing in for the app, tracker socket); ``relay._clock`` is a
+    :class:`ManualClock`."""
     recv = UdpReceiver()
-    relay = VmcMergeRelay("127.0.0.1", 0, "127.0.0.1", recv.port)
+    relay = VmcMergeRelay("127.0.0.1", 0, "127.0.0.1", recv.port, clock=ManualClock())
     tracker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tracker.connect(("127.0.0.1", relay.listen_port))
     yield relay, recv, tracker
@@ -80,7 +95,7 @@ def rig():
 
 def _relayed(recv: UdpReceiver, n: int) -> list[bytes]:
     """Datagrams from the tracker (they start with /VMC/Ext/OK), waiting for ``n``."""
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline:
         got = [d for _, d in recv.packets if b"/VMC/Ext/OK" in d]
         if len(got) >= n:
@@ -135,13 +150,12 @@ def test_when_the_tracker_stops_our_mouth_still_flows(rig):
     tracker.send(tracker_bundle())
     _relayed(recv, 1)
     relay.send(_frame(3))  # tracker is active: nothing of our own
-    time.sleep(0.05)
     assert relay.own_frames == 0
-    time.sleep(relay.tracker_timeout + 0.1)
+    relay._clock.advance(relay.tracker_timeout + 0.1)  # the tracker has gone quiet
     frame = _frame(4)
     relay.send(frame)
     own = [d for _, d in recv.packets if b"/VMC/Ext/OK" not in d]
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 10
     while not own and time.monotonic() < deadline:
         time.sleep(0.01)
         own = [d for _, d in recv.packets if b"/VMC/Ext/OK" not in d]
@@ -157,7 +171,7 @@ def test_when_the_tracker_stops_our_mouth_still_flows(rig):
 def test_when_our_audio_stops_the_tracker_passes_with_its_own_mouth(rig):
     relay, recv, tracker = rig
     relay.send(_frame(5))
-    time.sleep(relay.audio_timeout + 0.1)  # no frame of ours since
+    relay._clock.advance(relay.audio_timeout + 0.1)  # no frame of ours since
     sent = tracker_bundle(2.0)
     tracker.send(sent)
     (got,) = _relayed(recv, 1)
