@@ -1,5 +1,5 @@
 """``anytalk-rt bench``: benchmarks: ``solver``, ``student``, ``live``, ``files``, ``relay``, ``noise``,
-``retarget``.
+``retarget``, ``quality``.
 
 ``solver`` lives in :mod:`anytalk_rt.bench.solver`; the others are dispatched to
 ``anytalk_rt.bench.<name>`` (:data:`_PLUGINS`; their own
@@ -60,6 +60,9 @@ _PLUGINS = {
     "retarget": ("retarget the rig zoo end to end: landmark error, closure/opening/stillness, time",
                  "Retarget transformed and renamed copies of the built-in head (and --rig files) "
                  "end to end, one line per rig (anytalk_rt.bench.retarget)."),
+    "quality": ("lips on real recorded speech: models beside a loudness jaw and pylipsync",
+                ("Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
+                 "(anytalk_rt.bench.quality; clips in docs/SOURCES.md).")),
 }
 
 
