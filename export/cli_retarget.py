@@ -49,9 +49,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'wav2csv --map' and exit")
     parser.add_argument("--seal-weight", type=float, default=None, metavar="W",
                         help="weight of the lip-sealing cue on P/B/M frames (default 16; 0 = off)")
-    parser.add_argument("--close-weight", type=float, default=None, metavar="W",
-                        help="weight of the closure hinge at the middle of every P/B/M "
-                             "(default 1; 0 = off)")
     parser.add_argument("--open-weight", type=float, default=None, metavar="W",
                         help="weight of the opening cue where the solved mouth is clearly open "
                              "(default 0.1; 0 = off)")
@@ -119,11 +116,10 @@ def run(args: argparse.Namespace) -> int:
     from anytalk_rt.export.retarget import retarget
     from anytalk_rt.export.retarget_config import RetargetConfig
 
-    extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("close_weight", args.close_weight),
-                               ("open_weight", args.open_weight), ("still_weight", args.still_weight))
-             if v is not None}
+    extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("open_weight", args.open_weight),
+                               ("still_weight", args.still_weight)) if v is not None}
     if any(v < 0 for v in extra.values()):
-        raise AnyTalkError("--seal-weight, --close-weight, --open-weight and --still-weight must be >= 0")
+        raise AnyTalkError("--seal-weight, --open-weight and --still-weight must be >= 0")
 
     if not args.data:
         args.data = str(default_teacher_set(args.clips, args.workers, progress=not args.no_progress))

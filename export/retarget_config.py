@@ -38,15 +38,6 @@ class RetargetConfig:
     seal_weight: float = 16.0
     """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
     "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
-    close_weight: float = 1.0
-    """Weight of the closure hinge (0 = off): at the midpoint frame +-1 of every P/B/M (where
-    the closure check looks), ``relu(gap - max(close_target, solved gap))`` in jaw-gap units,
-    L1, as the training's ``close_weight``. The squared sealing cue alone barely pulls on
-    the near misses (gaps of 0.1-0.2 jaw gaps) that fail the check on held-out voices;
-    chosen on one 100-clip set (0.5: 94.2%, 1: 98.1%, 4: 98.1% closure but opening
-    95.9 -> 93.2%), confirmed on another (docs/RETARGET.md)."""
-    close_target: float = 0.06
-    """Gap (jaw-gap units) the closure hinge allows (the check's bound is 0.10)."""
     open_weight: float = 0.1
     """Weight of the opening cue: where the solved weights open the lips to at least
     ``open_min`` of the rig's jaw gap, the squared under-opening of the fit in jaw-gap

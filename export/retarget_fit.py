@@ -50,14 +50,14 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     # Every training row is a window of K frames of X combined as the graph does after
     # Feat2BS (retarget_post): the teacher's features per frame, the audio pass's through
     # the gate and the weight FIR, as the run's own Feat2BS was trained.
-    X, I, C, Y, S, Mid, RI, RC = _training_rows(solved, train, taps, gates_weights(source), cfg)
+    X, I, C, Y, S, RI, RC = _training_rows(solved, train, taps, gates_weights(source), cfg)
     X = X / std
     if len(I) > cfg.max_frames:
         keep = np.sort(rng.choice(len(I), cfg.max_frames, replace=False))
-        I, C, Y, S, Mid = I[keep], C[keep], Y[keep], S[keep], Mid[keep]
+        I, C, Y, S = I[keep], C[keep], Y[keep], S[keep]
     Xt = torch.from_numpy(X.astype(np.float32))
     It, Ct, Yt = torch.from_numpy(I), torch.from_numpy(C), torch.from_numpy(Y.astype(np.float32))
-    St, Mt = torch.from_numpy(S.astype(np.float32)), torch.from_numpy(Mid.astype(np.float32))
+    St = torch.from_numpy(S.astype(np.float32))
     Ri, Rc = torch.from_numpy(RI), torch.from_numpy(RC)  # (P, 2, K) rest pairs (t, t+1)
     opening = opening_per_shape(rl)
     gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
@@ -84,7 +84,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         """Graph output (..., N) of windows ``rows_i`` / ``rows_c`` (..., K)."""
         return combine(torch.sigmoid(net(Xt[rows_i])), rows_c)
 
-    def loss_fn(ib, cb, yb, sb, mb, pair):
+    def loss_fn(ib, cb, yb, sb, pair):
         pred = out(ib, cb)
         lw = torch.mean((pred - yb) ** 2)
         ll = torch.mean(((pred - yb) @ B) ** 2)
@@ -96,10 +96,6 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
             m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
             under = torch.relu(gap_t - gap_p) / jaw
             total = total + cfg.open_weight * (m * under ** 2).sum() / m.sum().clamp_min(1.0)
-        if cfg.close_weight > 0:  # the check's middle frames: L1, so near misses still pull
-            allow = torch.clamp((gap0 + yb @ Ot) / jaw, min=cfg.close_target)
-            wide = torch.relu(gap_p / jaw - allow)
-            total = total + cfg.close_weight * (wide * mb).sum() / mb.sum().clamp_min(1.0)
         if pair is not None:
             w2 = out(Ri[pair], Rc[pair])
             still = (w2[:, 1] - w2[:, 0]).abs().sum(-1).mean()
@@ -118,7 +114,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         idx = torch.from_numpy(rng.integers(0, len(It), cfg.batch))
         pair = (torch.from_numpy(rng.integers(0, len(Ri), max(cfg.batch // 4, 1)))
                 if cfg.still_weight > 0 and len(Ri) else None)
-        loss, lw, ll = loss_fn(It[idx], Ct[idx], Yt[idx], St[idx], Mt[idx], pair)
+        loss, lw, ll = loss_fn(It[idx], Ct[idx], Yt[idx], St[idx], pair)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -147,9 +143,6 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         if bool(m.any()):
             gap_p = gap0 + out(It[m], Ct[m]) @ Ot
             stats["under_opening_rel"] = float(torch.relu(gap_t[m] - gap_p).mean() / jaw)
-        mid = Mt > 0
-        if bool(mid.any()):  # what the closure hinge acts on: the fit's gap where the check looks
-            stats["closure_gap_rel"] = float((gap0 + out(It[mid], Ct[mid]) @ Ot).mean() / jaw)
     for label, feats in (("", solved.feats), ("audio_", solved.pred_feats)):
         if not val or not feats:
             continue
@@ -175,11 +168,11 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
 
     Returns ``X`` (M, 28) every frame's features (teacher's, then the audio pass's),
     ``index``/``coef`` (R, K) one window into ``X`` per training row, the rows' solved
-    weights ``Y`` (R, N), P/B/M mask ``S`` (R,) and P/B/M middle mask (R,), and the rest pairs' windows
+    weights ``Y`` (R, N), P/B/M mask ``S`` (R,), and the rest pairs' windows
     ``(P, 2, K)`` (audio-pass rows t and t+1 where the teacher rests).
     """
     k = len(taps)
-    X, I, C, Y, S, Mid, RI, RC = [], [], [], [], [], [], [], []
+    X, I, C, Y, S, RI, RC = [], [], [], [], [], [], []
     base = 0
     sources = [(solved.feats, False)] + ([(solved.pred_feats, True)] if solved.pred_feats else [])
     for feats, audio in sources:
@@ -199,12 +192,11 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
             C.append(wc)
             Y.append(solved.weights[i])
             S.append(_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps))
-            Mid.append(_bilabial_middles(solved.phones[i], len(solved.weights[i]), solved.fps))
             base += n
     RI = np.concatenate(RI) if RI else np.zeros((0, 2, k), np.int64)
     RC = np.concatenate(RC).astype(np.float32) if RC else np.zeros((0, 2, k), np.float32)
     return (np.concatenate(X), np.concatenate(I), np.concatenate(C).astype(np.float32),
-            np.concatenate(Y), np.concatenate(S), np.concatenate(Mid), RI, RC)
+            np.concatenate(Y), np.concatenate(S), RI, RC)
 
 
 def _rest_starts(solved: SolvedSet, i: int, cfg: RetargetConfig) -> np.ndarray:
@@ -244,16 +236,6 @@ def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
         if p in ("P", "B", "M"):
             q = 0.25 * (e - s)
             out[max(int(np.ceil((s + q) * fps)), 0):max(int(np.floor((e - q) * fps)) + 1, 0)] = 1.0
-    return out
-
-
-def _bilabial_middles(phones, n: int, fps: float, half: int = 1) -> np.ndarray:
-    """(n,) 1.0 on the frame the closure check reads in each P/B/M segment (its midpoint) +-``half``."""
-    out = np.zeros(n, np.float32)
-    for p, s, e in phones:
-        if p in ("P", "B", "M") and n:
-            m = int(min(max(round(0.5 * (s + e) * fps), 0), n - 1))
-            out[max(m - half, 0):m + half + 1] = 1.0
     return out
 
 

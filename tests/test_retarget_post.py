@@ -1,5 +1,5 @@
-"""The Feat2BS refit sees its output as the student's graph makes it (gate, weight FIR) and
-charges open lips where the closure check looks (issue 24)."""
+"""The Feat2BS refit sees its output as the student's graph makes it (gate, weight FIR), as the
+run's own Feat2BS was trained (issue 24)."""
 from __future__ import annotations
 
 import numpy as np
@@ -47,28 +47,3 @@ def test_graph_windows_zero_history_and_identity_rows():
     index, coef = frame_windows(3, 3)
     np.testing.assert_array_equal(index[:, -1], [0, 1, 2])
     np.testing.assert_allclose(coef.sum(1), 1.0)
-
-
-def test_closure_hinge_rows_are_the_checks_midpoints():
-    from anytalk_rt.export.retarget_fit import _bilabial_middles
-    from anytalk_rt.train_distill.teacher.metrics import _midframe
-
-    phones = [("sil", 0.0, 0.1), ("P", 0.1, 0.15), ("AA", 0.15, 0.3), ("M", 0.3, 0.42)]
-    m = _bilabial_middles(phones, 50, 100.0)
-    for s, e in ((0.1, 0.15), (0.3, 0.42)):
-        k = _midframe(s, e, 100.0, 50)
-        assert m[k - 1:k + 2].tolist() == [1.0, 1.0, 1.0]
-    assert m.sum() == 6
-
-
-def test_closure_hinge_closes_the_fit_where_the_check_looks(second_rig, tiny_teacher_set, random_run, tmp_path):
-    from anytalk_rt.export.retarget import retarget
-    from anytalk_rt.export.retarget_config import RetargetConfig
-
-    def fit(close_weight: float) -> dict:
-        cfg = RetargetConfig(minutes=0.0, min_steps=60, max_steps=60, max_clips=6, close_weight=close_weight)
-        return retarget(second_rig, tiny_teacher_set, tmp_path / f"c{close_weight}", random_run, cfg,
-                        progress=False).report["fit"]
-
-    base, closed = fit(0.0), fit(20.0)
-    assert closed["closure_gap_rel"] < 0.8 * base["closure_gap_rel"], (closed, base)
