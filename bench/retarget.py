@@ -26,10 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, metavar="TEACHER_SET", help="teacher set to retarget with")
     parser.add_argument("--run", default=None, metavar="RUN",
                         help="student run to retarget (default: the shipped model's checkpoint)")
-    parser.add_argument("--zoo", default="builtin," + ",".join(TRANSFORMS) + ",plain:renamed,scale100:renamed",
+    parser.add_argument("--zoo", default="builtin," + ",".join(TRANSFORMS) + ",plain:renamed,scale100:renamed,anime",
                         metavar="LIST",
-                        help="zoo rigs, comma-separated TRANSFORM[:renamed] or 'builtin' (the reference: all 52 "
-                             "shapes, hand-assigned landmarks) (default: builtin, all transforms plus two renamed; "
+                        help="zoo rigs, comma-separated TRANSFORM[:renamed], 'anime' (warped: dlib reads no face, "
+                             "the geometric fallback finds the landmarks) or 'builtin' (the reference: all 52 "
+                             "shapes, hand-assigned landmarks) (default: builtin, all transforms plus two renamed "
+                             "and anime; "
                              f"transforms: {', '.join(TRANSFORMS)}); '' for none")
     parser.add_argument("--rig", action="append", default=[], metavar="CHAR",
                         help="also retarget this rig file or folder (repeatable)")
@@ -40,9 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _zoo(spec: str):
-    from anytalk_rt.bench.rigzoo import TRANSFORMS, zoo_rig
+    from anytalk_rt.bench.rigzoo import TRANSFORMS, styled_rig, zoo_rig
 
     for item in filter(None, (s.strip() for s in spec.split(","))):
+        if item == "anime":
+            yield item, styled_rig(), True
+            continue
         if item == "builtin":
             from anytalk_rt.builtin import builtin_rig
 
@@ -50,7 +55,7 @@ def _zoo(spec: str):
             continue
         name, _, flag = item.partition(":")
         if name not in TRANSFORMS or flag not in ("", "renamed"):
-            raise AnyTalkError(f"--zoo: unknown rig '{item}' (use TRANSFORM[:renamed], transforms: "
+            raise AnyTalkError(f"--zoo: unknown rig '{item}' (use TRANSFORM[:renamed], anime or builtin; transforms: "
                                f"{', '.join(TRANSFORMS)})")
         yield item, zoo_rig(name, renamed=flag == "renamed"), True
 

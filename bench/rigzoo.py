@@ -4,6 +4,7 @@
 * :data:`RENAMED`: ARKit name -> a non-ARKit name of the kind other tools write.
 * :data:`TRANSFORMS`: name -> (3,3) linear map and translation applied to the whole rig.
 * :func:`zoo_rig`: the built-in head with those shapes, no landmark ids, transformed.
+* :func:`styled_rig`: the same head warped to anime-like proportions (dlib reads no face).
 
 Used by ``anytalk-rt bench retarget`` and by the tests' fast checks.
 """
@@ -63,6 +64,31 @@ def zoo_rig(transform: str = "plain", renamed: bool = False, rig_id: str | None 
     rid = rig_id or f"zoo_{transform}{'_renamed' if renamed else ''}"
     return Rig(neutral=b.neutral.astype(np.float64) @ m.T + t, deltas=deltas, names=names, faces=b.faces,
                landmark_vertices=None, extra_meshes=extras, rig_id=rid, source=f"{rid} (zoo rig)")
+
+
+def _anime_warp(p: np.ndarray, centre: np.ndarray, width: float) -> np.ndarray:
+    """Anime-like proportions around the mouth (units: mouth widths from its centre): the upper
+    face 1.6x taller, the mouth 0.6x as wide, the jaw narrowing to a pointy chin."""
+    q = (np.asarray(p, np.float64) - centre) / width
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    below = np.clip(-y / 1.2, 0.0, 1.0)
+    x2 = x * (1.0 - 0.4 * np.exp(-(x ** 2 + 2.0 * y ** 2))) * (1.0 - 0.5 * below)
+    y2 = np.where(y > 0, 1.6 * y, y * (1.0 + 0.3 * below))
+    return np.stack([x2, y2, z], 1) * width + centre
+
+
+def styled_rig(rig_id: str = "zoo_anime") -> Rig:
+    """The plain zoo rig warped to anime-like proportions (big upper face, small mouth, pointy
+    chin; no texture, no eyes): a face dlib does not read. Same vertices as the built-in head,
+    so its hand-assigned ids still mark the same points."""
+    base = zoo_rig("plain")
+    hand = builtin_rig().landmark_vertices
+    v = base.neutral.astype(np.float64)
+    centre, width = v[hand[[48, 54]]].mean(0), float(np.linalg.norm(v[hand[54]] - v[hand[48]]))
+    neutral = _anime_warp(v, centre, width)
+    deltas = np.stack([_anime_warp(v + d, centre, width) - neutral for d in base.deltas.astype(np.float64)])
+    return Rig(neutral=neutral, deltas=deltas, names=base.names, faces=base.faces, landmark_vertices=None,
+               extra_meshes={}, rig_id=rig_id, source=f"{rig_id} (zoo rig)")
 
 
 #: iBUG-68 groups the landmark error is reported for.

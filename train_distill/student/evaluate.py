@@ -86,7 +86,7 @@ class ModelRig:
     rig: Any
     """The loaded rig, as measured (:func:`retarget.measurement_rig`)."""
     landmarks: str
-    """Where its 68 landmark vertices came from: ``given`` or ``auto (dlib)``."""
+    """Where its 68 landmark vertices came from: ``given``, ``auto (dlib)`` or ``auto (geometric, no face detector)``."""
     names: str
     """How the model's shape names met the rig's: ``exact`` or ``ARKit spelling``."""
     rig_id_matches: bool

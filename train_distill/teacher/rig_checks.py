@@ -25,8 +25,10 @@ _NON_SPEECH_WORDS = ("eye", "blink", "brow", "wink", "look", "lid")
 def ensure_landmarks(rig: Rig) -> tuple[Rig, str]:
     """``rig`` with landmark vertices: its own, else the automatic dlib assignment.
 
-    Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"`` and
-    ``"auto (dlib, turned to face the camera)"``: for the automatic assignment a rig
+    Returns ``(rig, how)`` with ``how`` one of ``"given"``, ``"auto (dlib)"``,
+    ``"auto (dlib, turned to face the camera)"`` and, where dlib finds no plausible face in
+    any orientation, ``"auto (geometric, no face detector)"`` (with the same suffix when
+    turned; :mod:`anytalk_rt.train_distill.teacher.video.geo_landmarks`): a rig
     that is Z-up, faces -Z or is tilted comes back turned rigidly to face the camera
     (:mod:`anytalk_rt.train_distill.teacher.video.rig_orient`). Raises :class:`RigError`
     naming the ways to provide them when neither works.
@@ -43,9 +45,25 @@ def ensure_landmarks(rig: Rig) -> tuple[Rig, str]:
     except Exception as exc:  # dlib / predictor / renderer missing: say how to do it by hand
         raise RigError(f"{rig.source or rig.rig_id}: rig has no landmark vertices and the automatic "
                        f"assignment is unavailable ({str(exc).splitlines()[0][:120]}); {how}") from None
-    rig, found, turned = frontal_landmarks(rig, detector)
-    how = "auto (dlib, turned to face the camera)" if turned else "auto (dlib)"
-    return dataclasses.replace(rig, landmark_vertices=found.ids), how
+    try:
+        turned_rig, found, turned = frontal_landmarks(rig, detector)
+        how = "auto (dlib, turned to face the camera)" if turned else "auto (dlib)"
+    except RigError as exc:  # no plausible face in any orientation: stylised faces
+        turned_rig, found, turned = _geometric(rig, exc)
+        how = ("auto (geometric, no face detector, turned to face the camera)" if turned
+               else "auto (geometric, no face detector)")
+    return dataclasses.replace(turned_rig, landmark_vertices=found.ids), how
+
+
+def _geometric(rig: Rig, dlib_error: RigError):
+    """The geometric fallback (:mod:`...video.geo_landmarks`); its one-line error names both tries."""
+    from anytalk_rt.train_distill.teacher.video.geo_landmarks import geometric_landmarks
+
+    try:
+        return geometric_landmarks(rig, solve_mask(rig))
+    except RigError as exc:
+        first = str(dlib_error).split(": ", 1)[-1].split(";")[0]
+        raise RigError(f"{exc} (dlib: {first})") from None
 
 
 def solve_mask(rig: Rig) -> np.ndarray:

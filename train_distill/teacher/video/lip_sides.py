@@ -113,11 +113,13 @@ def put_lips_on_sides(ids: np.ndarray, det: np.ndarray, xy: np.ndarray, visible:
 
 
 def landmark_problems(px: np.ndarray, sides: LipSides | None = None,
-                      ids: np.ndarray | None = None) -> list[str]:
+                      ids: np.ndarray | None = None, mouth_only: bool = False) -> list[str]:
     """What is implausible about 68 landmark positions ``px`` (pixels, y down); [] when none.
 
     Checks left/right order, top-to-bottom order, the mouth corners at the ends of the
     lips and, given the lip sides and the vertex ``ids``, that the lips sit on their lips.
+    ``mouth_only`` keeps the checks of the lips and chin (for assignments whose eyes,
+    brows and nose are placeholders).
     """
     p = np.asarray(px, np.float64)
     w = float(np.linalg.norm(p[54] - p[48]))
@@ -125,9 +127,11 @@ def landmark_problems(px: np.ndarray, sides: LipSides | None = None,
         return ["mouth corners 48 and 54 on the same point"]
     tol = _SLACK * w
     out = []
-    if not (p[36:42, 0].mean() < p[42:48, 0].mean() and p[48, 0] < p[54, 0] and p[0, 0] < p[16, 0]):
+    lr = [p[48, 0] < p[54, 0]] + ([] if mouth_only else [p[36:42, 0].mean() < p[42:48, 0].mean(),
+                                                         p[0, 0] < p[16, 0]])
+    if not all(lr):
         out.append("left and right swapped (eyes, mouth corners or jaw ends in mirrored order)")
-    order = [p[17:27, 1].mean(), p[36:48, 1].mean(), p[30, 1], p[51, 1], p[57, 1], p[8, 1]]
+    order = ([] if mouth_only else [p[17:27, 1].mean(), p[36:48, 1].mean(), p[30, 1]]) + [p[51, 1], p[57, 1], p[8, 1]]
     if not all(a < b for a, b in pairwise(order)):
         out.append("not brows above eyes above nose above lips above chin")
     lips_x = p[48:68, 0]
@@ -148,9 +152,9 @@ def landmark_problems(px: np.ndarray, sides: LipSides | None = None,
 
 
 def check_landmarks(where: str, px: np.ndarray, sides: LipSides | None = None,
-                    ids: np.ndarray | None = None) -> None:
+                    ids: np.ndarray | None = None, mouth_only: bool = False) -> None:
     """Raise a one-line :class:`RigError` when :func:`landmark_problems` finds any."""
-    bad = landmark_problems(px, sides, ids)
+    bad = landmark_problems(px, sides, ids, mouth_only)
     if bad:
         raise RigError(f"{where}: the automatic landmark vertices are implausible ({'; '.join(bad)}); "
                        "give the 68 landmark vertex ids by hand (--landmark-vertices ids.json)")
