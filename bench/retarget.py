@@ -98,6 +98,7 @@ def _fmt(row: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run the bench; exit code 1 when a rig was refused or flagged."""
     from anytalk_rt.export.retarget_config import RetargetConfig
+
     from anytalk_rt.rig_io import load_rig
 
     if args.minutes < 0:

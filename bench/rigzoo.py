@@ -15,7 +15,15 @@ import dataclasses
 import numpy as np
 
 from anytalk_rt.builtin import builtin_rig
-from anytalk_rt.landmarks import BROWS, EYES, INNER_LIP, JAW, NOSE, OUTER_LIP, RigLandmarks
+from anytalk_rt.landmarks import (
+    BROWS,
+    EYES,
+    INNER_LIP,
+    JAW,
+    NOSE,
+    OUTER_LIP,
+    RigLandmarks,
+)
 from anytalk_rt.rig import Rig
 
 OBJ_SHAPES = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight",

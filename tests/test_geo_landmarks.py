@@ -8,11 +8,11 @@ import sys
 
 import numpy as np
 import pytest
-
 from anytalk_rt.bench.rigzoo import landmark_group_errors, styled_rig
+from fixtures_rigzoo import OBJ_SHAPES, zoo_rig
+
 from anytalk_rt.errors import RigError
 from anytalk_rt.rig import Rig
-from fixtures_rigzoo import OBJ_SHAPES, zoo_rig
 
 #: Mouth-landmark bounds (mean distance to the hand-assigned vertices, mouth widths of the
 #: rig's own frontal view): about twice what is measured (docs/RETARGET.md).
@@ -42,11 +42,17 @@ def test_anime_face_dlib_fails_and_the_fallback_retargets_its_mouth():
     """The anime-like warp of the head: dlib reads no plausible face in any orientation; the
     fallback's lips sit on the hand-assigned ones and pass the rig checks."""
     pytest.importorskip("dlib")
-    from anytalk_rt.errors import AnyTalkError
-    from anytalk_rt.landmarks import RigLandmarks
-    from anytalk_rt.train_distill.teacher.rig_checks import check_rig, ensure_landmarks, opening_per_shape, solve_mask
+    from anytalk_rt.train_distill.teacher.rig_checks import (
+        check_rig,
+        ensure_landmarks,
+        opening_per_shape,
+        solve_mask,
+    )
     from anytalk_rt.train_distill.teacher.video.landmark_detect import get_detector
     from anytalk_rt.train_distill.teacher.video.rig_orient import frontal_landmarks
+
+    from anytalk_rt.errors import AnyTalkError
+    from anytalk_rt.landmarks import RigLandmarks
 
     try:
         detector = get_detector("dlib")
@@ -79,7 +85,11 @@ def test_rig_that_cannot_open_its_lips_is_refused_in_one_line():
     base = styled_rig()
     mute = Rig(neutral=base.neutral, deltas=base.deltas[[OBJ_SHAPES.index(n) for n in keep]], names=keep,
                faces=base.faces, rig_id="mute", source="mute.glb")
-    from anytalk_rt.train_distill.teacher.rig_checks import check_rig, ensure_landmarks, solve_mask
+    from anytalk_rt.train_distill.teacher.rig_checks import (
+        check_rig,
+        ensure_landmarks,
+        solve_mask,
+    )
 
     with pytest.raises(RigError, match="no mouth-opening shape") as exc:
         rig, _ = ensure_landmarks(mute)
@@ -98,7 +108,7 @@ def test_anime_obj_folder_retargets_end_to_end(tiny_teacher_set, random_run, tmp
     cmd = [sys.executable, "-m", "anytalk_rt", "retarget", "--rig", str(tmp_path / "anime"), "--data",
            str(tiny_teacher_set), "--run", str(random_run), "--out", str(out), "--minutes", "0",
            "--max-clips", "8", "--no-audio-pass", "--no-progress"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "retarget_report.json").read_text())
     assert rep["landmarks"] == "auto (geometric, no face detector)"

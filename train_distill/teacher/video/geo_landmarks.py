@@ -32,13 +32,21 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from anytalk_rt.train_distill.teacher.video.auto_landmarks import AutoLandmarks
+from anytalk_rt.train_distill.teacher.video.lip_sides import (
+    LipSides,
+    check_landmarks,
+    mouth_band,
+)
+from anytalk_rt.train_distill.teacher.video.render import Renderer
+from anytalk_rt.train_distill.teacher.video.rig_orient import (
+    MIN_TILT_DEG,
+    level_eyes,
+    turn_rig,
+)
 from scipy.spatial import cKDTree
 
 from anytalk_rt.errors import RigError
-from anytalk_rt.train_distill.teacher.video.auto_landmarks import AutoLandmarks
-from anytalk_rt.train_distill.teacher.video.lip_sides import LipSides, check_landmarks, mouth_band
-from anytalk_rt.train_distill.teacher.video.render import Renderer
-from anytalk_rt.train_distill.teacher.video.rig_orient import MIN_TILT_DEG, level_eyes, turn_rig
 
 #: Neighbours (3D) searched per vertex for the lip seam.
 _K = 9
