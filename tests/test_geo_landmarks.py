@@ -27,7 +27,7 @@ def _geo(rig):
     return geometric_landmarks(rig, solve_mask(rig))
 
 
-@pytest.mark.parametrize("transform", ["plain", "scale0.01", "z_up", "face_minus_z", "roll15"])
+@pytest.mark.parametrize("transform", ["plain", "scale0.01", "z_up", "face_minus_z", "roll15", "pitch15"])
 def test_geometric_mouth_landmarks_match_the_hand_assigned(transform):
     rig, found, turned = _geo(zoo_rig(transform))
     assert turned == (transform in ("z_up", "face_minus_z", "roll15"))
@@ -36,6 +36,16 @@ def test_geometric_mouth_landmarks_match_the_hand_assigned(transform):
     errs = landmark_group_errors(rig, found.ids)
     bounds = PLAIN_BOUNDS if transform != "roll15" else {g: 2 * b for g, b in PLAIN_BOUNDS.items()}
     assert all(errs[g] < b for g, b in bounds.items()), errs
+    assert _chin_error(rig, found.ids) < 0.15  # talk landmarks 7/9 (measured 0.03-0.09)
+
+
+def _chin_error(rig, ids) -> float:
+    """Mean distance of chin landmarks 7/9 from the hand-assigned ones (mouth widths)."""
+    from anytalk_rt.landmarks import RigLandmarks
+
+    a = RigLandmarks(dataclasses.replace(rig, landmark_vertices=ids))
+    h = RigLandmarks(dataclasses.replace(rig, landmark_vertices=zoo_rig_hand_ids()))
+    return float(np.linalg.norm(a.base[[7, 9]] - h.base[[7, 9]], axis=1).mean() / h.width_px)
 
 
 def test_anime_face_dlib_fails_and_the_fallback_retargets_its_mouth():
@@ -65,6 +75,7 @@ def test_anime_face_dlib_fails_and_the_fallback_retargets_its_mouth():
     assert how == "auto (geometric, no face detector)"
     errs = landmark_group_errors(rig, rig.landmark_vertices)
     assert all(errs[g] < b for g, b in ANIME_BOUNDS.items()), errs
+    assert _chin_error(rig, rig.landmark_vertices) < 0.15
     rl = RigLandmarks(rig)
     check_rig(rig, rl, solve_mask(rig))
     hand = RigLandmarks(dataclasses.replace(rig, landmark_vertices=zoo_rig_hand_ids()))

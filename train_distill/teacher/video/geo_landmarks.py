@@ -61,8 +61,9 @@ _MIN_PAIRS = 4
 _MIN_GAP = 0.1
 #: Half-width (mouth widths) of the column searched for each chin landmark.
 _CHIN_COLUMN = 0.06
-#: A chin vertex moves with the jaw by at least this fraction of the lower lip's motion.
-_CHIN_MOTION = 0.5
+#: A chin vertex moves with the jaw by at least this fraction of the lower lip's motion (the
+#: built-in head's chin points 7-9 move by 0.4-0.6 of it).
+_CHIN_MOTION = 0.3
 #: Inner-lip landmarks: iBUG id -> (side, template landmark whose x it takes).
 _INNER = {60: ("upper", 60), 61: ("upper", 61), 62: ("upper", 62), 63: ("upper", 63),
           64: ("upper", 64), 65: ("lower", 65), 66: ("lower", 66), 67: ("lower", 67)}
@@ -223,10 +224,12 @@ def geometric_landmarks(rig, mask: np.ndarray | None = None, size: int = 512):
     if turned:
         rig = turn_rig(rig, rot)
     ids, target, r, sides = _assign(rig, seam, size)
-    v = rig.neutral.astype(np.float64)
-    line = (v[ids[54]] - v[ids[48]]) * (1.0, 1.0, 0.0)
-    level = level_eyes(line)
-    if np.degrees(np.arccos(np.clip((np.trace(level) - 1.0) / 2.0, -1.0, 1.0))) >= MIN_ROLL_DEG:
+    for k in range(3):  # the seam's ends find the corners better once the mouth is nearly level
+        v = rig.neutral.astype(np.float64)
+        level = level_eyes((v[ids[54]] - v[ids[48]]) * (1.0, 1.0, 0.0))
+        angle = np.degrees(np.arccos(np.clip((np.trace(level) - 1.0) / 2.0, -1.0, 1.0)))
+        if angle < (MIN_ROLL_DEG if k == 0 else 1.0):
+            break
         rig, turned = turn_rig(rig, level), True
         ids, target, r, sides = _assign(rig, seam, size)
     xy = r.project(rig.neutral.astype(np.float64))
