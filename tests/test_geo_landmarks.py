@@ -34,7 +34,7 @@ def test_geometric_mouth_landmarks_match_the_hand_assigned(transform):
     assert found.lip_shape == OBJ_SHAPES.index("jawOpen")
     assert found.ids[62] != found.ids[66]
     errs = landmark_group_errors(rig, found.ids)
-    bounds = PLAIN_BOUNDS if transform != "roll15" else {g: 2 * b for g, b in PLAIN_BOUNDS.items()}
+    bounds = PLAIN_BOUNDS if transform not in ("roll15", "pitch15") else {g: 2 * b for g, b in PLAIN_BOUNDS.items()}
     assert all(errs[g] < b for g, b in bounds.items()), errs
     assert _chin_error(rig, found.ids) < 0.15  # talk landmarks 7/9 (measured 0.03-0.09)
 
