@@ -363,11 +363,30 @@ def test_bench_live_reports_the_issue_keys(lowlatency_model, tmp_path):
     assert 0 < res["cpu_percent_inference"] <= res["cpu_percent_runtime"] <= res["cpu_percent"]
     assert res["cpu_percent_audio_other"] == pytest.approx(
         res["cpu_percent_runtime"] - res["cpu_percent_inference"], abs=0.02)
+    # the breakdown per part of the inference thread adds up to its share
+    assert set(res["cpu_parts"]) == {"capture", "resample", "inference", "post", "sinks", "other", "wakeups"}
+    assert sum(res["cpu_parts"].values()) == pytest.approx(res["cpu_percent_inference"], abs=0.05)
+    assert res["cpu_parts"]["inference"] > 0 and res["cpu_parts"]["sinks"] > 0
+    assert res["wakeups_per_s"] > 10  # a graph call per 20 ms for the low-latency model
     # the paced WAV is planned as the microphone it stands in for, unless told otherwise
     assert res["max_block_ms"] == 10.0 and res["block_ms"] <= 10.0
     assert res["blocks_on_call_grid"] is True  # the paced WAV keeps the call grid like a microphone
     res = run_bench(lowlatency_model, wav, seconds=0.5, simulate_minutes=0, file_blocks=True)
     assert res["max_block_ms"] == 40.0 and res["block_ms"] > 10.0
+
+
+def test_bench_live_vmc_adds_a_vmc_sink(lowlatency_model, tmp_path, udp_receiver):
+    from anytalk_rt.bench.live import run_bench
+
+    wav = write_test_wav(tmp_path / "b.wav", 1.0, sr=16000)
+    res = run_bench(lowlatency_model, wav, seconds=0.5, simulate_minutes=0,
+                    vmc=f"127.0.0.1:{udp_receiver.port}")
+    assert res["sinks"][0].startswith("livelink") and res["sinks"][1] == f"vmc 127.0.0.1:{udp_receiver.port}"
+    packets = udp_receiver.wait_for(10)
+    assert len(packets) >= 10
+    ref = VmcSink("127.0.0.1", udp_receiver.port)
+    assert OscBundle(packets[0]).num_contents == len(ref.names) + 1  # Val..., Apply
+    ref.close()
 
 
 def test_cli_live_stdin_pcm_ends_cleanly_when_stdin_closes(lowlatency_model, udp_receiver):
