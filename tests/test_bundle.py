@@ -13,7 +13,8 @@ import pytest
 
 from anytalk_rt.errors import AnyTalkError, RigError
 from anytalk_rt.train_distill.teacher.video.bundle import Bundle
-from anytalk_rt.train_distill.teacher.video.bundle_format import MOUTH_COPIES, BundleError, resolve_inside, sha256_path
+from anytalk_rt.train_distill.teacher.store import sha256_file
+from anytalk_rt.train_distill.teacher.video.bundle_format import MOUTH_COPIES, BundleError, resolve_inside
 from anytalk_rt.train_distill.teacher.video.bundle_stills import mouth_shapes
 from anytalk_rt.train_distill.teacher.video.bundle_writer import write_bundle
 from anytalk_rt.train_distill.teacher.video.speech_corpus import SpeechFile, scan_speech, select_clips
@@ -127,9 +128,9 @@ def test_bundle_layout_stills_and_manifest(bundle_dir, builtin_rig):
     assert info["stills"] == len(stills) == 1 + 51 + (MOUTH_COPIES - 1) * len(mouth)
     jaw = [bundle_dir / "stills" / s["file"] for s in stills if s["shape"] == "jawOpen"]
     assert len({p.name for p in jaw}) == 4 and len({p.stat().st_ino for p in jaw}) == 4  # distinct files
-    assert len({sha256_path(p) for p in jaw}) == 1
-    assert sha256_path(bundle_dir / "source/neutral.png") == sha256_path(bundle_dir / "stills/000_neutral.png")
-    assert all(sha256_path(bundle_dir / "stills" / s["file"]) == s["sha256"] for s in stills)
+    assert len({sha256_file(p) for p in jaw}) == 1
+    assert sha256_file(bundle_dir / "source/neutral.png") == sha256_file(bundle_dir / "stills/000_neutral.png")
+    assert all(sha256_file(bundle_dir / "stills" / s["file"]) == s["sha256"] for s in stills)
     pre = json.loads((bundle_dir / "preflight.json").read_text())
     assert pre["failed"] == [] and pre["detected"]["neutral"] and len(pre["detected"]) == 52
 
@@ -142,7 +143,7 @@ def test_bundle_layout_stills_and_manifest(bundle_dir, builtin_rig):
         assert sr == 16000 and x.ndim == 1 and sf.info(str(c.audio)).subtype == "PCM_16"
         assert c.duration == pytest.approx(len(x) / 16000)
         assert c.n_frames == int(np.ceil(round(c.duration * 25, 6))) and c.entry["fps"] == 25
-        assert sha256_path(c.audio) == c.sha256
+        assert sha256_file(c.audio) == c.sha256
         assert 2.0 <= c.duration <= 12.0 and c.output == bundle_dir / "videos" / f"{c.clip_id}.mp4"
     spk_c = next(c for c in b.clips if c.entry["speaker"] == "spkC")  # 44.1 kHz stereo FLAC source
     assert spk_c.n_frames == 58  # ceil(2.3 * 25) = 58 (57.5)
@@ -181,7 +182,7 @@ def test_rerun_is_idempotent_and_other_settings_are_refused(tmp_path, bundle_dir
                                                             dlib_detector, corpus):
     out = tmp_path / "copy"
     shutil.copytree(bundle_dir, out)
-    before = {p: (p.stat().st_mtime_ns, sha256_path(p)) for p in out.rglob("*") if p.is_file()}
+    before = {p: (p.stat().st_mtime_ns, sha256_file(p)) for p in out.rglob("*") if p.is_file()}
 
     class NoDetector:  # a complete bundle needs no rendering or detection on re-run
         name = "none"
@@ -191,16 +192,16 @@ def test_rerun_is_idempotent_and_other_settings_are_refused(tmp_path, bundle_dir
 
     s = build_small_bundle(out, builtin_rig, NoDetector(), corpus, clips=4)
     assert s.stills_written == 0 and s.clips_written == 0
-    after = {p: (p.stat().st_mtime_ns, sha256_path(p)) for p in out.rglob("*") if p.is_file()}
+    after = {p: (p.stat().st_mtime_ns, sha256_file(p)) for p in out.rglob("*") if p.is_file()}
     assert after == before
     # A lost still and clip are put back, identical.
     still = next((out / "stills").glob("*jawOpen_copy2.png"))
     wav = next((out / "clips").glob("*.wav"))
-    ref = sha256_path(still), sha256_path(wav)
+    ref = sha256_file(still), sha256_file(wav)
     still.unlink()
     wav.unlink()
     s = build_small_bundle(out, builtin_rig, dlib_detector, corpus, clips=4)
-    assert (s.stills_written, s.clips_written) == (1, 1) and (sha256_path(still), sha256_path(wav)) == ref
+    assert (s.stills_written, s.clips_written) == (1, 1) and (sha256_file(still), sha256_file(wav)) == ref
     with pytest.raises(BundleError, match="clips"):
         build_small_bundle(out, builtin_rig, dlib_detector, corpus, clips=3)
 

@@ -49,15 +49,6 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def sha256_path(path: Path) -> str:
-    """Hex SHA-256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_if_changed(path: Path, data: bytes, mode: int | None = None) -> bool:
     """Write ``data`` unless ``path`` already holds exactly these bytes; True when written."""
     if path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:

@@ -8,7 +8,8 @@ from typing import Sequence
 
 import numpy as np
 
-from anytalk_rt.train_distill.teacher.video.bundle_format import MOUTH_COPIES, MOUTH_THRESHOLD, safe_id, sha256_path
+from anytalk_rt.train_distill.teacher.store import sha256_file
+from anytalk_rt.train_distill.teacher.video.bundle_format import MOUTH_COPIES, MOUTH_THRESHOLD, safe_id
 
 
 @dataclass
@@ -83,6 +84,6 @@ def stills_complete(out: Path, stills_json: Path, stills: list[Still]) -> bool:
     for s in stills:
         e = rec.get(s.file)
         p = out / "stills" / s.file
-        if e is None or e.get("shape") != s.shape or not p.is_file() or sha256_path(p) != e.get("sha256"):
+        if e is None or e.get("shape") != s.shape or not p.is_file() or sha256_file(p) != e.get("sha256"):
             return False
     return len(rec) == len(stills) and (out / "source" / "neutral.png").is_file()

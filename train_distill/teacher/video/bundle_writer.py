@@ -1,25 +1,8 @@
 """Writing the CsF job bundle: everything a GPU host needs to run the full AnyTalk teacher.
 
-``anytalk-rt teacher anytalk-bundle --rig R --audio-dir A --out BUNDLE`` writes::
-
-    BUNDLE/bundle.json      format, request, rig id, counts, CsF settings (written last)
-    BUNDLE/rig.npz          the rig (with landmark vertices) the videos are lifted with
-    BUNDLE/source/neutral.png   the source image of every inference
-    BUNDLE/stills/NNN_<shape>[_copyK].png   neutral + one still per shape at weight 1;
-                            mouth shapes 4x as distinct files (CsF trains on them)
-    BUNDLE/stills.json      still file -> shape, weight, mouth flag, sha256
-    BUNDLE/preflight.json   face detected on the neutral and on every still
-    BUNDLE/clips/<id>.wav   the speech clips, 16 kHz mono 16-bit
-    BUNDLE/clips.jsonl      manifest: clip_id, audio, output, duration, n_frames
-                            (ceil(duration*25)), fps, sample_rate, sha256, speaker, text, source
-    BUNDLE/clips.tsv        the same for the driver script (id, audio, output, n_frames)
-    BUNDLE/configs/csf_overrides.json   keys the driver sets in CsF's configs/train/csf.yaml
-    BUNDLE/configs/inference.json       pose 0 / face 1 / lip 2, fps, source image, net_dir
-    BUNDLE/run_csf.sh       driver for the AnyTalk_CsF repo root (idempotent steps, logs)
-    BUNDLE/videos/<id>.mp4  (later) the generated videos; BUNDLE/logs/<id>.log per clip
-
-Paths in a bundle are relative to it and never trusted when read back
-(:func:`resolve_inside`): an entry pointing outside the bundle is rejected on its own.
+``anytalk-rt teacher anytalk-bundle --rig R --audio-dir A --out BUNDLE`` writes the layout
+listed in :mod:`~anytalk_rt.train_distill.teacher.video.bundle` (its one description), with
+``bundle.json`` written last (it marks the bundle complete).
 """
 from __future__ import annotations
 
