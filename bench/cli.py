@@ -60,6 +60,9 @@ _PLUGINS = {
     "retarget": ("retarget the rig zoo end to end: landmark error, closure/opening/stillness, time",
                  "Retarget transformed and renamed copies of the built-in head (and --rig files) "
                  "end to end, one line per rig (anytalk_rt.bench.retarget)."),
+    "video-teacher": ("video teacher round trip: rendered speech with head motion and H.264, lifted back",
+                      "Inner-lip gap, peak gap, feature correlation and closure of `teacher build --source video` "
+                      "against the animation that drove the render (anytalk_rt.bench.video_teacher)."),
     "quality": ("lips on real recorded speech: models beside a loudness jaw and pylipsync",
                 ("Closure, opening, stillness, rounding, jerk and lip-gap correlation on real speech "
                  "(anytalk_rt.bench.quality; clips in docs/SOURCES.md).")),
@@ -68,7 +71,7 @@ _PLUGINS = {
 
 def _add_plugin(sub, name: str, help_: str, desc: str) -> None:
     """Register ``bench NAME`` from its module, or a stub that explains it is missing."""
-    module = f"anytalk_rt.bench.{name}"
+    module = f"anytalk_rt.bench.{name.replace('-', '_')}"
     try:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
