@@ -1,6 +1,6 @@
 """``anytalk-rt bench video-teacher``: render real speech, lift it back, compare with the truth.
 
-Per case: a speech animation (``wav2csv --raw`` of real or TTS speech driving the
+Per case: a speech animation (``wav2csv`` of real or TTS speech driving the
 built-in rig at 100 fps) is rendered at 25 fps, 512 px, H.264 (``--crf``), with or
 without head motion (yaw/pitch/roll up to ``--motion``·10 degrees, translation, scale
 drift), then lifted back by :class:`VideoTeacher`. The line says, against the driving
@@ -61,12 +61,15 @@ def _speech_wav(name: str, tmp: Path) -> Path:
 
 def _driving(wav: Path, rig, tmp: Path) -> np.ndarray:
     """(F,N) 100 fps weights of ``wav`` from ``wav2csv --raw`` (the shipped model)."""
-    from anytalk_rt.train_distill.teacher.video.cli_render import curves_to_rig, read_curves
+    from anytalk_rt.timebase import FPS
+    from anytalk_rt.train_distill.teacher.video.cli_render import curves_to_rig, read_curves, sample_at
 
     csv = tmp / (wav.stem + ".csv")
-    subprocess.run([sys.executable, "-m", "anytalk_rt.cli", "wav2csv", str(wav), "-o", str(csv), "--raw",
+    subprocess.run([sys.executable, "-m", "anytalk_rt.cli", "wav2csv", str(wav), "-o", str(csv),
                     "--no-progress"], check=True, capture_output=True)
-    return curves_to_rig(read_curves(csv), rig).astype(np.float32)
+    curves = read_curves(csv)  # at the chain's output rate: sampled at the time base's here
+    n = int(np.ceil(curves.times[-1] * FPS)) + 1
+    return sample_at(curves.times, curves_to_rig(curves, rig), np.arange(n) / FPS)
 
 
 def _poses(n: int, fps: float, amount: float):

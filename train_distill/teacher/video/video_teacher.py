@@ -59,8 +59,15 @@ class IngestConfig:
     render_size: int = 512
     """Size of the neutral render the frames are mapped onto (match the videos); features
     are in mouth widths, so this sets precision, not units."""
-    sigma_s: float = 0.03
-    """Gaussian filter on features and weights, in seconds (0 = off)."""
+    sigma_s: float = 0.0
+    """Gaussian filter on features and weights, in seconds (0 = off: applied to both, 0.03 s
+    cut the peak openings by a third; dlib's jitter on H.264 costs less than that)."""
+    head_pose: str = "rig"
+    """How head motion is removed: "rig" (a per-frame affine camera on the rig's 3D
+    landmarks, :mod:`.head_pose`) or "homography" (a plane; loses the lips under yaw/pitch)."""
+    resample: str = "cubic"
+    """Video rate -> fps_out: "cubic" (a spline through the frames: keeps the openings
+    that fall between two video frames) or "linear" (flattens them)."""
     solver: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`anytalk_rt.solver.SolverConfig` (sigma is set from sigma_s)."""
 
@@ -94,6 +101,25 @@ def _fill_missing(lm: np.ndarray) -> np.ndarray:
     for k in range(flat.shape[1]):
         flat[~found, k] = np.interp(t[~found], good, flat[good, k])
     return out
+
+
+def resample_cubic(x: np.ndarray, fps_in: float, fps_out: float, n_out: int) -> np.ndarray:
+    """(F,...) frames at ``fps_in`` -> ``n_out`` frames at ``fps_out`` by a cubic spline.
+
+    Linear interpolation never goes above the higher of two neighbouring frames, so an
+    opening whose peak falls between two video frames comes back cut flat; the spline
+    follows the curvature through the peak. Times past the last frame hold its value.
+    """
+    from anytalk_rt.train_distill.teacher.store import resample_frames
+
+    x = np.asarray(x, np.float64)
+    if len(x) < 4:
+        return resample_frames(x, fps_in, fps_out, n_out)
+    from scipy.interpolate import CubicSpline
+
+    t = np.arange(n_out, dtype=np.float64) / fps_out
+    t = np.minimum(t, (len(x) - 1) / fps_in)
+    return CubicSpline(np.arange(len(x)) / fps_in, x, axis=0, bc_type="natural")(t)
 
 
 class VideoTeacher:
@@ -169,16 +195,27 @@ class VideoTeacher:
         lm = _fill_missing(np.asarray(lm, np.float64))
         if not np.all(np.isfinite(lm)):
             raise VideoRejected("no face found in any frame")
-        hom = estimate_homographies(lm, self.neutral_px, self.stable_ids)
-        warped = warp_points(hom.H, lm)
-        resid = np.linalg.norm(warped[:, self.stable_ids] - self.neutral_px[self.stable_ids], axis=2)
-        resid_p95 = float(np.percentile(resid.mean(1), 95) / self.neutral_width)
+        n_interp = 0
+        if cfg.head_pose == "rig":
+            from anytalk_rt.train_distill.teacher.video.head_pose import frontalize
+
+            fr = frontalize(lm, self.rl, self.neutral_px, self.stable_ids)
+            warped, resid = fr.frontal, fr.residual
+        else:
+            hom = estimate_homographies(lm, self.neutral_px, self.stable_ids)
+            warped, n_interp = warp_points(hom.H, lm), int(hom.n_interpolated)
+            resid = np.linalg.norm(warped[:, self.stable_ids] - self.neutral_px[self.stable_ids],
+                                   axis=2).mean(1)
+        resid_p95 = float(np.percentile(resid, 95) / self.neutral_width)
         talk = list(TALK_LANDMARKS)
         # Displacement from the detector's own neutral, in the rig's mouth widths: the
         # detector's constant offset on this character cancels out.
         feat_v = to_features(warped[:, talk], self.neutral_px[talk], self.rl.width_px)
         n_out = n_frames_for(duration, cfg.fps_out)
-        feat = resample_frames(feat_v.astype(np.float64), video_fps, cfg.fps_out, n_out)
+        if cfg.resample == "cubic":
+            feat = resample_cubic(feat_v.astype(np.float64), video_fps, cfg.fps_out, n_out)
+        else:
+            feat = resample_frames(feat_v.astype(np.float64), video_fps, cfg.fps_out, n_out)
         sigma = cfg.sigma_s * cfg.fps_out
         if sigma > 0 and len(feat) > 1:
             feat = gaussian_filter1d(feat, sigma, axis=0, mode="nearest")
@@ -190,7 +227,8 @@ class VideoTeacher:
         fit = self.rl.features(weights) - feat
         resolved = solve_features(self.rl, feat, SolverConfig()).weights
         stats = {"video_fps": float(video_fps), "video_frames": int(len(lm)),
-                 "homography_interpolated": int(hom.n_interpolated),
+                 "homography_interpolated": n_interp, "head_pose": cfg.head_pose,
+                 "resample": cfg.resample,
                  "stable_residual_p95": round(resid_p95, 5),
                  "feature_fit_rmse": round(float(np.sqrt((fit ** 2).sum(-1).mean())), 5),
                  "solver": solver_cfg.to_dict(), "sigma_s": cfg.sigma_s, "detector": self.detector.name,
