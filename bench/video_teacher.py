@@ -61,8 +61,13 @@ def _speech_wav(name: str, tmp: Path) -> Path:
 
 def _driving(wav: Path, rig, tmp: Path) -> np.ndarray:
     """(F,N) 100 fps weights of ``wav`` from ``wav2csv --raw`` (the shipped model)."""
+    from anytalk_rt.train_distill.teacher.video.cli_render import (
+        curves_to_rig,
+        read_curves,
+        sample_at,
+    )
+
     from anytalk_rt.timebase import FPS
-    from anytalk_rt.train_distill.teacher.video.cli_render import curves_to_rig, read_curves, sample_at
 
     csv = tmp / (wav.stem + ".csv")
     subprocess.run([sys.executable, "-m", "anytalk_rt.cli", "wav2csv", str(wav), "-o", str(csv),
@@ -104,10 +109,11 @@ def score(rl, weights: np.ndarray, truth: np.ndarray, feat: np.ndarray | None = 
 
 def _stages(teacher, truth100: np.ndarray, w25: np.ndarray, poses, lm_video: np.ndarray, n_out: int) -> dict:
     """Scores with the video replaced stage by stage by the truth (see the module doc)."""
+    from anytalk_rt.train_distill.teacher.store import resample_frames
+
     from anytalk_rt.landmarks import TALK_LANDMARKS
     from anytalk_rt.solver import solve_features
     from anytalk_rt.solver_config import SolverConfig
-    from anytalk_rt.train_distill.teacher.store import resample_frames
 
     rl, out = teacher.rl, {}
     true_px = np.stack([teacher.renderer.landmarks_px(w, p) for w, p in zip(w25, poses)])
@@ -120,7 +126,10 @@ def _stages(teacher, truth100: np.ndarray, w25: np.ndarray, poses, lm_video: np.
         teacher.neutral_px = saved
     out["true_landmarks"] = score(rl, lift_true.weights, truth100)
     feat25 = rl.features(w25)
-    res = resample_frames(feat25, 25.0, 100.0, n_out)
+    from anytalk_rt.train_distill.teacher.video.video_teacher import resample_cubic
+
+    resample = resample_cubic if teacher.config.resample == "cubic" else resample_frames
+    res = resample(feat25, 25.0, 100.0, n_out)
     out["resample_only"] = score(rl, solve_features(rl, res, SolverConfig()).weights, truth100, res)
     out["solver_only"] = score(rl, solve_features(rl, rl.features(truth100), SolverConfig()).weights, truth100)
     out["detector_vs_true_px"] = float(np.mean(np.linalg.norm(lm_video[:, talk] - true_px[:, talk], axis=2))
@@ -134,10 +143,11 @@ def _stages(teacher, truth100: np.ndarray, w25: np.ndarray, poses, lm_video: np.
 
 def run_case(teacher, name: str, wav: Path, motion: float, crf: int, tmp: Path, stages: bool) -> dict:
     """Render, lift and score one case."""
-    from anytalk_rt.timebase import FPS
     from anytalk_rt.train_distill.teacher.store import resample_frames
     from anytalk_rt.train_distill.teacher.video.media_write import write_mp4
     from anytalk_rt.train_distill.teacher.video.video_io import iter_frames, probe_video
+
+    from anytalk_rt.timebase import FPS
 
     rig = teacher.rig
     truth = _driving(wav, rig, tmp)
@@ -150,7 +160,7 @@ def run_case(teacher, name: str, wav: Path, motion: float, crf: int, tmp: Path, 
     write_mp4(video, (r.render(w, p) for w, p in zip(w25, poses)), fps, (r.size, r.size), audio=wav, crf=crf)
     t0 = time.perf_counter()
     info = probe_video(video)
-    lm, found = teacher.detect_frames(iter_frames(video, info.width, info.height))
+    lm, _found = teacher.detect_frames(iter_frames(video, info.width, info.height))
     lifted = teacher.lift(lm, info.fps, len(truth) / FPS)
     secs = time.perf_counter() - t0
     row = {"case": f"{name}{' +motion' if motion else ''}", "crf": crf, **score(teacher.rl, lifted.weights, truth),
@@ -177,8 +187,12 @@ def format_table(rows: list[dict]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``bench video-teacher``."""
+    from anytalk_rt.train_distill.teacher.video.video_teacher import (
+        IngestConfig,
+        VideoTeacher,
+    )
+
     from anytalk_rt.builtin import builtin_rig
-    from anytalk_rt.train_distill.teacher.video.video_teacher import IngestConfig, VideoTeacher
 
     rig = builtin_rig()
     teacher = VideoTeacher(rig, config=IngestConfig(render_size=int(args.size)))

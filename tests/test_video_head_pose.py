@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import numpy as np
-
-from anytalk_rt.homography import estimate_homographies, stable_landmarks, warp_points
-from anytalk_rt.landmarks import TALK_LANDMARKS, RigLandmarks, rig_camera
 from anytalk_rt.train_distill.teacher.store import resample_frames
 from anytalk_rt.train_distill.teacher.video.head_pose import frontalize
 from anytalk_rt.train_distill.teacher.video.render import HeadPose, Renderer
 from anytalk_rt.train_distill.teacher.video.video_teacher import resample_cubic
+
+from anytalk_rt.homography import estimate_homographies, stable_landmarks, warp_points
+from anytalk_rt.landmarks import TALK_LANDMARKS, RigLandmarks, rig_camera
 
 
 def test_frontalize_undoes_a_10_degree_head_turn_where_a_homography_cannot(builtin_rig):
