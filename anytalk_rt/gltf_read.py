@@ -5,7 +5,8 @@ buffers (kept inside the rig's folder: :mod:`anytalk_rt.gltf_uri`), interleaved 
 sparse accessors, ``KHR_mesh_quantization`` (integer positions and deltas, normalised
 ints dequantised) and ``EXT_meshopt_compression`` (each compressed bufferView decoded
 with :func:`meshopt.decode_gltf_buffer`, imported lazily).
-The mesh with the most morph targets is the face; every other mesh becomes a static
+The mesh with the most morph targets is the face (on a tie, the one with more vertices:
+teeth often carry the face's target list); every other mesh becomes a static
 ``extra_mesh`` in world space. Positions take the full node transform, morph deltas
 only its linear part. ``mesh.weights`` are animation defaults, not the neutral pose, so
 the neutral is always all-zero weights.
@@ -310,7 +311,14 @@ def gltf_rig(doc: GltfDocument) -> tuple[Rig, int]:
     def n_targets(mi: int) -> int:
         return max((len(p.get("targets", [])) for p in meshes[mi].get("primitives", [])), default=0)
 
-    face = max(instances, key=lambda t: (n_targets(t[1]), -t[0]))
+    def n_morphed_vertices(mi: int) -> int:
+        accs = doc.json.get("accessors", [])
+        return sum(int(accs[p["attributes"]["POSITION"]].get("count", 0)) for p in meshes[mi].get("primitives", [])
+                   if p.get("targets") and p.get("attributes", {}).get("POSITION", len(accs)) < len(accs))
+
+    # Teeth and tongue meshes often carry the face's whole target list (zero but for the jaw):
+    # on a tie the face is the mesh with more vertices, not the one that comes first.
+    face = max(instances, key=lambda t: (n_targets(t[1]), n_morphed_vertices(t[1]), -t[0]))
     face_node, face_mesh, face_m, _ = face
     if n_targets(face_mesh) == 0:
         raise RigError(f"{doc.source}: no mesh has morph targets; export the face's blendshapes / "

@@ -21,17 +21,19 @@ from anytalk_rt.errors import AnyTalkError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bench retarget``."""
-    from anytalk_rt.bench.rigzoo import TRANSFORMS
+    from anytalk_rt.bench.rigzoo import FILE_CASES, TRANSFORMS
 
     parser.add_argument("--data", required=True, metavar="TEACHER_SET", help="teacher set to retarget with")
     parser.add_argument("--run", default=None, metavar="RUN",
                         help="student run to retarget (default: the shipped model's checkpoint)")
-    parser.add_argument("--zoo", default="builtin," + ",".join(TRANSFORMS) + ",plain:renamed,scale100:renamed,anime",
+    parser.add_argument("--zoo", default="builtin," + ",".join(TRANSFORMS) + ",plain:renamed,scale100:renamed,anime,subset12,"
+                        + ",".join(FILE_CASES),
                         metavar="LIST",
                         help="zoo rigs, comma-separated TRANSFORM[:renamed], 'anime' (warped: dlib reads no face, "
                              "the geometric fallback finds the landmarks) or 'builtin' (the reference: all 52 "
-                             "shapes, hand-assigned landmarks) (default: builtin, all transforms plus two renamed "
-                             "and anime; "
+                             "shapes, hand-assigned landmarks), 'subset12' (12 shapes) or a file case ("
+                             + "; ".join(f"{k}: {v}" for k, v in FILE_CASES.items()) + ") (default: builtin, all "
+                             "transforms plus two renamed, anime, subset12 and the file cases; "
                              f"transforms: {', '.join(TRANSFORMS)}); '' for none")
     parser.add_argument("--rig", action="append", default=[], metavar="CHAR",
                         help="also retarget this rig file or folder (repeatable)")
@@ -41,27 +43,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object per rig instead of a table")
 
 
-def _zoo(spec: str):
-    from anytalk_rt.bench.rigzoo import TRANSFORMS, styled_rig, zoo_rig
+def _zoo(spec: str, folder: Path):
+    """(name, rig, hand-assigned ids on its vertices or None) per ``--zoo`` item; file cases are
+    written into ``folder`` and read back."""
+    from anytalk_rt.bench.rigzoo import FILE_CASES, SUBSET12, TRANSFORMS, file_rig, styled_rig, zoo_rig
+    from anytalk_rt.builtin import builtin_rig
 
+    hand = builtin_rig().landmark_vertices
     for item in filter(None, (s.strip() for s in spec.split(","))):
         if item == "anime":
-            yield item, styled_rig(), True
+            yield item, styled_rig(), hand
             continue
         if item == "builtin":
-            from anytalk_rt.builtin import builtin_rig
-
-            yield item, builtin_rig(), False
+            yield item, builtin_rig(), None
+            continue
+        if item == "subset12":
+            yield item, zoo_rig("plain", shapes=SUBSET12, rig_id="zoo_subset12"), hand
+            continue
+        if item in FILE_CASES:
+            yield (item, *file_rig(item, folder / f"{item}_file"))
             continue
         name, _, flag = item.partition(":")
         if name not in TRANSFORMS or flag not in ("", "renamed"):
-            raise AnyTalkError(f"--zoo: unknown rig '{item}' (use TRANSFORM[:renamed], anime or builtin; transforms: "
-                               f"{', '.join(TRANSFORMS)})")
-        yield item, zoo_rig(name, renamed=flag == "renamed"), True
+            raise AnyTalkError(f"--zoo: unknown rig '{item}' (use TRANSFORM[:renamed], anime, builtin, subset12 or "
+                               f"{', '.join(FILE_CASES)}; transforms: {', '.join(TRANSFORMS)})")
+        yield item, zoo_rig(name, renamed=flag == "renamed"), hand
 
 
-def bench_rig(name: str, rig, is_zoo: bool, data: str, run, cfg, out: Path) -> dict:
-    """Retarget one rig; the row of the table (``error`` set when the rig was refused)."""
+def bench_rig(name: str, rig, hand, data: str, run, cfg, out: Path) -> dict:
+    """Retarget one rig; the row of the table (``error`` set when the rig was refused). ``hand``:
+    the hand-assigned landmark ids on the rig's vertices (zoo rigs), or None."""
     from anytalk_rt.bench.rigzoo import landmark_group_errors
     from anytalk_rt.export.retarget import retarget
     from anytalk_rt.train_distill.teacher.rig_checks import ensure_landmarks
@@ -77,10 +88,10 @@ def bench_rig(name: str, rig, is_zoo: bool, data: str, run, cfg, out: Path) -> d
     rep = res.report
     row.update({k: rep["phonetic"].get(k) for k in ("closure", "opening", "silence")},
                landmarks=rep["landmarks"], flags=rep["flags"])
-    if is_zoo:
+    if hand is not None:
         turned, _how = ensure_landmarks(rig)
-        errs = landmark_group_errors(turned, turned.landmark_vertices)
-        row.update(lm_err=errs["all"], lm_err_inner=errs["inner_lips"])
+        errs = landmark_group_errors(turned, turned.landmark_vertices, hand)
+        row.update(lm_err=errs["all"], lm_err_inner=errs["inner_lips"], lm_err_groups=errs)
     return row
 
 
@@ -103,17 +114,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.minutes < 0:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
-    rigs = list(_zoo(args.zoo)) + [(Path(p).name, load_rig(p), False) for p in args.rig]
-    if not rigs:
-        raise AnyTalkError("bench retarget: no rigs (give --zoo names or --rig files)")
     cfg = RetargetConfig(minutes=args.minutes, max_clips=args.max_clips)
     bad = 0
     with tempfile.TemporaryDirectory(prefix="bench_retarget_") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
+        rigs = list(_zoo(args.zoo, out)) + [(Path(p).name, load_rig(p), None) for p in args.rig]
+        if not rigs:
+            raise AnyTalkError("bench retarget: no rigs (give --zoo names or --rig files)")
         if not args.json:
             print(f"{'rig':<22} lm_err inner  clos%  open% still%  seconds  flags")
-        for name, rig, is_zoo in rigs:
-            row = bench_rig(name, rig, is_zoo, args.data, args.run, cfg, out)
+        for name, rig, hand in rigs:
+            row = bench_rig(name, rig, hand, args.data, args.run, cfg, out)
             bad += "error" in row or bool(row.get("flags"))
             print(json.dumps(row) if args.json else _fmt(row), flush=True)
     if not args.json:

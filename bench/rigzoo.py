@@ -11,6 +11,7 @@ Used by ``anytalk-rt bench retarget`` and by the tests' fast checks.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 
@@ -61,14 +62,31 @@ TRANSFORMS: dict[str, tuple[np.ndarray, np.ndarray]] = {
 }
 
 
-def zoo_rig(transform: str = "plain", renamed: bool = False, rig_id: str | None = None):
-    """The built-in head with :data:`OBJ_SHAPES`, no landmark ids, under ``TRANSFORMS[transform]``."""
+#: a 12-shape subset of :data:`OBJ_SHAPES` (what a small hand-made rig has).
+SUBSET12 = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthSmileLeft", "mouthSmileRight",
+            "mouthStretchLeft", "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "eyeBlinkLeft",
+            "eyeBlinkRight"]
+
+#: zoo rigs read back from files (:mod:`anytalk_rt.bench.rigzoo_files`): name -> what it is.
+FILE_CASES: dict[str, str] = {
+    "extras": "GLB: head + lower teeth carrying the face's targets (first in the file), eyes, tongue, hair",
+    "split": "GLB: face in two primitives sharing targets, node scale/rotation under a moved parent (Z-up)",
+    "vrm0": "VRM 0.x (faces -Z): expressions A/I/U/E/O + Blink over the head's morphs",
+    "vrm1": "VRM 1.0: expressions aa/ih/ou/ee/oh + blink over the head's morphs",
+}
+
+
+def zoo_rig(transform: str = "plain", renamed: bool = False, rig_id: str | None = None,
+            shapes: list[str] | None = None):
+    """The built-in head with ``shapes`` (default :data:`OBJ_SHAPES`), no landmark ids, under
+    ``TRANSFORMS[transform]``."""
     b = builtin_rig()
     m, t = TRANSFORMS[transform]
-    deltas = np.stack([b.deltas[b.index(n)] for n in OBJ_SHAPES]).astype(np.float64) @ m.T
+    shapes = list(shapes or OBJ_SHAPES)
+    deltas = np.stack([b.deltas[b.index(n)] for n in shapes]).astype(np.float64) @ m.T
     # An OBJ folder carries the face mesh only (no eyes or teeth).
     extras: dict = {}
-    names = [RENAMED[n] for n in OBJ_SHAPES] if renamed else list(OBJ_SHAPES)
+    names = [RENAMED[n] for n in shapes] if renamed else shapes
     rid = rig_id or f"zoo_{transform}{'_renamed' if renamed else ''}"
     return Rig(neutral=b.neutral.astype(np.float64) @ m.T + t, deltas=deltas, names=names, faces=b.faces,
                landmark_vertices=None, extra_meshes=extras, rig_id=rid, source=f"{rid} (zoo rig)")
@@ -104,10 +122,36 @@ GROUPS: dict[str, tuple[int, ...]] = {"jaw": JAW, "brows": BROWS, "nose": NOSE, 
                                       "outer_lips": OUTER_LIP, "inner_lips": INNER_LIP}
 
 
-def landmark_group_errors(rig: Rig, ids: np.ndarray) -> dict[str, float]:
+def file_rig(case: str, folder: Path) -> tuple[Rig, np.ndarray]:
+    """Write the :data:`FILE_CASES` rig ``case`` into ``folder``, load it back with
+    :func:`anytalk_rt.rig_io.load_rig` (no landmark ids); also the hand-assigned ids on its vertices."""
+    from anytalk_rt.bench.rigzoo_files import extra_meshes, write_extras_glb, write_split_glb, write_zoo_vrm
+    from anytalk_rt.rig_io import load_rig
+
+    base, hand = zoo_rig("plain"), builtin_rig().landmark_vertices
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if case == "extras":
+        v = base.neutral
+        centre, width = v[hand[[48, 54]]].mean(0), float(np.linalg.norm(v[hand[54]] - v[hand[48]]))
+        path = write_extras_glb(folder / "extras.glb", base, extra_meshes(base, centre, width), "jawOpen")
+    elif case == "split":
+        path, order = write_split_glb(folder / "split.glb", base, float(base.neutral[hand[33], 1]))
+        first = {int(o): k for k, o in reversed(list(enumerate(order)))}
+        hand = np.array([first[int(h)] for h in hand], np.int64)
+    elif case in ("vrm0", "vrm1"):
+        path = write_zoo_vrm(folder / f"{case}.vrm", base, "0.x" if case == "vrm0" else "1.0")
+    else:
+        raise KeyError(case)
+    return load_rig(path), hand
+
+
+def landmark_group_errors(rig: Rig, ids: np.ndarray, hand_ids: np.ndarray | None = None) -> dict[str, float]:
     """Mean distance per group (mouth widths, frontal view of ``rig``) from the vertices ``ids``
-    to the built-in head's hand-assigned ones (``rig`` must be a zoo rig, same vertices)."""
-    hand = RigLandmarks(dataclasses.replace(rig, landmark_vertices=builtin_rig().landmark_vertices))
+    to the built-in head's hand-assigned ones (``hand_ids``; default: ``rig`` is a zoo rig with
+    the built-in head's vertices)."""
+    hand_ids = builtin_rig().landmark_vertices if hand_ids is None else hand_ids
+    hand = RigLandmarks(dataclasses.replace(rig, landmark_vertices=np.asarray(hand_ids, np.int64)))
     auto = RigLandmarks(dataclasses.replace(rig, landmark_vertices=np.asarray(ids, np.int64)))
     err = np.linalg.norm(auto.base - hand.base, axis=1) / hand.width_px
     out = {g: float(err[list(ix)].mean()) for g, ix in GROUPS.items()}
