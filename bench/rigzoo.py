@@ -70,6 +70,7 @@ SUBSET12 = ["jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthSmileLe
 #: zoo rigs read back from files (:mod:`anytalk_rt.bench.rigzoo_files`): name -> what it is.
 FILE_CASES: dict[str, str] = {
     "extras": "GLB: head + lower teeth carrying the face's targets (first in the file), eyes, tongue, hair",
+    "one_mesh": "GLB: lower teeth (first), face and tongue as primitives of one mesh, all with the targets",
     "split": "GLB: face in two primitives sharing targets, node scale/rotation under a moved parent (Z-up)",
     "vrm0": "VRM 0.x (faces -Z): expressions A/I/U/E/O + Blink over the head's morphs",
     "vrm1": "VRM 1.0: expressions aa/ih/ou/ee/oh + blink over the head's morphs",
@@ -125,16 +126,27 @@ GROUPS: dict[str, tuple[int, ...]] = {"jaw": JAW, "brows": BROWS, "nose": NOSE, 
 def file_rig(case: str, folder: Path) -> tuple[Rig, np.ndarray]:
     """Write the :data:`FILE_CASES` rig ``case`` into ``folder``, load it back with
     :func:`anytalk_rt.rig_io.load_rig` (no landmark ids); also the hand-assigned ids on its vertices."""
-    from anytalk_rt.bench.rigzoo_files import extra_meshes, write_extras_glb, write_split_glb, write_zoo_vrm
+    from anytalk_rt.bench.rigzoo_files import (
+        extra_meshes,
+        write_extras_glb,
+        write_one_mesh_glb,
+        write_split_glb,
+        write_zoo_vrm,
+    )
     from anytalk_rt.rig_io import load_rig
 
     base, hand = zoo_rig("plain"), builtin_rig().landmark_vertices
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    if case == "extras":
+    if case in ("extras", "one_mesh"):
         v = base.neutral
         centre, width = v[hand[[48, 54]]].mean(0), float(np.linalg.norm(v[hand[54]] - v[hand[48]]))
-        path = write_extras_glb(folder / "extras.glb", base, extra_meshes(base, centre, width), "jawOpen")
+        extras = extra_meshes(base, centre, width)
+        if case == "extras":
+            path = write_extras_glb(folder / "extras.glb", base, extras, "jawOpen")
+        else:
+            path, first = write_one_mesh_glb(folder / "one_mesh.glb", base, extras, "jawOpen")
+            hand = hand + first
     elif case == "split":
         path, order = write_split_glb(folder / "split.glb", base, float(base.neutral[hand[33], 1]))
         first = {int(o): k for k, o in reversed(list(enumerate(order)))}

@@ -3,6 +3,7 @@
 * :func:`extra_meshes`: teeth, lower teeth, tongue, eyeballs and hair around the built-in head.
 * :func:`write_extras_glb`: the head plus those meshes; the lower teeth carry the face's
   morph targets (zero but for the jaw) and come first in the file, as exporters write them.
+* :func:`write_one_mesh_glb`: lower teeth, face and tongue as primitives of one mesh, all with targets.
 * :func:`write_split_glb`: the face split in two primitives sharing morph targets, under a
   node with scale and rotation, below a parent node with its own transform.
 * :func:`write_zoo_vrm`: VRM 0.x or 1.0 whose expressions A/I/U/E/O + Blink mix the head's morphs.
@@ -90,13 +91,11 @@ def _write(path: Path, blob: _Blob, nodes: list, meshes: list, roots: list[int])
     return path
 
 
-def write_extras_glb(path, rig: Rig, extras: dict, jaw: str) -> Path:
-    """``rig`` plus ``extras``; a lower-teeth mesh with all of the face's targets (only ``jaw``
-    moves it) is node 0, so a loader picking "the mesh with most targets" by order gets it wrong."""
-    blob = _Blob()
-    v, f = extras["teeth"]
-    lower = v[:, 1] < np.median(v[:, 1])
-    keep = np.flatnonzero(lower)
+def _lower_teeth(rig: Rig, teeth: tuple[np.ndarray, np.ndarray], jaw: str):
+    """The lower half of ``teeth`` and its targets: all zero but ``jaw``, which moves each tooth
+    vertex as the nearest face vertex moves."""
+    v, f = teeth
+    keep = np.flatnonzero(v[:, 1] < np.median(v[:, 1]))
     remap = -np.ones(len(v), np.int64)
     remap[keep] = np.arange(len(keep))
     tri = remap[f]
@@ -104,9 +103,17 @@ def write_extras_glb(path, rig: Rig, extras: dict, jaw: str) -> Path:
     d = np.zeros((rig.n_shapes, len(keep), 3))
     j = rig.names.index(jaw)
     near = np.argmin(np.linalg.norm(rig.neutral[None] - v[keep][:, None], axis=2), axis=1)
-    d[j] = rig.deltas[j][near]  # the teeth follow the jaw shape of the nearest face vertex
+    d[j] = rig.deltas[j][near]
+    return v[keep], tri, d
+
+
+def write_extras_glb(path, rig: Rig, extras: dict, jaw: str) -> Path:
+    """``rig`` plus ``extras``; a lower-teeth mesh with all of the face's targets (only ``jaw``
+    moves it) is node 0, so a loader picking "the mesh with most targets" by order gets it wrong."""
+    blob = _Blob()
     names = list(rig.names)
-    meshes = [{"name": "Teeth_Lower", "primitives": [blob.primitive(v[keep], tri, d)], "extras": {"targetNames": names}},
+    meshes = [{"name": "Teeth_Lower", "primitives": [blob.primitive(*_lower_teeth(rig, extras["teeth"], jaw))],
+               "extras": {"targetNames": names}},
               {"name": "Head", "primitives": [blob.primitive(rig.neutral, rig.faces, rig.deltas)],
                "extras": {"targetNames": names}}]
     nodes = [{"name": "Teeth_Lower", "mesh": 0}, {"name": "Head", "mesh": 1}]
@@ -115,6 +122,19 @@ def write_extras_glb(path, rig: Rig, extras: dict, jaw: str) -> Path:
         meshes.append({"name": name, "primitives": [blob.primitive(ev, ef)]})
         nodes.append({"name": name, "mesh": len(meshes) - 1})
     return _write(Path(path), blob, nodes, meshes, list(range(len(nodes))))
+
+
+def write_one_mesh_glb(path, rig: Rig, extras: dict, jaw: str) -> tuple[Path, int]:
+    """One mesh whose primitives are the lower teeth (first), the face and the tongue, all with
+    the face's targets (as single-mesh exports with a mouth-interior material). Returns the path
+    and the loaded rig's index of the face's first vertex."""
+    blob = _Blob()
+    tv, tf, td = _lower_teeth(rig, extras["teeth"], jaw)
+    gv, gf = extras["tongue"]
+    prims = [blob.primitive(tv, tf, td), blob.primitive(rig.neutral, rig.faces, rig.deltas),
+             blob.primitive(gv, gf, np.zeros((rig.n_shapes, len(gv), 3)))]
+    meshes = [{"name": "Body", "primitives": prims, "extras": {"targetNames": list(rig.names)}}]
+    return _write(Path(path), blob, [{"name": "Body", "mesh": 0}], meshes, [0]), len(tv)
 
 
 def _quat(axis: np.ndarray, deg: float) -> np.ndarray:

@@ -64,3 +64,15 @@ def test_bench_retarget_prints_one_line_per_rig(tiny_teacher_set, random_run):
     assert lm_err < 0.15 and inner < 0.1 and lines[1].endswith("ok")
     r = subprocess.run(cmd[:-6] + ["--zoo", "nosuch"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "unknown rig 'nosuch'" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_one_mesh_glb_with_teeth_and_tongue_primitives_retargets(tiny_teacher_set, random_run, tmp_path):
+    """The hardest zoo file: lower teeth (first), face and tongue are primitives of one mesh, all
+    carrying the 20 targets; landmarks must land on the face's lips, not the teeth."""
+    from anytalk_rt.bench.rigzoo import file_rig
+
+    file_rig("one_mesh", tmp_path / "rig")
+    glb = tmp_path / "rig" / "one_mesh.glb"
+    out = tmp_path / "model"
+    rep = _check(_retarget(glb, tiny_teacher_set, random_run, out), out)
+    assert rep["landmarks"] == "auto (dlib)" and "jawOpen" in rep["solved_shapes"]
