@@ -45,7 +45,7 @@ def test_glb_face_is_the_head_not_the_teeth_with_the_same_targets(zoo_dir):
 
 
 def test_split_glb_joins_its_primitives_in_world_space(zoo_dir):
-    rig, hand = file_rig("split", zoo_dir / "join")
+    rig, _hand = file_rig("split", zoo_dir / "join")
     base = zoo_rig("plain")
     assert rig.n_vertices > base.n_vertices and rig.n_shapes == base.n_shapes  # seam vertices twice
     size = np.ptp(rig.neutral, axis=0)
