@@ -72,8 +72,8 @@ FILE_CASES: dict[str, str] = {
     "extras": "GLB: head + lower teeth carrying the face's targets (first in the file), eyes, tongue, hair",
     "one_mesh": "GLB: lower teeth (first), face and tongue as primitives of one mesh, all with the targets",
     "split": "GLB: face in two primitives sharing targets, node scale/rotation under a moved parent (Z-up)",
-    "vrm0": "VRM 0.x (faces -Z): expressions A/I/U/E/O + Blink over the head's morphs",
-    "vrm1": "VRM 1.0: expressions aa/ih/ou/ee/oh + blink over the head's morphs",
+    "vrm0": "VRM 0.x (faces -Z) with eyes, teeth, tongue, hair: expressions A/I/U/E/O + Blink over the head's morphs",
+    "vrm1": "VRM 1.0 with eyes, teeth, tongue, hair: expressions aa/ih/ou/ee/oh + blink over the head's morphs",
 }
 
 
@@ -152,7 +152,10 @@ def file_rig(case: str, folder: Path) -> tuple[Rig, np.ndarray]:
         first = {int(o): k for k, o in reversed(list(enumerate(order)))}
         hand = np.array([first[int(h)] for h in hand], np.int64)
     elif case in ("vrm0", "vrm1"):
-        path = write_zoo_vrm(folder / f"{case}.vrm", base, "0.x" if case == "vrm0" else "1.0")
+        v = base.neutral
+        centre, width = v[hand[[48, 54]]].mean(0), float(np.linalg.norm(v[hand[54]] - v[hand[48]]))
+        path = write_zoo_vrm(folder / f"{case}.vrm", base, "0.x" if case == "vrm0" else "1.0",
+                             extra_meshes(base, centre, width))
     else:
         raise KeyError(case)
     return load_rig(path), hand

@@ -164,22 +164,34 @@ def write_split_glb(path, rig: Rig, split_y: float) -> tuple[Path, np.ndarray]:
     return _write(Path(path), blob, [parent, child], meshes, [0]), np.concatenate(order)
 
 
-def write_zoo_vrm(path, rig: Rig, version: str) -> Path:
+def write_zoo_vrm(path, rig: Rig, version: str, extras: dict | None = None) -> Path:
     """``rig`` (ARKit morph names) as VRM ``version`` ("0.x" faces -Z, "1.0" +Z) with
-    :data:`VRM_EXPRESSIONS` bound to its morphs (weights 0..100 in 0.x, 0..1 in 1.0)."""
+    :data:`VRM_EXPRESSIONS` bound to its morphs (weights 0..100 in 0.x, 0..1 in 1.0). ``extras``
+    (static meshes) are written after the face; expressions that open the jaw also bind the
+    teeth mesh's morph 0, as avatars whose teeth follow the jaw do (a loader must skip it)."""
     names = list(rig.names)
+    extras = dict(extras or {})
+    teeth = 1 + list(extras).index("teeth") if "teeth" in extras else None  # mesh and node index
+
+    def more(mix: dict) -> list[tuple[int, float]]:
+        return [(teeth, mix["jawOpen"])] if teeth is not None and "jawOpen" in mix else []
+
     if version == "0.x":
         groups = [{"name": g, "presetName": p0, "isBinary": False, "materialValues": [],
-                   "binds": [{"mesh": 0, "index": names.index(m), "weight": 100.0 * w} for m, w in mix.items()]}
+                   "binds": [{"mesh": 0, "index": names.index(m), "weight": 100.0 * w} for m, w in mix.items()]
+                   + [{"mesh": k, "index": 0, "weight": 100.0 * w} for k, w in more(mix)]}
                   for g, (p0, _p1, mix) in VRM_EXPRESSIONS.items()]
         ext = {"VRM": {"specVersion": "0.0", "blendShapeMaster": {"blendShapeGroups": groups}}}
         turn = np.array([-1.0, 1.0, -1.0])
         rig = Rig(neutral=rig.neutral * turn, deltas=rig.deltas * turn, names=names, faces=rig.faces,
-                  extra_meshes={}, rig_id=rig.rig_id)
+                  extra_meshes={k: (v * turn, f) for k, (v, f) in extras.items()}, rig_id=rig.rig_id)
     else:
-        preset = {p1: {"isBinary": False, "morphTargetBinds": [{"node": 0, "index": names.index(m), "weight": w}
-                                                                for m, w in mix.items()]}
+        preset = {p1: {"isBinary": False,
+                       "morphTargetBinds": [{"node": 0, "index": names.index(m), "weight": w} for m, w in mix.items()]
+                       + [{"node": k, "index": 0, "weight": w} for k, w in more(mix)]}
                   for _g, (_p0, p1, mix) in VRM_EXPRESSIONS.items()}
         ext = {"VRMC_vrm": {"specVersion": "1.0", "expressions": {"preset": preset}}}
+        rig = Rig(neutral=rig.neutral, deltas=rig.deltas, names=names, faces=rig.faces, extra_meshes=extras,
+                  rig_id=rig.rig_id)
     return write_gltf(path, rig, fmt="glb", node_scale=1.5, node_translation=(0.0, 1.4, 0.0), extensions=ext,
                       generator=f"anytalk-rt rig zoo (VRM {json.dumps(version)})")
