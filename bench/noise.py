@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the noises and the held-out set (default 2026; training sets use 0)")
     parser.add_argument("--work-dir", default=None,
                         help="cache of the noises and the teacher set (default $ANYTALK_CACHE/bench-noise)")
+    parser.add_argument("--level-norm", action=argparse.BooleanOptionalAction, default=None,
+                        help="run wav2csv's chain with (or without) the input level normaliser "
+                             "(default: the chain's default)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
 
@@ -97,6 +100,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     noises = _check(args)
+    from anytalk_rt.bench import noise_cases
+
+    noise_cases.LEVEL_NORM = getattr(args, "level_norm", None)
     under = [] if args.under == ["none"] else args.under
     work = Path(args.work_dir) if args.work_dir else cache_dir() / "bench-noise"
     work.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,11 @@ class _Frames:
         return np.concatenate(self._w) if self._w else np.zeros((0, n_shapes))
 
 
+#: ``bench noise --level-norm``: run wav2csv's chain with the input level normaliser
+#: (None: the chain's default, :data:`anytalk_rt.runtime.post_options.LEVEL_NORM`).
+LEVEL_NORM: bool | None = None
+
+
 def convert(engine, audio: np.ndarray, wav: Path, raw: bool = False) -> tuple[np.ndarray, bool | None]:
     """Write ``audio`` to ``wav`` and convert it as ``wav2csv`` does (``raw``: ``--raw``);
     returns (F, N) weights at 100 fps and whether the silence gate ever opened."""
@@ -57,9 +62,11 @@ def convert(engine, audio: np.ndarray, wav: Path, raw: bool = False) -> tuple[np
 
     sf.write(str(wav), np.asarray(audio, np.float32), SAMPLE_RATE, subtype="FLOAT")
     out = _Frames()
+    post = PostConfig.raw() if raw else PostConfig.offline()
+    if not raw and LEVEL_NORM is not None:
+        post.level_norm = LEVEL_NORM
     with open_audio(wav) as reader:
-        res = convert_stream(engine, reader, out, float(FPS),
-                             post=PostConfig.raw() if raw else PostConfig.offline())
+        res = convert_stream(engine, reader, out, float(FPS), post=post)
     return out.weights(len(engine.card.shape_names)), res.gate_opened
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
 import json
 import sys
@@ -59,6 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-clips", type=int, default=None, help="use only the first N clips")
     parser.add_argument("--levels", action="store_true",
                         help="also run with speech at -42, -24 and -6 dBFS")
+    parser.add_argument("--level-norm", action="store_true",
+                        help="also run each model behind the input level normaliser (NAME+norm)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the loudness jaw and pylipsync")
     parser.add_argument("--no-pylipsync", action="store_true", help="skip the pylipsync baseline")
     parser.add_argument("--workers", type=int, default=1, help="alignment workers (default 1)")
@@ -130,6 +133,7 @@ def rounding_vs_teacher(rl, w_rig: np.ndarray, t_rig: np.ndarray, phones, fps: f
 def _animators(args, ts) -> list[tuple[str, Callable[[np.ndarray, int, int], np.ndarray]]]:
     """(name, fn(audio, sample_rate, n_frames) -> (n_frames, set shapes) weights)."""
     from anytalk_rt.bench.quality_baselines import PyLipSync, loudness_jaw
+    from anytalk_rt.runtime.level_norm import normalise
     from anytalk_rt.train_distill.student.eval_report import match_shapes
     from anytalk_rt.train_distill.student.evaluate import open_engine
 
@@ -140,11 +144,15 @@ def _animators(args, ts) -> list[tuple[str, Callable[[np.ndarray, int, int], np.
         if match.status == "none":
             raise AnyTalkError(f"{m}: none of the model's shapes is an ARKit shape of the benchmark's rig")
 
-        def run_model(x, sr, n, engine=engine, match=match):
+        def run_model(x, sr, n, engine=engine, match=match, norm=False):
+            if norm:  # the same causal gain as wav2csv/live --level-norm
+                x = normalise(np.asarray(x, dtype=np.float32), sr)
             _, w, _ = engine.convert(x, sr, fps=ts.fps)
             w = match.to_set_space(w[:n])
             return np.pad(w, ((0, n - len(w)), (0, 0)), mode="edge") if 0 < len(w) < n else w
         out.append((m, run_model))
+        if getattr(args, "level_norm", False):
+            out.append((f"{m}+norm", functools.partial(run_model, norm=True)))
     if not args.no_baselines:
         out.append(("loudness-jaw", loudness_jaw))
         if not args.no_pylipsync:

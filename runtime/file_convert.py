@@ -1,7 +1,8 @@
 """Convert one audio file to blendshape curves in flat memory, block by block.
 
 Decode (:class:`~anytalk_rt.runtime.audio_io.AudioReader` blocks) -> mono -> the
-engine's streaming path (:meth:`StreamingEngine.push` / :meth:`~StreamingEngine.flush`,
+optional input level normaliser (:mod:`~anytalk_rt.runtime.level_norm`, ``--level-norm``)
+-> the engine's streaming path (:meth:`StreamingEngine.push` / :meth:`~StreamingEngine.flush`,
 chunk-invariant: the same frames as the offline :meth:`StreamingEngine.convert`) ->
 :class:`~anytalk_rt.runtime.track_resample.TrackResampler` to the output fps -> live's
 post-processing chain (:class:`~anytalk_rt.runtime.postprocess.PostChain`: smoothing,
@@ -18,6 +19,7 @@ import numpy as np
 
 from anytalk_rt.errors import AudioError
 from anytalk_rt.runtime.audio_io import BLOCK_FRAMES, AudioReader, to_mono
+from anytalk_rt.runtime.level_norm import LevelNormaliser
 from anytalk_rt.runtime.postprocess import PostChain, PostConfig
 from anytalk_rt.runtime.track_resample import TrackResampler, output_frames
 from anytalk_rt.runtime.writers import CurveWriter
@@ -48,8 +50,9 @@ def convert_stream(engine, reader: AudioReader, writer: CurveWriter, fps: float,
     sr = reader.sample_rate
     track = TrackResampler(engine.card.output_rate, fps)
     # Frames lag the decoded audio by up to a block: keep that much input level and more.
-    chain = PostChain(names, sr, engine.card.lookahead_ms / 1000.0,
-                      PostConfig.offline() if post is None else post, keep_s=5.0 + BLOCK_FRAMES / sr)
+    post = PostConfig.offline() if post is None else post
+    chain = PostChain(names, sr, engine.card.lookahead_ms / 1000.0, post, keep_s=5.0 + BLOCK_FRAMES / sr)
+    norm = LevelNormaliser(sr) if post.level_norm else None
     n_in = 0
 
     def emit(times: np.ndarray, weights: np.ndarray) -> None:
@@ -62,8 +65,9 @@ def convert_stream(engine, reader: AudioReader, writer: CurveWriter, fps: float,
     for block in reader.blocks():
         n_in += len(block)
         mono = to_mono(block)
-        chain.push_audio(mono)  # before the frames it gates, as in live
-        emit(*track.push(engine.push(mono, sr).weights, output_frames(n_in, sr, fps)))
+        chain.push_audio(mono)  # before the frames it gates, as in live; the raw level
+        x = mono if norm is None else norm.process(mono)
+        emit(*track.push(engine.push(x, sr).weights, output_frames(n_in, sr, fps)))
     if n_in == 0:
         raise AudioError(f"{reader.path}: contains no audio samples (zero length); give a file with sound in it")
     emit(*track.push(engine.flush().weights, output_frames(n_in, sr, fps)))

@@ -49,6 +49,7 @@ from anytalk_rt.arkit import ARKIT_52, reorder_to
 from anytalk_rt.errors import AnyTalkError, ModelError
 from anytalk_rt.runtime.frame_clock import CaptureClock, FrameResampler
 from anytalk_rt.runtime.latency_probe import LatencyProbe
+from anytalk_rt.runtime.level_norm import LevelNormaliser
 from anytalk_rt.runtime.live_parts import CAPTURE, INFERENCE, OTHER, POST, RESAMPLE, SINKS, PartTimer
 from anytalk_rt.runtime.live_plan import algorithmic_latency_ms, resampler_delay_ms
 from anytalk_rt.runtime.live_stats import LiveStats
@@ -119,6 +120,8 @@ class LivePipeline:
         self.chain = PostChain(self.names, source.sample_rate,
                                float(getattr(card, "lookahead_ms", 0.0)) / 1000.0, post or PostConfig())
         self.post, self.meter = self.chain.processor, self.chain.meter
+        cfg = post or PostConfig()
+        self.level_norm = LevelNormaliser(source.sample_rate) if cfg.level_norm else None
         self.clock = CaptureClock(source.sample_rate)
         self.reconnect = reconnect
         self.reconnect_timeout = reconnect_timeout
@@ -243,7 +246,9 @@ class LivePipeline:
             self.stats.last_block = (blk.end, blk.wall_end)
             x = blk.samples
             mono = x[:, 0] if x.shape[1] == 1 else x.mean(axis=1, dtype=np.float32)
-            self.meter.push(mono)
+            self.meter.push(mono)  # the gate reads the raw level; the model the normalised one
+            if self.level_norm is not None:
+                mono = self.level_norm.process(mono)
             self.stats.input_db = self.meter.latest
             self.stats.audio_seconds = blk.end / sr
             self.stats.overrun_samples = ring.overrun_samples

@@ -26,6 +26,7 @@ SMOOTHING_MS = 30.0  #: closure-preserving smoothing time constant, ms (0 = off)
 GATE_OPEN_DB = -45.0  #: the silence gate opens at or above this input level, dBFS
 GATE_CLOSE_DB = -55.0  #: ...and its hold timer runs below this level, dBFS
 GATE_HOLD_S = 0.20  #: seconds below the close level before the gate closes
+LEVEL_NORM = False  #: input level normaliser (runtime/level_norm.py) on by default? (docs/QUALITY.md)
 GATE_ATTACK_S = 0.02  #: seconds to fade the mouth back in when the gate opens
 GATE_RELEASE_S = 0.10  #: seconds to relax the mouth to neutral when it closes
 #: How far past a frame the gate reads the input level (capped by the model's lookahead:
@@ -56,6 +57,9 @@ def add_post_arguments(parser: argparse.ArgumentParser, *, offline: bool) -> Non
                       help="scale a shape group: all, jaw, lips, smile, frown, cheek, tongue, "
                            "brow, eyes, nose (repeatable)")
     post.add_argument("--no-gate", action="store_true", help="disable the silence gate")
+    post.add_argument("--level-norm", action=argparse.BooleanOptionalAction, default=LEVEL_NORM,
+                      help="boost quiet speech towards the training level before the model (the gate "
+                           f"still reads the raw level; default {'on' if LEVEL_NORM else 'off'})")
     post.add_argument("--gate-open-db", type=float, default=GATE_OPEN_DB,
                       help=f"silence gate opens at this input level, dBFS (default {GATE_OPEN_DB:g})")
     post.add_argument("--gate-close-db", type=float, default=GATE_CLOSE_DB,

@@ -335,6 +335,7 @@ class PostConfig:
     blink_interval: tuple[float, float] = opt.BLINK_INTERVAL_S
     blink_duration: float = opt.BLINK_DURATION_S
     blink_peak: float = opt.BLINK_PEAK
+    level_norm: bool = opt.LEVEL_NORM  # input level normaliser before the model (runtime/level_norm.py)
 
     @classmethod
     def offline(cls) -> PostConfig:
@@ -344,7 +345,7 @@ class PostConfig:
     @classmethod
     def raw(cls) -> PostConfig:
         """No stage at all: frames pass as the model gave them, clipped to [0, 1]."""
-        return cls(gains={}, smoothing_tau=None, gate=None, blinks=False)
+        return cls(gains={}, smoothing_tau=None, gate=None, blinks=False, level_norm=False)
 
 
 class PostProcessor:
@@ -408,7 +409,7 @@ def post_config_from_args(args) -> PostConfig:
     return PostConfig(gains=parse_gains(args.gain), smoothing_tau=args.smoothing / 1000.0 or None,
                       gate=gate, blinks=blinks, blink_seed=args.seed,
                       blink_interval=tuple(args.blink_interval), blink_duration=args.blink_duration,
-                      blink_peak=args.blink_peak)
+                      blink_peak=args.blink_peak, level_norm=bool(getattr(args, "level_norm", opt.LEVEL_NORM)))
 
 
 class PostChain:
