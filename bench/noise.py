@@ -93,6 +93,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     """Run both cases on every model; returns the JSON-able result."""
     import tempfile
 
+    from anytalk_rt.bench import noise_cases
     from anytalk_rt.bench.noise_cases import case_a, case_b, teacher_set
     from anytalk_rt.bench.noise_sources import make_noise
     from anytalk_rt.builtin import cache_dir
@@ -100,8 +101,6 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
     noises = _check(args)
-    from anytalk_rt.bench import noise_cases
-
     noise_cases.LEVEL_NORM = getattr(args, "level_norm", None)
     under = [] if args.under == ["none"] else args.under
     work = Path(args.work_dir) if args.work_dir else cache_dir() / "bench-noise"

@@ -28,11 +28,15 @@ import math
 
 import numpy as np
 
+from anytalk_rt.runtime.post_options import GATE_CLOSE_DB, GATE_OPEN_DB
 from anytalk_rt.timebase import FRAME_S
 
 TARGET_DB = -19.0  #: speech RMS of the training teacher sets (median), dBFS
 MAX_GAIN_DB = 24.0  #: most boost, dB (-42 dBFS speech -> -18 dBFS)
-MIN_SPEECH_DB = -65.0  #: a hop quieter than this never counts as speech, dBFS
+MIN_SPEECH_DB = GATE_OPEN_DB  #: a hop quieter than the gate's open level never counts as speech
+#: The gain never lifts the noise floor above the gate's close level (continuous sound --
+#: music, babble, a fan -- has a high floor and stays as it is; speech in a quiet room has pauses).
+FLOOR_CEILING_DB = GATE_CLOSE_DB
 FLOOR_MARGIN_DB = 12.0  #: a speech-like hop is this far above the noise floor, dB
 FLOOR_RISE_DB_PER_S = 3.0  #: the noise-floor tracker's upward drift (it falls at once)
 WARMUP_HOPS = 30  #: speech hops averaged plainly before the slow average takes over
@@ -52,7 +56,7 @@ class LevelNormaliser:
     """
 
     def __init__(self, sample_rate: int, target_db: float = TARGET_DB, max_gain_db: float = MAX_GAIN_DB):
-        self.hop = max(1, int(round(int(sample_rate) * FRAME_S)))
+        self.hop = max(1, round(int(sample_rate) * FRAME_S))
         self.target_db = float(target_db)
         self.max_gain_db = float(max_gain_db)
         self._hop_s = self.hop / float(sample_rate)
@@ -112,7 +116,8 @@ class LevelNormaliser:
         want = 0.0
         if self._n_speech:
             want = self.target_db - 10.0 * math.log10(self._speech_p + 1e-12)
-            want = min(self.max_gain_db, max(0.0, want))
+            want = min(self.max_gain_db, FLOOR_CEILING_DB - self._floor_db, want)
+            want = max(0.0, want)
         if self._peak_env > 0.0:  # never push the recent peak past PEAK_LIMIT
             want = min(want, max(0.0, 20.0 * math.log10(PEAK_LIMIT / self._peak_env)))
         g = self.gain_db

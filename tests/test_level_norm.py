@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-
 from anytalk_rt.runtime import level_norm as LN
 from anytalk_rt.runtime.level_norm import LevelNormaliser, normalise
 
@@ -73,7 +72,7 @@ def test_silence_and_steady_noise_untouched() -> None:
 
 def _wav2csv(wav: Path, out: Path, *flags: str) -> str:
     cmd = [sys.executable, "-m", "anytalk_rt", "wav2csv", str(wav), "-o", str(out), "--no-progress", *flags]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr
     return hashlib.md5(out.read_bytes()).hexdigest()
 
