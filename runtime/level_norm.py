@@ -9,8 +9,10 @@ brings speech up towards :data:`TARGET_DB`:
 
 * the gain is measured per 10 ms hop (:data:`anytalk_rt.timebase.FRAME_S` of the input's
   own rate) on **speech-like** hops only: above :data:`MIN_SPEECH_DB` and at least
-  :data:`FLOOR_MARGIN_DB` above a noise-floor tracker (falls at once, rises slowly), so
-  steady fan noise or room tone alone never raises the gain;
+  :data:`FLOOR_MARGIN_DB` above a noise-floor tracker (on the level smoothed over
+  :data:`FLOOR_SMOOTH_S`; falls at once, rises slowly), so steady fan noise or room tone
+  alone never raises the gain, and the gain never lifts that floor above the gate's close
+  level (:data:`FLOOR_CEILING_DB`: continuous music stays as it is);
 * the speech level is the power mean of those hops (a plain mean over the first
   :data:`WARMUP_HOPS`, then a one-pole average of :data:`AVERAGE_S`);
 * the gain is bounded to 0..:data:`MAX_GAIN_DB` (it never attenuates), rises at most
@@ -39,6 +41,8 @@ MIN_SPEECH_DB = GATE_OPEN_DB  #: a hop quieter than the gate's open level never 
 FLOOR_CEILING_DB = GATE_CLOSE_DB
 FLOOR_MARGIN_DB = 12.0  #: a speech-like hop is this far above the noise floor, dB
 FLOOR_RISE_DB_PER_S = 3.0  #: the noise-floor tracker's upward drift (it falls at once)
+FLOOR_SMOOTH_S = 0.05  #: the floor tracker follows the level averaged over this long (brief dips
+#: inside continuous sound such as babble do not pull it down; pauses in speech do)
 WARMUP_HOPS = 30  #: speech hops averaged plainly before the slow average takes over
 AVERAGE_S = 3.0  #: time constant of the speech power average, s (speech hops only)
 RISE_DB_PER_S = 30.0  #: fastest gain increase (slow release), dB/s
@@ -64,6 +68,7 @@ class LevelNormaliser:
         self._hopbuf = np.zeros(self.hop, np.float64)  # the current hop's raw samples
         self._peak_env = 0.0  # decaying recent peak (raw)
         self._floor_db: float | None = None
+        self._smooth_p: float | None = None  # power averaged over FLOOR_SMOOTH_S
         self._speech_p = 0.0  # power mean of speech-like hops
         self._n_speech = 0
         self.gain_db = 0.0  # applied to the current hop
@@ -101,8 +106,11 @@ class LevelNormaliser:
         peak = float(np.max(np.abs(h)))
         lvl = 10.0 * math.log10(p + 1e-12)
         dt = self._hop_s
-        if self._floor_db is None or lvl < self._floor_db:
-            self._floor_db = lvl
+        a = min(1.0, dt / FLOOR_SMOOTH_S)
+        self._smooth_p = p if self._smooth_p is None else self._smooth_p + a * (p - self._smooth_p)
+        slvl = 10.0 * math.log10(self._smooth_p + 1e-12)
+        if self._floor_db is None or slvl < self._floor_db:
+            self._floor_db = slvl
         else:
             self._floor_db += FLOOR_RISE_DB_PER_S * dt
         speech = lvl >= MIN_SPEECH_DB and lvl >= self._floor_db + FLOOR_MARGIN_DB
