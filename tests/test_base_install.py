@@ -150,3 +150,21 @@ def test_ci_runs_exactly_the_readme_test_command():
     ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line and not line.startswith(("#", "set ", "cd "))]
     assert ci == [commands[1]], (ci, commands[1])
+
+
+def test_install_script_never_pip_installs_into_the_interpreter_it_was_given():
+    """PEP 668 (issue 25.1): a stock Debian/Ubuntu python3 refuses `pip install`, so every pip
+    call of scripts/install.sh must run a project venv's own python (``.venv``, ``.venv-base``
+    or the ``$dir`` of its venv helpers), never ``$PY`` / ``python3`` directly. The whole script
+    was also run whole, by hand, from a clean copy with Debian's externally managed /usr/bin/python3."""
+    import re
+
+    script = (ROOT / "scripts" / "install.sh").read_text()
+    lines = [ln for ln in script.splitlines() if not ln.lstrip().startswith("#")]
+    pip_calls = [ln for ln in lines if re.search(r"-m pip (install|download)", ln)]
+    assert pip_calls, "install.sh installs something"
+    for ln in pip_calls:
+        m = re.search(r'("?[^"\s]*"?)\s+-m pip (install|download)', ln)
+        assert m and re.fullmatch(r'"?(\$dir|\.venv(-base)?)/bin/python"?', m.group(1)), ln
+    # the venv is made from the given interpreter, and the README's commands use what it installed
+    assert re.search(r'"\$PY" -m venv "\$dir"', script)
