@@ -21,6 +21,7 @@ import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52, arkit_name
 from anytalk_rt.errors import MissingDependency, RigError
+from anytalk_rt.extras import install_hint
 from anytalk_rt.rig import Rig
 
 RIG_ID = "facecap"
@@ -36,7 +37,7 @@ def glb_path() -> Path:
         root = resources.files("openfacefx")
     except ModuleNotFoundError:
         raise MissingDependency("the built-in rig needs the 'openfacefx' package: "
-                                "pip install 'anytalk-rt[teacher]'") from None
+                                f"{install_hint('openfacefx')}") from None
     path = Path(str(root / _GLB))
     if not path.is_file():
         raise MissingDependency(f"openfacefx is installed but has no {_GLB}: "

@@ -20,6 +20,7 @@ from anytalk_rt.export.retarget_post import combine, frame_windows, gates_weight
 from anytalk_rt.export.retarget_solve import SolvedSet
 from anytalk_rt.landmarks import N_TALK, TALK_LANDMARKS, RigLandmarks
 from anytalk_rt.train_distill.teacher.rig_checks import opening_per_shape
+from anytalk_rt.train_distill.teacher.speech.phones import BILABIAL
 
 
 def _landmark_basis(rl: RigLandmarks) -> np.ndarray:
@@ -233,7 +234,7 @@ def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
     """(n,) 1.0 on frames inside the middle half of P/B/M segments (the closure), else 0."""
     out = np.zeros(n, np.float32)
     for p, s, e in phones:
-        if p in ("P", "B", "M"):
+        if p in BILABIAL:
             q = 0.25 * (e - s)
             out[max(int(np.ceil((s + q) * fps)), 0):max(int(np.floor((e - q) * fps)) + 1, 0)] = 1.0
     return out

@@ -18,6 +18,7 @@ import numpy as np
 from anytalk_rt.landmarks import TALK_LANDMARKS, RigLandmarks
 from anytalk_rt.rig import Rig
 from anytalk_rt.train_distill.teacher.rig_checks import measurement_rig
+from anytalk_rt.train_distill.teacher.speech.phones import BILABIAL
 
 #: A solved rig whose bilabial closure rate is below this is flagged "lips do not close".
 CLOSURE_FLAG = 0.90
@@ -125,7 +126,7 @@ def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray
     bil_err = []
     for w, f, ph in zip(solved.weights, solved.feats, solved.phones):
         for p, s, e in ph:
-            if p in ("P", "B", "M"):
+            if p in BILABIAL:
                 k = min(max(int(round(0.5 * (s + e) * solved.fps)), 0), len(w) - 1)
                 g_fit = rl.features(w[k:k + 1])[0]
                 bil_err.append(float((g_fit[i51, 1] - g_fit[i57, 1]) - (f[k, i51, 1] - f[k, i57, 1])))
