@@ -14,6 +14,21 @@ import pytest
 
 from anytalk_rt.arkit import ARKIT_52
 from anytalk_rt.timebase import FPS, SAMPLE_RATE as SR
+
+#: A small student and batch so a training run takes seconds on one thread.
+TINY = dict(epochs=14, batch=16, crop_s=1.0, context_s=0.3, val_crops=16, lr_max=0.004,
+            model={"channels": 32, "expand": 64, "dilations": [1, 2, 4, 1, 2, 4]}, progress=False)
+
+
+def tiny_config(data, out, **kw):
+    """A ``TrainConfig`` for :data:`TINY` training on ``data`` into ``out`` (``kw`` overrides)."""
+    from anytalk_rt.train_distill.student.train_config import TrainConfig
+
+    d = dict(TINY)
+    d.update(kw)
+    return TrainConfig(data=str(data), out=str(out), **d)
+
+
 #: (phone, jawOpen) for the toy vowels; formant centres in Hz.
 _VOWELS = (("AA", 0.8, (800, 1200)), ("IY", 0.25, (300, 2300)), ("UW", 0.35, (320, 800)))
 _VOICES = (("v_low", 100.0), ("v_mid", 140.0), ("v_high", 190.0), ("v_val", 160.0))
