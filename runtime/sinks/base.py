@@ -83,6 +83,16 @@ def is_arkit_layout(names: Sequence[str]) -> bool:
     return list(names) == list(ARKIT_52)
 
 
+def require_arkit_layout(label: str, protocol: str, names: Sequence[str]) -> None:
+    """Refuse a model whose shapes are not the 52 ARKit ones, for a protocol that carries only
+    those (one line naming the sink and the protocols that carry a rig's own names)."""
+    if not is_arkit_layout(names):
+        raise AnyTalkError(
+            f"{label}: {protocol} carries the 52 ARKit blendshapes, but this model "
+            f"has its own shape names ({', '.join(list(names)[:4])}...); "
+            "use --protocol vmc or osc for it")
+
+
 # ---------------------------------------------------------------- transport
 def parse_target(text: str, protocol: str) -> tuple[str, int]:
     """``HOST:PORT``, ``HOST`` or ``:PORT`` -> (host, port) with the protocol's default."""

@@ -15,8 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from anytalk_rt.arkit import ARKIT_52
-from anytalk_rt.errors import AnyTalkError
-from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, is_arkit_layout, stderr_warn
+from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, require_arkit_layout, stderr_warn
 
 #: Head (Euler X/Y/Z in degrees, position X/Y/Z) and eye (Euler X/Y/Z) transforms: neutral.
 TRANSFORM_TAIL = "=head#0,0,0,0,0,0|rightEye#0,0,0|leftEye#0,0,0|"
@@ -51,11 +50,7 @@ class IFacialMocapSink(UdpSink):
 
     def bind(self, shape_names: Sequence[str]) -> None:
         """Refuse anything but the 52 ARKit shapes (that is all the protocol carries)."""
-        if not is_arkit_layout(shape_names):
-            raise AnyTalkError(
-                f"{self.label}: iFacialMocap carries the 52 ARKit blendshapes, but this model "
-                f"has its own shape names ({', '.join(list(shape_names)[:4])}...); "
-                "use --protocol vmc or osc for it")
+        require_arkit_layout(self.label, "iFacialMocap", shape_names)
         super().bind(shape_names)
 
     def packet(self, frame: Frame) -> bytes:

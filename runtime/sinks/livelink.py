@@ -16,7 +16,7 @@ import numpy as np
 from anytalk_rt.arkit import LLF_VALUE_COUNT
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.filters import clip_unit
-from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, is_arkit_layout, stderr_warn
+from anytalk_rt.runtime.sinks.base import DEFAULT_PORTS, Frame, UdpSink, Warn, require_arkit_layout, stderr_warn
 
 LLF_VERSION = 6
 
@@ -87,11 +87,7 @@ class LiveLinkSink(UdpSink):
 
     def bind(self, shape_names: Sequence[str]) -> None:
         """Refuse anything but the 52 ARKit shapes (that is all the protocol carries)."""
-        if not is_arkit_layout(shape_names):
-            raise AnyTalkError(
-                f"{self.label}: Live Link Face carries the 52 ARKit blendshapes, but this model "
-                f"has its own shape names ({', '.join(list(shape_names)[:4])}...); "
-                "use --protocol vmc or osc for it")
+        require_arkit_layout(self.label, "Live Link Face", shape_names)
         super().bind(shape_names)
 
     def _fill(self, frame: Frame) -> None:
