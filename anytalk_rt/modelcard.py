@@ -35,7 +35,7 @@ from anytalk_rt.atomic import atomic_write_text
 from anytalk_rt.errors import ModelError
 
 CARD_FORMAT = "anytalk-rt-student"
-CARD_VERSION = 2  # 2: body_stride (version-1 cards are read as body_stride 1)
+CARD_VERSION = 3  # 2: body_stride (version-1 cards are read as body_stride 1); 3: training_recipe
 #: Output frames per body step a student may use (``body_stride``; the one home of this fact).
 BODY_STRIDES = (1, 2, 3, 4)
 #: Key of the card's JSON in the ONNX ``metadata_props``.
@@ -83,6 +83,9 @@ class ModelCard:
     """Per-coordinate std of the (14, 2) features (flattened); ``feat`` is in physical units."""
     training_commit: str = "unknown"
     """Git commit of the code that trained the model."""
+    training_recipe: dict[str, Any] | None = None
+    """The recipe that trained it (``name``, ``version``, ``sha256`` of the recipe file, as
+    ``anytalk-rt train --recipe`` recorded it), or None for a run trained without one."""
     export_commit: str = "unknown"
     """Git commit of the code that exported it."""
     opset: int = 17

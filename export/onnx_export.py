@@ -96,6 +96,7 @@ def build_card(model, streaming, extra: dict[str, Any], int8: bool = False) -> M
         frames_per_call=-(-FRAMES_PER_CALL // cfg.body_stride) * cfg.body_stride,  # whole body steps
         feature_std=None if cfg.feat_std is None else list(cfg.feat_std),
         training_commit=str(extra.get("commit", "unknown")), export_commit=git_commit(),
+        training_recipe=(extra.get("train_config") or {}).get("recipe"),
         opset=OPSET, int8=int8, n_parameters=model.n_parameters(),
         student_config=cfg.to_dict(), metrics={},
     )

@@ -183,6 +183,9 @@ def test_cli_trains_from_a_recipe_file_and_the_run_records_it(train_teacher_set,
     assert saved["student"]["channels"] == 32
     ck = torch.load(out / T.CHECKPOINT, weights_only=False)
     assert ck["train_config"]["recipe"]["sha256"] == sha  # the checkpoint names its recipe too
+    assert cli_main(["export", str(out), "-o", str(tmp_path / "m.onnx")]) == 0  # and so does the model card
+    card = json.loads((tmp_path / "m.json").read_text())
+    assert card["training_recipe"] == {"name": "tiny", "version": 1, "sha256": sha}
     with pytest.raises(TrainError, match="drop --recipe"):  # a run resumes with its own config
         from argparse import ArgumentParser
 

@@ -90,6 +90,23 @@ def telephone_band(x: np.ndarray) -> np.ndarray:
     return signal.sosfilt(_TELEPHONE_SOS, x).astype(np.float32)
 
 
+def narrowband(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """An 8 kHz voice path (phone, Bluetooth hands-free headset, VoIP) heard at 16 kHz: a steep
+    low-pass at 3.3-3.9 kHz (the codec's anti-aliasing), a 100-300 Hz high-pass, and half the
+    time G.711 mu-law 8-bit companding."""
+    lp = signal.butter(8, float(rng.uniform(3300.0, 3900.0)), btype="lowpass", fs=SAMPLE_RATE, output="sos")
+    hp = signal.butter(2, float(rng.uniform(100.0, 300.0)), btype="highpass", fs=SAMPLE_RATE, output="sos")
+    y = signal.sosfilt(hp, signal.sosfilt(lp, x))
+    if rng.random() < 0.5:
+        peak = float(np.max(np.abs(y))) if y.size else 0.0
+        if peak > 0:
+            mu = 255.0
+            v = np.clip(y / peak, -1.0, 1.0)
+            code = np.round(np.sign(v) * np.log1p(mu * np.abs(v)) / np.log1p(mu) * 127.0) / 127.0
+            y = np.sign(code) * np.expm1(np.abs(code) * np.log1p(mu)) / mu * peak
+    return y.astype(np.float32)
+
+
 def random_eq(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A random microphone: some of high-pass, low-pass and a peaking boost/cut."""
     if rng.random() < 0.6:

@@ -32,6 +32,12 @@ What each does, with its range (defaults):
   formants and harmonics, at the same tempo. It is applied inside the student's front
   end during training (the factor rides on the batch, :func:`audio_fx.warp_positions`), so it
   costs nothing. Off by default; the shipped recipes before it set no factor.
+* **narrowband** (``p_narrowband``): an 8 kHz voice path heard at 16 kHz (steep 3.3-3.9 kHz
+  low-pass, high-pass, half the time mu-law companding), :func:`audio_fx.narrowband`; it
+  replaces the EQ step when drawn.
+* **tonal sources** (``p_tonal``): the noise under speech and the room tone of non-speech
+  crops are, with this probability, music-like tones or machine hum
+  (:mod:`nonspeech`) instead of coloured noise or babble.
 * **gain** (``p_gain``, -20..+6 dB).
 * **clipping** (``p_clip``): hard clipping at 30-90 % of the crop's peak. Every crop is
   finally clipped to [-1, 1] like a real ADC.
@@ -48,8 +54,9 @@ from anytalk_rt.config import check_config_keys, config_to_dict
 from anytalk_rt.errors import AnyTalkError
 from anytalk_rt.timebase import HOP, SAMPLE_RATE
 from anytalk_rt.train_distill.student.audio_fx import (add_noise, apply_gain, colored_noise, hard_clip,
-                                                        random_eq, random_event, reverb, rms, silent_runs,
+                                                        narrowband, random_eq, random_event, reverb, rms, silent_runs,
                                                         slice_padded, synth_rir, telephone_band)
+from anytalk_rt.train_distill.student.nonspeech import tonal_source
 
 
 class AugmentConfigError(AnyTalkError):
@@ -86,6 +93,10 @@ class AugmentConfig:
     """Probability of random microphone EQ / band-limiting."""
     p_telephone: float = 0.1
     """Probability (given EQ) of a 300-3400 Hz telephone band instead of random EQ."""
+    p_narrowband: float = 0.0
+    """Probability of an 8 kHz voice path (instead of the EQ step)."""
+    p_tonal: float = 0.0
+    """Probability that added noise or a non-speech crop's room tone is music or hum."""
     p_gain: float = 0.8
     """Probability of a random gain."""
     gain_range_db: tuple[float, float] = (-20.0, 6.0)
@@ -187,7 +198,9 @@ class Augmenter:
             x = reverb(x, synth_rir(rt60, rng, drr_db=float(rng.uniform(*c.drr_range_db))))
         if c.p_noise > 0 and rng.random() < c.p_noise:
             x = add_noise(x, self._noise(x.size, rng), float(rng.uniform(*c.snr_range_db)), ref_rms=speech_rms)
-        if c.p_eq > 0 and rng.random() < c.p_eq:
+        if c.p_narrowband > 0 and rng.random() < c.p_narrowband:
+            x = narrowband(x, rng)
+        elif c.p_eq > 0 and rng.random() < c.p_eq:
             x = telephone_band(x) if rng.random() < c.p_telephone else random_eq(x, rng)
         if c.p_gain > 0 and rng.random() < c.p_gain:
             x = apply_gain(x, float(rng.uniform(*c.gain_range_db)))
@@ -199,6 +212,8 @@ class Augmenter:
 
     # -- pieces
     def _noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        if self.cfg.p_tonal > 0 and rng.random() < self.cfg.p_tonal:
+            return tonal_source(n, rng)
         kinds = ["white", "pink", "brown"] + (["babble"] if self.noise_pool else [])
         kind = kinds[rng.integers(len(kinds))]
         if kind != "babble":
@@ -216,7 +231,11 @@ class Augmenter:
         return out
 
     def _nonspeech(self, n: int, level: float, rng: np.random.Generator) -> np.ndarray:
-        room = colored_noise(n, ("white", "pink", "brown")[rng.integers(3)], rng) * level * 10 ** (
+        if self.cfg.p_tonal > 0 and rng.random() < self.cfg.p_tonal:
+            tone = tonal_source(n, rng)
+        else:
+            tone = colored_noise(n, ("white", "pink", "brown")[rng.integers(3)], rng)
+        room = tone * level * 10 ** (
             -rng.uniform(*self.cfg.nonspeech_range_db) / 20)
         x = room.astype(np.float32)
         for _ in range(int(rng.integers(1, 4))):
