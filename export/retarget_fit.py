@@ -66,7 +66,10 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     Ot = torch.from_numpy(opening.astype(np.float32))
     B = torch.from_numpy(_landmark_basis(rl).astype(np.float32))  # (N, L*2)
     n = Y.shape[1]
+    from anytalk_rt.train_distill.student.model import weights_from_logits
+
     hidden = source.cfg.feat2bs_hidden
+    bound = float(source.cfg.logit_bound)
     net = nn.Sequential(nn.Linear(Xt.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, n))
     with torch.no_grad():
         # Start where the run's Feat2BS reads the features; outputs start at the mean pose.
@@ -83,7 +86,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
 
     def out(rows_i, rows_c):
         """Graph output (..., N) of windows ``rows_i`` / ``rows_c`` (..., K)."""
-        return combine(torch.sigmoid(net(Xt[rows_i])), rows_c)
+        return combine(weights_from_logits(net(Xt[rows_i]), bound), rows_c)
 
     def loss_fn(ib, cb, yb, sb, pair):
         pred = out(ib, cb)
@@ -153,7 +156,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
             gate = solved.pred_gates[i] if (label and gates_weights(source) and solved.pred_gates) else None
             wi, wc = graph_windows(len(f), taps, gate) if label else frame_windows(len(f), len(taps))
             with torch.no_grad():
-                w = torch.sigmoid(net(torch.from_numpy(f.astype(np.float32))))
+                w = weights_from_logits(net(torch.from_numpy(f.astype(np.float32))), bound)
                 pv.append(combine(w[torch.from_numpy(wi)], torch.from_numpy(wc)).numpy())
             Yv.append(solved.weights[i])
         pv, Yv = np.concatenate(pv), np.concatenate(Yv)

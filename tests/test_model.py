@@ -359,3 +359,25 @@ def test_stride_config_validation():
         StudentConfig(body_stride=2, feat2bs_skip=True).validate()
     with pytest.raises(ModelError, match="multiple of 4"):
         StudentConfig(n_fft=322).validate()
+
+
+def test_logit_bound_keeps_the_weight_gradient_alive_and_off_is_the_plain_sigmoid():
+    from anytalk_rt.train_distill.student.model import weights_from_logits
+
+    x = torch.tensor([-22.0, -3.0, 0.0, 3.0, 22.0], requires_grad=True)
+    assert torch.equal(weights_from_logits(x, 0.0), torch.sigmoid(x))
+    w = weights_from_logits(x, 8.0)
+    v = w.detach()
+    assert float(v.min()) > float(torch.sigmoid(torch.tensor(-8.0))) * 0.999 and float(v.max()) < 1.0
+    assert abs(float(v[2]) - 0.5) < 1e-7 and abs(float(v[1]) - float(torch.sigmoid(torch.tensor(-3.0)))) < 0.02
+    w[0].backward()
+    plain = torch.tensor(-22.0, requires_grad=True)
+    torch.sigmoid(plain).backward()
+    # a saturated logit: the plain sigmoid's gradient is below Adam's eps; the bounded one is not
+    assert float(plain.grad) < 1e-8 < 1e-6 < float(x.grad[0])
+    cfg = StudentConfig(logit_bound=8.0)
+    model = Student(cfg).eval()
+    z = torch.full((1, 28, 5), -50.0)
+    with torch.no_grad():
+        model.feat2bs[2].bias.fill_(-30.0)
+        assert float(model.decode(z)[1].min()) >= float(torch.sigmoid(torch.tensor(-8.0))) * 0.999

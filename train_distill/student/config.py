@@ -64,6 +64,11 @@ class StudentConfig:
     8 ms block + resampler, ~99 ms from a 48 kHz microphone) within 100 ms."""
     feat2bs_hidden: int = 128
     """Hidden units of the Feat2BS MLP."""
+    logit_bound: float = 0.0
+    """Feat2BS's output logits pass through ``bound * tanh(x / bound)`` before the sigmoid
+    when > 0 (0: plain sigmoid). Without it a Feat2BS pushed towards zero early in training
+    saturates (logits near -20) and cannot recover: two 22-epoch runs ended with every
+    weight ~1e-7 (docs/TUNING.md)."""
     feat2bs_skip: bool = False
     """Also feed the body's hidden state into Feat2BS (False: features only, retargetable)."""
     feat_std: list[float] | None = None
@@ -191,6 +196,9 @@ class StudentConfig:
         if not isinstance(self.smooth_weights_half_width, int) or not 0 <= self.smooth_weights_half_width <= 50:
             bad("smooth_weights_half_width must be an int in 0..50 (0 = off), got "
                 f"{self.smooth_weights_half_width!r}")
+        if not (isinstance(self.logit_bound, (int, float)) and math.isfinite(self.logit_bound)
+                and self.logit_bound >= 0):
+            bad(f"logit_bound must be a finite number >= 0 (0 = off), got {self.logit_bound!r}")
         if self.feat2bs_skip and self.body_stride != 1:
             bad("feat2bs_skip needs body_stride 1 (the hidden state runs at the body's rate)")
         if self.gate_weights and not self.speech_gate:

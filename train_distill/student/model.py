@@ -56,6 +56,14 @@ from anytalk_rt.train_distill.student.config import StudentConfig
 from anytalk_rt.train_distill.student.frontend import FrontEnd
 
 
+def weights_from_logits(logits: torch.Tensor, bound: float) -> torch.Tensor:
+    """Feat2BS's output map: the sigmoid of the logits, soft-bounded to ``(-bound, bound)``
+    first when ``bound`` > 0 (:attr:`StudentConfig.logit_bound`), so its gradient never vanishes."""
+    if bound > 0:
+        logits = bound * torch.tanh(logits / bound)
+    return torch.sigmoid(logits)
+
+
 def smoothing_taps(sigma_frames: float, half_width: int) -> np.ndarray:
     """Taps (2w+1,) of the causal Gaussian FIR, oldest frame first, summing to 1.
 
@@ -258,7 +266,8 @@ class Student(nn.Module):
         # channels-first sequence so onnxruntime fuses bias + activation into each conv.
         l0, l2 = self.feat2bs[0], self.feat2bs[2]
         hid = torch.relu(nn.functional.conv1d(f2b_in, l0.weight.unsqueeze(-1), l0.bias))
-        weights = torch.sigmoid(nn.functional.conv1d(hid, l2.weight.unsqueeze(-1), l2.bias)).transpose(1, 2)
+        logits = nn.functional.conv1d(hid, l2.weight.unsqueeze(-1), l2.bias)
+        weights = weights_from_logits(logits, self.cfg.logit_bound).transpose(1, 2)
         zt = z.transpose(1, 2)
         feat = (zt * self.feat_std).reshape(zt.shape[0], zt.shape[1], N_TALK, 2)
         return feat, weights
