@@ -335,3 +335,30 @@ def test_vtlp_factors_ride_on_the_batch_and_change_the_loss(train_teacher_set):
 def test_focus_radius_is_checked():
     with pytest.raises(TrainError, match="focus_radius_frames"):
         TrainConfig(focus_radius_frames=-2).validate()
+
+
+def test_prior_warmup_scales_exactly_the_rest_and_motion_priors(train_teacher_set):
+    """prior_scale 0 removes the rest, stream-start, jerk and stillness terms and nothing else;
+    the scale is linear in between."""
+    from anytalk_rt.train_distill.student.model import Student
+
+    data = load_teacher_data(train_teacher_set)
+    rig = T.load_rig_for(data.rig_id)
+    if rig is None:
+        pytest.skip("built-in rig not available")
+    priors = {"rest_weight": 4.0, "start_weight": 0.5, "jerk_weight": 10.0, "still_weight": 10.0}
+    base = dict(data="x", out="y", model={"speech_gate": True}, gate_weight=1.0, seal_weight=6.0)
+    full = TrainConfig(**base, **priors)
+    none = TrainConfig(**base)
+    torch.manual_seed(0)
+    scfg = T.student_config(data, full)
+    model = Student(scfg).eval()
+    batch = CropSampler(data.train, 100, 20, scfg.lookahead_frames).batch(4, np.random.default_rng(0))
+    seal = L.SealCue(rig, data.shape_names)
+    with torch.no_grad():
+        at = {s: float(L.distill_losses(model, batch, full, seal, prior_scale=s)[0]) for s in (0.0, 0.5, 1.0)}
+        without = float(L.distill_losses(model, batch, none, seal)[0])
+    assert at[0.0] == pytest.approx(without, rel=1e-6)
+    assert at[1.0] > at[0.0] and at[0.5] == pytest.approx((at[0.0] + at[1.0]) / 2, rel=1e-5)
+    with pytest.raises(TrainError, match="prior_warmup_epochs"):
+        TrainConfig(data="x", out="y", prior_warmup_epochs=-1.0).validate()

@@ -100,8 +100,12 @@ def stream_start_error(model):
     return weights.square().sum(-1).mean()
 
 
-def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=None):
-    """(total, L_feat, L_recon, seal cue or None) of the student on one batch of crops."""
+def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_head=None,
+                   prior_scale: float = 1.0):
+    """(total, L_feat, L_recon, seal cue or None) of the student on one batch of crops.
+
+    ``prior_scale`` multiplies the rest and motion priors (rest, stream start, jerk,
+    stillness, settling): the warm-up ramp of ``TrainConfig.prior_warmup_epochs``."""
     import torch
 
     x = torch.from_numpy(batch.audio)
@@ -124,7 +128,7 @@ def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_h
     if seal is not None and cfg.jerk_weight > 0:
         j_gap = (seal.gap(pw).diff(n=3, dim=1)).abs().mean()
         j_w = pw.diff(n=3, dim=1).abs().mean()
-        total = total + cfg.jerk_weight * (j_gap + j_w)
+        total = total + prior_scale * cfg.jerk_weight * (j_gap + j_w)
     if seal is not None and cfg.vowel_open_weight > 0 and batch.phones is not None:
         m = torch.from_numpy(vowel_middle_mask(batch.phones))
         want = torch.clamp(seal.gap(tw), max=cfg.vowel_open_target)
@@ -142,7 +146,7 @@ def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_h
         rest = 1.0 - target[:, 1:]
         step = (pw[:, 1:] - pw[:, :-1]).abs()
         if cfg.still_weight > 0:
-            total = total + cfg.still_weight * (step.sum(-1) * rest).sum() / rest.sum().clamp_min(1.0)
+            total = total + prior_scale * cfg.still_weight * (step.sum(-1) * rest).sum() / rest.sum().clamp_min(1.0)
         if cfg.settle_weight > 0:
             where = rest
             if batch.phones is not None:
@@ -150,7 +154,7 @@ def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_h
             # Per-frame threshold: settle_speed units/s at the model's output rate.
             limit = cfg.settle_speed * model.cfg.hop / SAMPLE_RATE
             over = torch.relu(step.amax(-1) - limit)
-            total = total + cfg.settle_weight * (over * where).sum() / where.sum().clamp_min(1.0)
+            total = total + prior_scale * cfg.settle_weight * (over * where).sum() / where.sum().clamp_min(1.0)
     if gl is not None and cfg.gate_weight > 0:
         if target is None:
             target = torch.from_numpy(gate_target(batch.feat, cfg.gate_rest_eps, cfg.gate_dilate))
@@ -166,9 +170,9 @@ def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_h
         lfoc = (err.mean(-1) * m).sum() / m.sum().clamp_min(1.0)
         total = total + cfg.focus_weight * cfg.recon_weight * lfoc
     if cfg.rest_weight > 0:
-        total = total + cfg.rest_weight * cfg.recon_weight * rest_pose_error(model)
+        total = total + prior_scale * cfg.rest_weight * cfg.recon_weight * rest_pose_error(model)
     if cfg.start_weight > 0:
-        total = total + cfg.start_weight * cfg.recon_weight * stream_start_error(model)
+        total = total + prior_scale * cfg.start_weight * cfg.recon_weight * stream_start_error(model)
     if use_phones:
         logp = torch.log_softmax(phone_head(out[3][:, :, ctx:]), dim=1)  # (B, P, n)
         target = torch.from_numpy(batch.phones).transpose(1, 2)

@@ -290,7 +290,9 @@ def train(config: TrainConfig, resume: bool = False,
                     raise TrainError(f"{run_dir}: {exc}; the run is saved: continue it with --resume "
                                      "(--batch-workers 0 makes the batches in this process)") from None
             model.train()
-            total, lf, lrc, _ = distill_losses(model, batch, config, seal, phone_head)
+            warm = config.prior_warmup_epochs * steps_per_epoch
+            motion = 1.0 if warm <= 0 else min(1.0, state["step"] / warm)
+            total, lf, lrc, _ = distill_losses(model, batch, config, seal, phone_head, prior_scale=motion)
             opt.zero_grad(set_to_none=True)
             total.backward()
             if config.grad_clip > 0:

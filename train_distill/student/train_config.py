@@ -140,6 +140,12 @@ class TrainConfig:
     puts them in silence). The rig's rest pose is all zeros, so this keeps silence
     neutral when other terms (the focus term above all: a P/B/M closure looks like rest
     in the lip landmarks) pull Feat2BS's output near ``z = 0`` towards a pressed-lips pose."""
+    prior_warmup_epochs: float = 0.0
+    """Epochs over which the rest and motion priors (``rest_weight``, ``start_weight``,
+    ``still_weight``, ``settle_weight``, ``jerk_weight``) ramp linearly from 0 to their
+    weight (0 = full from the first step). All of them are smallest where Feat2BS's sigmoid
+    saturates at 0; at full weight while the features are still noise they drove every
+    output of three 22-epoch runs to 0 for good (docs/TUNING.md)."""
     seed: int = 0
     """Seed for torch, numpy and python; batch b of the run uses the stream (seed, b)."""
     threads: int = 1
@@ -217,6 +223,8 @@ class TrainConfig:
         if not isinstance(self.recipe, dict):
             bad("'recipe' must be a JSON object (name, version, sha256)")
         AugmentConfig.from_dict(self.augment)  # raises on unknown keys
+        if not self.prior_warmup_epochs >= 0:
+            bad(f"prior_warmup_epochs must be >= 0, got {self.prior_warmup_epochs}")
         for name in ("seal_weight", "still_weight", "settle_weight", "jerk_weight", "phone_weight",
                      "focus_weight", "rest_weight", "start_weight"):
             if getattr(self, name) < 0:
