@@ -235,6 +235,15 @@ def _num(x: float | None, fmt: str) -> str:
     return fmt.format(x) if x is not None else "n/a"
 
 
+def _short_name(name: str, names) -> str:
+    """A model's table label: its file stem, with the folder in front when two stems clash
+    (``runs/a/model.onnx`` and ``runs/b/model.onnx`` -> ``a/model``, ``b/model``)."""
+    stem = Path(name).stem
+    if sum(Path(n).stem == stem for n in names) > 1:
+        return f"{Path(name).parent.name}/{stem}"
+    return stem
+
+
 def format_table(rep: dict[str, Any]) -> str:
     """The human-readable table of a :func:`measure` report."""
     head = (f"bench quality: {rep['n_clips']} real clips, {rep['recorded_seconds']:.1f} s recorded, "
@@ -248,7 +257,7 @@ def format_table(rep: dict[str, Any]) -> str:
                  f"{'1.00':>7s} {'1.00':>6s}")
     for tag, rows in rep["levels"].items():
         for name, r in rows.items():
-            lines.append(f"{tag:12s} {Path(name).stem[:14]:14s} {_pct(r['closure']):>8s} "
+            lines.append(f"{tag:12s} {_short_name(name, rows)[-14:]:14s} {_pct(r['closure']):>8s} "
                          f"{_pct(r['opening']):>8s} {_pct(r['silence']):>8s} {_pct(r['rounding']):>8s} "
                          f"{_num(r['rounding']['mean_narrowing'], '{:7.3f}'):>7s} "
                          f"{_num(r['jerk']['relative_to_teacher'], '{:7.2f}'):>7s} "

@@ -94,3 +94,10 @@ def test_missing_source_is_one_line_exit_2(tmp_path):
     assert not (tmp_path / "w").exists()  # nothing written before the error
     p = subprocess.run(cmd[:6] + ["nope"], capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == 2 and "unknown nope" in p.stderr
+
+
+def test_models_with_the_same_file_name_get_their_folder_in_the_table():
+    from anytalk_rt.bench.quality import _short_name
+
+    names = ["default", "runs/a/model.onnx", "runs/b/model.onnx", "x/solo.onnx"]
+    assert [_short_name(n, names) for n in names] == ["default", "a/model", "b/model", "solo"]

@@ -24,13 +24,11 @@ RUN_SETTINGS = {"data", "out", "progress", "threads", "batch_workers"}
 REMOVED_OFF = {"gap_weight": 0.0, "gap_asym": 3.0, "vel_weight": 0.0, "jerk_mode": "absolute", "jerk_window": 5,
                "ema_decay": 0.0, "soft_targets": None, "soft_mix": 0.5, "feat2bs_fit_epochs": 0,
                "freeze_feat2bs": False, "focus_rounded": False}
-#: Knobs newer than the low-latency model (its checkpoint does not record them): its recipe
-#: leaves them at their defaults, which are "off", i.e. what the code it was trained with did.
-LOWLATENCY_PREDATES = {"train": {"vowel_open_weight", "vowel_open_target", "close_weight", "close_target",
-                                 "settle_weight", "settle_speed", "phone_weight", "focus_weight",
-                                 "focus_radius_frames", "start_weight", "rest_weight", "recipe"},
-                       "student": {"body_stride", "smooth_weights_sigma", "smooth_weights_half_width",
-                                   "gate_weights"}}
+#: Knobs newer than a shipped model (its checkpoint does not record them): its recipe leaves
+#: them at their defaults, which are "off", i.e. what the code it was trained with did. The
+#: low-latency model was retrained with the current code, so it records every knob.
+PREDATES = {"default": {"train": {"recipe", "prior_warmup_epochs"}, "student": {"logit_bound"}},
+            "lowlatency": {"train": set(), "student": set()}}
 #: StudentConfig fields that come from the data, not from a recipe.
 FROM_DATA = {"mel_mean", "mel_std", "feat_std", "n_shapes", "shape_names", "rig_id"}
 #: A small student and batch so a run takes seconds on one thread (as tests/test_train.py).
@@ -48,7 +46,7 @@ def test_the_shipped_recipes_resolve_to_the_shipped_checkpoints_configs(name):
     ck = torch.load(MODELS / f"{name}.checkpoint.pt", weights_only=False, map_location="cpu")
     recorded, cfg = ck["train_config"], _resolved(name)
     got = cfg.to_dict()
-    predates = LOWLATENCY_PREDATES if name == "lowlatency" else {"train": {"recipe"}, "student": set()}
+    predates = PREDATES[name]
     for key, value in recorded.items():
         if key in RUN_SETTINGS:
             continue
@@ -74,8 +72,12 @@ def test_the_shipped_recipes_resolve_to_the_shipped_checkpoints_configs(name):
     assert {k for k in student if k not in ck["config"]} == predates["student"]
     for key in predates["student"]:
         assert student[key] == plain[key], (name, key)
-    assert cfg.recipe == {"name": name, "version": 1,
-                          "sha256": hashlib.sha256((RECIPES_DIR / f"{name}.json").read_bytes()).hexdigest()}
+    provenance = {"name": name, "version": 1,
+                  "sha256": hashlib.sha256((RECIPES_DIR / f"{name}.json").read_bytes()).hexdigest()}
+    assert cfg.recipe == provenance
+    if "recipe" in recorded:  # trained by `anytalk-rt train --recipe NAME` from this very file
+        assert recorded["recipe"] == provenance
+        assert json.loads((MODELS / f"{name}.json").read_text())["training_recipe"] == provenance
 
 
 def test_recipes_hold_only_what_differs_from_the_defaults():
