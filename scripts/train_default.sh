@@ -6,14 +6,13 @@
 #
 # Usage: scripts/train_default.sh TEACHER_SET [RUNS_DIR [TRAIN_OPTIONS...]]
 #   TEACHER_SET    the 1,600-clip phonetic set: 'anytalk-rt teacher build --source phonetic
-#                  --clips 1600 --seed 0 --out DIR', with --val-speakers per-engine for the
-#                  default model (the low-latency one was trained on the default gender split)
+#                  --clips 1600 --seed 0 --val-speakers per-engine --out DIR' (both models)
 #   RUNS_DIR       where the run directories go (default: runs/)
 #   TRAIN_OPTIONS  passed to 'anytalk-rt train' after the recipe, e.g. --seed 2 --set jerk_weight=22
 # Environment: ONLY=default|lowlatency trains one variant; DRY_RUN=1 prints the commands.
 #
-# The two variants train in parallel, one torch thread each; 22 epochs take 15-20 minutes
-# per run. An interrupted run is resumed (with the config it recorded) when the script is
+# The two variants train in parallel, one torch thread each; 22 epochs took 19-24 minutes
+# per run on 2 cores. An interrupted run is resumed (with the config it recorded) when the script is
 # run again. Then each run is exported into anytalk_rt/models with its metrics and checkpoint.
 set -euo pipefail
 
