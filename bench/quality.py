@@ -60,6 +60,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-clips", type=int, default=None, help="use only the first N clips")
     parser.add_argument("--levels", action="store_true",
                         help="also run with speech at -42, -24 and -6 dBFS")
+    parser.add_argument("--under", default="", metavar="NOISES",
+                        help="also run with each of these bench noises under the speech, e.g. "
+                             "music,babble,fan (bench/noise_sources.py; a noisy room over real voices)")
+    parser.add_argument("--snr", type=float, default=10.0,
+                        help="speech-to-noise ratio of --under, dB over the speech phones (default 10)")
     parser.add_argument("--level-norm", action="store_true",
                         help="also run each model behind the input level normaliser (NAME+norm)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the loudness jaw and pylipsync")
@@ -180,8 +185,30 @@ def _summary(reps: list[dict], rnd: tuple[int, int], gaps: list[tuple[np.ndarray
     return out
 
 
-def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, Any]:
-    """Score every animator at every level on every clip of the set (the JSON report)."""
+def level_condition(level: float | None):
+    """(tag, fn(clip) -> audio): the clip as recorded, or its speech scaled to ``level`` dBFS."""
+    if level is None:
+        return "as recorded", lambda c: c.audio
+    return f"{level:g} dBFS", lambda c: scale_to_level(c.audio, c.phones, c.sample_rate, level)
+
+
+def noise_condition(name: str, snr_db: float, seed: int = 2026, cache: Path | None = None):
+    """(tag, fn(clip) -> audio): the clip with bench noise ``name`` ``snr_db`` under its speech
+    phones' power (each clip its own stretch of one seeded noise)."""
+    from anytalk_rt.bench.noise_cases import mix_at_snr, speech_power
+    from anytalk_rt.bench.noise_sources import make_noise
+
+    def mix(c) -> np.ndarray:
+        seconds = float(np.ceil(len(c.audio) / c.sample_rate)) + 1.0
+        noise = make_noise(name, seconds, seed + sum(map(ord, c.clip_id)) % 1000, cache)
+        return mix_at_snr(c.audio, noise, snr_db, speech_power(c.audio, c.phones, c.sample_rate))
+
+    return f"{name} {snr_db:g} dB", mix
+
+
+def measure(set_dir: Path, animators, levels: list[float | None], conditions=()) -> dict[str, Any]:
+    """Score every animator at every level (and every extra ``(tag, fn(clip) -> audio)``
+    condition) on every clip of the set (the JSON report)."""
     from anytalk_rt.bench.quality_sources import PAD_S
     from anytalk_rt.train_distill.teacher import metrics as M
     from anytalk_rt.train_distill.teacher.store import TeacherSet
@@ -200,14 +227,13 @@ def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, A
         "recorded_seconds": round(sum(c.duration for c in clips) - 2 * PAD_S * len(clips), 2),
         "speakers": sorted(set(speaker.values())),
         "teacher": _summary(t_reps, (0, 0), None), "levels": {}, "by_speaker": {}}
-    for level in levels:
-        tag = "as recorded" if level is None else f"{level:g} dBFS"
+    for tag, audio_of in [level_condition(v) for v in levels] + list(conditions):
         rows: dict[str, Any] = {}
         for name, fn in animators:
             reps, gaps, rp, rn, clip_n, clip_tot = [], [], 0, 0, 0, 0
             per_spk: dict[str, list] = {}
             for c, tr, wt in zip(clips, t_reps, t_rig):
-                x = c.audio if level is None else scale_to_level(c.audio, c.phones, c.sample_rate, level)
+                x = audio_of(c)
                 clip_n += int(np.sum(np.abs(x) >= 1.0))
                 clip_tot += x.size
                 n = c.weights.shape[0]
@@ -219,8 +245,8 @@ def measure(set_dir: Path, animators, levels: list[float | None]) -> dict[str, A
                 rp, rn = rp + p, rn + k
                 gaps.append((M.inner_lip_gap(rl, w_rig) / jg, M.inner_lip_gap(rl, wt[:len(w_rig)]) / jg))
                 per_spk.setdefault(speaker.get(c.clip_id, "?"), []).append(rep)
-            rows[name] = _summary(reps, (rp, rn), gaps, clip_n / max(clip_tot, 1) if level is not None else None)
-            if level is None:
+            rows[name] = _summary(reps, (rp, rn), gaps, clip_n / max(clip_tot, 1) if tag != "as recorded" else None)
+            if tag == "as recorded":
                 report["by_speaker"][name] = {s: _summary(v, (0, 0), None) for s, v in sorted(per_spk.items())}
         report["levels"][tag] = rows
     return report
@@ -280,6 +306,13 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--sources: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(SOURCES)}")
     if args.max_clips is not None and args.max_clips < 1:
         raise AnyTalkError("--max-clips must be >= 1")
+    from anytalk_rt.bench.noise_sources import NOISES, available
+
+    for name in (n.strip() for n in args.under.split(",") if n.strip()):
+        if name not in NOISES:
+            raise AnyTalkError(f"--under: unknown noise {name!r}; choose from {', '.join(NOISES)}")
+        if available(name):
+            raise AnyTalkError(f"--under {name}: {available(name)}")
     work = _work_dir(args.work)
     archives = Path(args.archives) if args.archives else work / "archives"
     clips = gather(sources, archives)
@@ -292,7 +325,9 @@ def run(args: argparse.Namespace) -> int:
 
     animators = _animators(args, TeacherSet(set_dir))
     levels: list[float | None] = [None] + (list(LEVELS_DBFS) if args.levels else [])
-    rep = measure(set_dir, animators, levels)
+    conditions = [noise_condition(n.strip(), args.snr, cache=work / "noises")
+                  for n in args.under.split(",") if n.strip()]
+    rep = measure(set_dir, animators, levels, conditions)
     rep["sources"] = sources
     text = json.dumps(rep, indent=1)
     if args.out:

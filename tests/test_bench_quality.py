@@ -19,11 +19,11 @@ def test_bench_quality_runs_and_reports_every_field(tmp_path):
 
     out = tmp_path / "rep.json"
     argv = ["bench", "quality", "--work", str(tmp_path / "w"), "--sources", "alsa", "--max-clips", "2",
-            "--model", "default", "--no-pylipsync", "--levels", "--out", str(out)]
+            "--model", "default", "--no-pylipsync", "--levels", "--under", "fan", "--out", str(out)]
     assert main(argv) == 0
     rep = json.loads(out.read_text())
     assert rep["n_clips"] == 2 and rep["seconds"] > 4 and rep["speakers"] == ["alsa"]
-    assert set(rep["levels"]) == {"as recorded", "-42 dBFS", "-24 dBFS", "-6 dBFS"}
+    assert set(rep["levels"]) == {"as recorded", "-42 dBFS", "-24 dBFS", "-6 dBFS", "fan 10 dB"}
     for rows in rep["levels"].values():
         assert set(rows) == {"default", "loudness-jaw"}
         for r in rows.values():
@@ -101,3 +101,28 @@ def test_models_with_the_same_file_name_get_their_folder_in_the_table():
 
     names = ["default", "runs/a/model.onnx", "runs/b/model.onnx", "x/solo.onnx"]
     assert [_short_name(n, names) for n in names] == ["default", "a/model", "b/model", "solo"]
+
+
+def test_noise_condition_mixes_at_the_snr_over_the_speech_phones(tmp_path):
+    from types import SimpleNamespace
+
+    from anytalk_rt.bench.quality import noise_condition
+
+    rng = np.random.default_rng(1)
+    x = np.concatenate([np.zeros(8000), 0.2 * rng.standard_normal(16000), np.zeros(8000)]).astype(np.float32)
+    clip = SimpleNamespace(audio=x, phones=[("sil", 0.0, 0.5), ("AA", 0.5, 1.5), ("sil", 1.5, 2.0)],
+                           sample_rate=16000, clip_id="c1")
+    tag, mix = noise_condition("fan", 10.0, cache=tmp_path)
+    y = mix(clip)
+    assert tag == "fan 10 dB" and y.shape == x.shape and np.array_equal(y, mix(clip))  # seeded
+    noise = (y - x)[8000:24000].astype(np.float64)
+    snr = 10 * np.log10(np.mean(x[8000:24000].astype(np.float64) ** 2) / np.mean(noise ** 2))
+    assert snr == pytest.approx(10.0, abs=0.5) and np.any(y[:8000])  # the noise fills the pauses too
+
+
+def test_under_refuses_an_unknown_noise(capsys):
+    from anytalk_rt.cli import main
+
+    assert main(["bench", "quality", "--under", "jackhammer", "--max-clips", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--under: unknown noise 'jackhammer'" in err and "fan" in err
