@@ -18,22 +18,37 @@ def _busy(seconds: float) -> None:
         pass
 
 
-def test_part_timer_splits_a_burst_by_wall_time_and_leaves_the_rest_to_wakeups():
+def test_part_timer_splits_a_burst_by_wall_time_and_leaves_the_rest_to_wakeups(monkeypatch):
+    """On fake clocks (a loaded machine's preemption made the wall/CPU ratio of real busy
+    loops vary): 80 ms of thread CPU over a burst of 20 + 60 ms wall splits 1 : 3."""
+    from anytalk_rt.runtime import live_parts
+
+    wall = iter([0, 20_000_000, 80_000_000])  # begin, mark(CAPTURE), mark(INFERENCE)
+    cpu = iter([5_000_000, 85_000_000])  # begin, end
+    monkeypatch.setattr(live_parts.time, "perf_counter_ns", lambda: next(wall))
+    monkeypatch.setattr(live_parts.time, "thread_time_ns", lambda: next(cpu))
     pt = PartTimer()
     pt.begin()
-    _busy(0.02)
     pt.mark(CAPTURE)
-    _busy(0.06)
     pt.mark(INFERENCE)
     pt.end()
-    cpu = sum(pt.cpu_ns) / 1e9
-    assert cpu == pytest.approx(0.08, rel=0.5)
-    assert pt.cpu_ns[INFERENCE] == pytest.approx(3 * pt.cpu_ns[CAPTURE], rel=0.35)
+    monkeypatch.undo()
+    assert sum(pt.cpu_ns) == 80_000_000
+    assert pt.cpu_ns[CAPTURE] == 20_000_000 and pt.cpu_ns[INFERENCE] == 60_000_000
     assert pt.cpu_ns[POST] == 0 and pt.bursts == 1
-    pct = pt.percent(thread_cpu_s=cpu + 0.01, wall_s=1.0)
+    pct = pt.percent(thread_cpu_s=0.09, wall_s=1.0)
     assert list(pct) == [*PARTS, "wakeups"]
-    assert pct["wakeups"] == pytest.approx(1.0, abs=0.01)  # 10 ms of 1 s outside the burst
-    assert pct["inference"] == pytest.approx(100 * pt.cpu_ns[INFERENCE] / 1e9, abs=1e-3)
+    assert pct["wakeups"] == pytest.approx(1.0, abs=1e-9)  # 10 ms of 1 s outside the burst
+    assert pct["inference"] == pytest.approx(6.0, abs=1e-9)
+
+
+def test_part_timer_on_real_clocks_charges_the_busy_part():
+    pt = PartTimer()
+    pt.begin()
+    _busy(0.03)
+    pt.mark(INFERENCE)
+    pt.end()
+    assert pt.cpu_ns[INFERENCE] == sum(pt.cpu_ns) >= 25_000_000
 
 
 def test_a_timed_pipeline_charges_every_part_and_sends_the_same_frames(lowlatency_model, tmp_path):
