@@ -25,9 +25,9 @@ REMOVED_OFF = {"gap_weight": 0.0, "gap_asym": 3.0, "vel_weight": 0.0, "jerk_mode
                "ema_decay": 0.0, "soft_targets": None, "soft_mix": 0.5, "feat2bs_fit_epochs": 0,
                "freeze_feat2bs": False, "focus_rounded": False}
 #: Knobs newer than a shipped model (its checkpoint does not record them): its recipe leaves
-#: them at their defaults, which are "off", i.e. what the code it was trained with did. The
-#: low-latency model was retrained with the current code, so it records every knob.
-PREDATES = {"default": {"train": {"recipe", "prior_warmup_epochs"}, "student": {"logit_bound"}},
+#: them at their defaults, which are "off", i.e. what the code it was trained with did. Both
+#: models were retrained with the current code (2026-12-24), so they record every knob.
+PREDATES = {"default": {"train": set(), "student": set()},
             "lowlatency": {"train": set(), "student": set()}}
 #: StudentConfig fields that come from the data, not from a recipe.
 FROM_DATA = {"mel_mean", "mel_std", "feat_std", "n_shapes", "shape_names", "rig_id"}
