@@ -11,7 +11,8 @@ error and the FIR then smears the short P/B/M closures open (docs/RETARGET.md,
 "Where closure was lost").
 
 The refit therefore predicts every training frame as the graph does: ``y[t] = sum_j
-coef[t, j] * sigmoid(feat2bs(x[index[t, j]]))``. :func:`graph_windows` gives ``index`` and
+coef[t, j] * out(feat2bs(x[index[t, j]]))`` (``out``: the sigmoid of
+:func:`~anytalk_rt.train_distill.student.model.weights_from_logits`). :func:`graph_windows` gives ``index`` and
 ``coef`` for one audio-pass clip; :func:`frame_windows` gives the identity windows of the
 teacher-feature frames (``y[t] = feat2bs(x[t])``, which the runtime never sees and which
 keep the map itself anchored to the solve). Overview: :mod:`anytalk_rt.export.retarget`.

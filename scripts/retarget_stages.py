@@ -27,6 +27,7 @@ def main() -> None:
     from anytalk_rt.landmarks import RigLandmarks
     from anytalk_rt.solver import solve_features
     from anytalk_rt.train_distill.student.checkpoint import load_checkpoint
+    from anytalk_rt.train_distill.student.model import weights_from_logits
     from anytalk_rt.train_distill.teacher.metrics import merge_reports, phonetic_report
     from anytalk_rt.train_distill.teacher.rig_checks import solve_mask
     from anytalk_rt.train_distill.teacher.store import TeacherSet
@@ -50,7 +51,7 @@ def main() -> None:
 
     def mlp(net, z: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return torch.sigmoid(net.feat2bs(torch.from_numpy(z.astype(np.float32)))).numpy()
+            return weights_from_logits(net.feat2bs(torch.from_numpy(z.astype(np.float32))), net.cfg.logit_bound).numpy()
 
     for cid in ts.ids("val"):
         c = ts.clip(cid)

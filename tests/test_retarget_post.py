@@ -13,6 +13,7 @@ def test_refit_rows_reproduce_the_graphs_output():
 
     from anytalk_rt.export.retarget import load_source_run
     from anytalk_rt.export.retarget_post import combine, gates_weights, graph_windows, post_taps
+    from anytalk_rt.train_distill.student.model import weights_from_logits
 
     src, _ = load_source_run(None)  # the shipped checkpoint: gated weights and a 3-tap FIR
     taps = post_taps(src)
@@ -24,7 +25,7 @@ def test_refit_rows_reproduce_the_graphs_output():
     with torch.no_grad():
         feat, weights, gate_logit = src(torch.from_numpy(pcm)[None], n_frames=n, return_gate=True)
         z = feat[0].reshape(n, -1) / src.feat_std.reshape(-1)
-        per_frame = torch.sigmoid(src.feat2bs(z)).numpy()
+        per_frame = weights_from_logits(src.feat2bs(z), src.cfg.logit_bound).numpy()
     index, coef = graph_windows(n, taps, torch.sigmoid(gate_logit[0]).numpy())
     graph = weights[0].numpy()
     rows = combine(per_frame[index], coef)
