@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from anytalk_rt.errors import AnyTalkError
+from anytalk_rt.export.retarget_config import RetargetConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,8 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the built-in default model's own checkpoint)")
     parser.add_argument("--landmark-vertices", metavar="IDS.json",
                         help="68 iBUG landmark vertex ids of the rig (JSON list)")
-    parser.add_argument("--minutes", type=float, default=4.0, metavar="M",
-                        help="time budget for fitting Feat2BS (default 4; solving/export come on top)")
+    parser.add_argument("--minutes", type=float, default=RetargetConfig.minutes, metavar="M",
+                        help=f"time budget for fitting Feat2BS (default {RetargetConfig.minutes:g}; "
+                             "solving/export come on top)")
     parser.add_argument("--max-clips", type=int, default=None, help="use only the first N clips (quick tests)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -114,7 +116,6 @@ def run(args: argparse.Namespace) -> int:
     if args.minutes < 0:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
     from anytalk_rt.export.retarget import retarget
-    from anytalk_rt.export.retarget_config import RetargetConfig
 
     extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("open_weight", args.open_weight),
                                ("still_weight", args.still_weight)) if v is not None}

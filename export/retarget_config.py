@@ -12,8 +12,9 @@ from anytalk_rt.errors import ModelError
 class RetargetConfig:
     """Options of :func:`retarget`."""
 
-    minutes: float = 4.0
-    """Wall-clock budget for fitting Feat2BS (solving and export come on top)."""
+    minutes: float = 1.5
+    """Wall-clock budget for fitting Feat2BS (solving and export come on top). 1.5 keeps a
+    whole retarget under 3 minutes on 2 cores; 4 minutes fitted no better (docs/RETARGET.md)."""
     max_steps: int = 20000
     """Most optimiser steps of the fit."""
     min_steps: int = 300
