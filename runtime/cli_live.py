@@ -256,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
     show = args.status == "always" or (args.status == "auto" and sys.stderr.isatty())
     status = (lambda st: print("\r" + st.status_line(), end="", file=sys.stderr, flush=True)) if show else None
     old = signal.signal(signal.SIGTERM, _sigterm) if _main_thread() else None
+    # A shell starts background jobs (`anytalk-rt live ... &` in a script) with SIGINT ignored,
+    # and Python then never raises KeyboardInterrupt: Ctrl-C / kill -INT must still stop us.
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler) if _main_thread() else None
     print(f"live: {source.name} ({source.sample_rate} Hz, {source.channels} ch) -> "
           + ", ".join(s.label for s in sinks) + f" at {args.fps:g} fps; Ctrl-C to stop",
           file=sys.stderr, flush=True)
@@ -268,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
     if show:
         print(file=sys.stderr)
     summary = stats.summary()

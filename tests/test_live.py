@@ -472,3 +472,20 @@ def test_live_model_with_own_shape_names(own_names_model, tmp_path, udp_receiver
              "--protocol", "livelink")
     _, errtxt = p.communicate(timeout=60)
     assert p.returncode == 2 and "error:" in errtxt and "Traceback" not in errtxt
+
+
+def test_cli_live_stops_on_sigint_even_when_started_with_sigint_ignored(lowlatency_model, live_wav, udp_receiver):
+    """A shell starts background jobs with SIGINT ignored; `live` must still stop on it."""
+    p = _cli("live", "--input-wav", str(live_wav), "--loop", "--model", str(lowlatency_model),
+             "--osc", f"127.0.0.1:{udp_receiver.port}",
+             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    deadline = time.monotonic() + 30
+    while not udp_receiver.packets and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    try:
+        _, err = p.communicate(timeout=20)
+    finally:
+        p.kill()
+    assert p.returncode == 0 and "frames for" in err, err
