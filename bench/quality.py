@@ -185,10 +185,14 @@ def _summary(reps: list[dict], rnd: tuple[int, int], gaps: list[tuple[np.ndarray
     return out
 
 
+#: Tag of the clips as recorded (the only condition with per-speaker figures).
+AS_RECORDED = "as recorded"
+
+
 def level_condition(level: float | None):
     """(tag, fn(clip) -> audio): the clip as recorded, or its speech scaled to ``level`` dBFS."""
     if level is None:
-        return "as recorded", lambda c: c.audio
+        return AS_RECORDED, lambda c: c.audio
     return f"{level:g} dBFS", lambda c: scale_to_level(c.audio, c.phones, c.sample_rate, level)
 
 
@@ -245,8 +249,8 @@ def measure(set_dir: Path, animators, levels: list[float | None], conditions=())
                 rp, rn = rp + p, rn + k
                 gaps.append((M.inner_lip_gap(rl, w_rig) / jg, M.inner_lip_gap(rl, wt[:len(w_rig)]) / jg))
                 per_spk.setdefault(speaker.get(c.clip_id, "?"), []).append(rep)
-            rows[name] = _summary(reps, (rp, rn), gaps, clip_n / max(clip_tot, 1) if tag != "as recorded" else None)
-            if tag == "as recorded":
+            rows[name] = _summary(reps, (rp, rn), gaps, clip_n / max(clip_tot, 1) if tag != AS_RECORDED else None)
+            if tag == AS_RECORDED:
                 report["by_speaker"][name] = {s: _summary(v, (0, 0), None) for s, v in sorted(per_spk.items())}
         report["levels"][tag] = rows
     return report
@@ -308,7 +312,8 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError("--max-clips must be >= 1")
     from anytalk_rt.bench.noise_sources import NOISES, available
 
-    for name in (n.strip() for n in args.under.split(",") if n.strip()):
+    under = [n.strip() for n in args.under.split(",") if n.strip()]
+    for name in under:
         if name not in NOISES:
             raise AnyTalkError(f"--under: unknown noise {name!r}; choose from {', '.join(NOISES)}")
         if available(name):
@@ -325,8 +330,7 @@ def run(args: argparse.Namespace) -> int:
 
     animators = _animators(args, TeacherSet(set_dir))
     levels: list[float | None] = [None] + (list(LEVELS_DBFS) if args.levels else [])
-    conditions = [noise_condition(n.strip(), args.snr, cache=work / "noises")
-                  for n in args.under.split(",") if n.strip()]
+    conditions = [noise_condition(name, args.snr, cache=work / "noises") for name in under]
     rep = measure(set_dir, animators, levels, conditions)
     rep["sources"] = sources
     text = json.dumps(rep, indent=1)

@@ -12,13 +12,14 @@ Each function returns ``n`` samples of unit RMS at 16 kHz.
 from __future__ import annotations
 
 import numpy as np
+from anytalk_rt.train_distill.student.audio_fx import rms
 from scipy import signal
 
 from anytalk_rt.timebase import SAMPLE_RATE
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
-    r = float(np.sqrt(np.mean(np.square(x, dtype=np.float64)))) if x.size else 0.0
+    r = rms(x)
     return (x / r if r > 0 else x).astype(np.float32)
 
 

@@ -291,8 +291,8 @@ def train(config: TrainConfig, resume: bool = False,
                                      "(--batch-workers 0 makes the batches in this process)") from None
             model.train()
             warm = config.prior_warmup_epochs * steps_per_epoch
-            motion = 1.0 if warm <= 0 else min(1.0, state["step"] / warm)
-            total, lf, lrc, _ = distill_losses(model, batch, config, seal, phone_head, prior_scale=motion)
+            prior = 1.0 if warm <= 0 else min(1.0, state["step"] / warm)
+            total, lf, lrc, _ = distill_losses(model, batch, config, seal, phone_head, prior_scale=prior)
             opt.zero_grad(set_to_none=True)
             total.backward()
             if config.grad_clip > 0:
