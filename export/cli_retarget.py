@@ -51,12 +51,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'wav2csv --map' and exit")
     parser.add_argument("--seal-weight", type=float, default=None, metavar="W",
                         help="weight of the lip-sealing cue on P/B/M frames (default 16; 0 = off)")
+    parser.add_argument("--close-weight", type=float, default=None, metavar="W",
+                        help="weight of the closure hinge at the middle of each P/B/M "
+                             "(default 0.025, the training's; 0 = off)")
     parser.add_argument("--open-weight", type=float, default=None, metavar="W",
                         help="weight of the opening cue where the solved mouth is clearly open "
                              "(default 0.1; 0 = off)")
     parser.add_argument("--still-weight", type=float, default=None, metavar="W",
                         help="weight of the stillness cue where the teacher's mouth rests "
                              "(default 1; 0 = off; needs the audio pass)")
+    parser.add_argument("--augmented-passes", type=int, default=None, metavar="N",
+                        help="extra audio passes through the run's own training augmentation "
+                             "(default 1; 0 = clean audio only)")
     parser.add_argument("--no-audio-pass", action="store_true",
                         help="fit Feat2BS on the teacher's features only (skip running Audio2Feat "
                              "over the set's audio; faster, closures less reliable)")
@@ -117,10 +123,16 @@ def run(args: argparse.Namespace) -> int:
         raise AnyTalkError(f"--minutes must be >= 0, got {args.minutes:g}")
     from anytalk_rt.export.retarget import retarget
 
-    extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("open_weight", args.open_weight),
-                               ("still_weight", args.still_weight)) if v is not None}
-    if any(v < 0 for v in extra.values()):
-        raise AnyTalkError("--seal-weight, --open-weight and --still-weight must be >= 0")
+    extra = {k: v for k, v in (("seal_weight", args.seal_weight), ("close_weight", args.close_weight),
+                               ("open_weight", args.open_weight), ("still_weight", args.still_weight))
+             if v is not None}
+    if any(not v >= 0 for v in extra.values()):  # also refuses nan
+        raise AnyTalkError("--seal-weight, --close-weight, --open-weight and --still-weight must be >= 0")
+
+    if args.augmented_passes is not None:
+        if args.augmented_passes < 0:
+            raise AnyTalkError(f"--augmented-passes must be >= 0, got {args.augmented_passes}")
+        extra["augmented_passes"] = args.augmented_passes
 
     if not args.data:
         args.data = str(default_teacher_set(args.clips, args.workers, progress=not args.no_progress))

@@ -44,8 +44,8 @@ import numpy as np
 
 from anytalk_rt.errors import ModelError, RigError
 from anytalk_rt.export.retarget_config import RetargetConfig
-from anytalk_rt.export.retarget_fit import fit_feat2bs, predict_features
-from anytalk_rt.export.retarget_solve import solve_report, solve_set
+from anytalk_rt.export.retarget_fit import fit_feat2bs, predict_features, run_augmenter
+from anytalk_rt.export.retarget_solve import imitation_targets, run_rig_landmarks, solve_report, solve_set
 from anytalk_rt.landmarks import RigLandmarks
 from anytalk_rt.rig import Rig
 from anytalk_rt.train_distill.teacher.rig_checks import check_rig, ensure_landmarks, solve_mask
@@ -120,7 +120,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ModelError(f"{out}: exists and is not a folder; give a new or existing folder for the model")
-    source, extra = load_source_run(run)
+    source, source_extra = load_source_run(run)
     ts = TeacherSet(data_dir)
     ids = ts.ids()[: cfg.max_clips] if cfg.max_clips else ts.ids()
     if not ids:
@@ -146,7 +146,18 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
     if cfg.audio_pass:
         t0 = time.perf_counter()
-        solved.pred_feats, solved.pred_gates = predict_features(source, ts, solved.ids, progress)
+        run_rl = run_rig_landmarks(source) if cfg.imitate_run else None
+        solved.pred_feats, solved.pred_gates, run_w = predict_features(source, ts, solved.ids, progress)
+        if run_rl is not None:
+            solved.pred_targets = imitation_targets(run_rl, rl, mask, run_w)
+        augment = run_augmenter(source_extra.get("train_config")) if cfg.augmented_passes else None
+        for k in range(cfg.augmented_passes if augment is not None else 0):
+            feats, gates, run_w = predict_features(source, ts, solved.ids, progress, augment, seed=(cfg.seed, k))
+            solved.aug_feats.append(feats)
+            solved.aug_gates.append(gates)
+            if run_rl is not None:
+                solved.aug_targets.append(imitation_targets(run_rl, rl, mask, run_w))
+        report["imitates_run"] = run_rl is not None
         timings["audio_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     feat2bs, fit = fit_feat2bs(source, solved, rl, cfg, progress)
@@ -159,7 +170,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     run_dir = out / "run"
     run_dir.mkdir(exist_ok=True)
     save_checkpoint(run_dir / "checkpoint.pt", model,
-                    {"retargeted_from": str(run), "source_commit": extra.get("commit", "unknown"),
+                    {"retargeted_from": str(run), "source_commit": source_extra.get("commit", "unknown"),
                      "teacher_set": str(data_dir)})
     _write_json(run_dir / "config.json", model.cfg.to_dict())
     summary = {"retarget": {"rig_id": rig.rig_id, "flags": report["flags"],

@@ -39,6 +39,13 @@ class RetargetConfig:
     seal_weight: float = 16.0
     """Weight of the lip-sealing cue: on P/B/M frames, the squared inner-lip gap above the
     "closed" bound (0.05 of the rig's jaw gap), in mouth widths (0 = off)."""
+    close_weight: float = 0.025
+    """Weight of the training's closure hinge (0 = off): at the middle frame +-1 of every
+    P/B/M, ``relu(gap - max(close_target, solved gap))`` in jaw-gap units (L1). 0.025 is
+    the shipped recipes' ratio to the weight error (close_weight 10 / recon_weight 400), so
+    the refit asks for closure as the jointly trained Feat2BS was asked."""
+    close_target: float = 0.06
+    """Gap (jaw-gap units) the closure hinge allows (the training's ``close_target``)."""
     open_weight: float = 0.1
     """Weight of the opening cue: where the solved weights open the lips to at least
     ``open_min`` of the rig's jaw gap, the squared under-opening of the fit in jaw-gap
@@ -62,6 +69,20 @@ class RetargetConfig:
     with the weights solved from the teacher's features), so Feat2BS learns to read the
     student's own, imperfect features, as the jointly trained one did (it keeps bilabial
     closures closed). False: teacher features only (no audio pass)."""
+
+    imitate_run: bool = True
+    """Fit every audio pass twice: once to the teacher's solve (as without it) and once to
+    the run's own output on the same audio (its rig's talk-landmark motion, solved on the
+    new rig), so the new Feat2BS also learns what the run's jointly trained Feat2BS does
+    with Audio2Feat's imperfect features (it keeps closures closed). Needs the run's rig
+    (the built-in head); otherwise only the teacher's targets are used. Measured on
+    held-out and real speech in docs/RETARGET.md."""
+    augmented_passes: int = 1
+    """With the audio pass, this many more passes over every clip's audio through the
+    run's own training augmentation (noise, reverb, EQ, gain, clipping; not the parts that
+    change the targets), each paired with the same solved weights (0 = none): the jointly
+    trained Feat2BS read such features, and a refit on clean audio alone reads held-out
+    voices less well (docs/RETARGET.md). None for a run that recorded no augmentation."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of every field."""

@@ -51,14 +51,14 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
     # Every training row is a window of K frames of X combined as the graph does after
     # Feat2BS (retarget_post): the teacher's features per frame, the audio pass's through
     # the gate and the weight FIR, as the run's own Feat2BS was trained.
-    X, I, C, Y, S, RI, RC = _training_rows(solved, train, taps, gates_weights(source), cfg)
+    X, I, C, Y, S, M, RI, RC = _training_rows(solved, train, taps, gates_weights(source), cfg)
     X = X / std
     if len(I) > cfg.max_frames:
         keep = np.sort(rng.choice(len(I), cfg.max_frames, replace=False))
-        I, C, Y, S = I[keep], C[keep], Y[keep], S[keep]
+        I, C, Y, S, M = I[keep], C[keep], Y[keep], S[keep], M[keep]
     Xt = torch.from_numpy(X.astype(np.float32))
     It, Ct, Yt = torch.from_numpy(I), torch.from_numpy(C), torch.from_numpy(Y.astype(np.float32))
-    St = torch.from_numpy(S.astype(np.float32))
+    St, Mt = torch.from_numpy(S.astype(np.float32)), torch.from_numpy(M.astype(np.float32))
     Ri, Rc = torch.from_numpy(RI), torch.from_numpy(RC)  # (P, 2, K) rest pairs (t, t+1)
     opening = opening_per_shape(rl)
     gap0 = float(rl.inner_lip_gap(np.zeros((1, len(opening))))[0])
@@ -88,13 +88,19 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         """Graph output (..., N) of windows ``rows_i`` / ``rows_c`` (..., K)."""
         return combine(weights_from_logits(net(Xt[rows_i]), bound), rows_c)
 
-    def loss_fn(ib, cb, yb, sb, pair):
+    def loss_fn(ib, cb, yb, sb, mb, pair):
         pred = out(ib, cb)
         lw = torch.mean((pred - yb) ** 2)
         ll = torch.mean(((pred - yb) @ B) ** 2)
         gap_p = gap0 + pred @ Ot
         seal = torch.mean(sb * torch.relu(gap_p - 0.05 * jaw) ** 2)
         total = lw + cfg.landmark_weight * ll + cfg.seal_weight * seal
+        if cfg.close_weight > 0:
+            # The training's closure hinge (L1, jaw-gap units): the squared sealing cue's
+            # gradient fades on the near misses the closure check fails.
+            allow = torch.clamp((gap0 + yb @ Ot) / jaw, min=cfg.close_target)
+            wide = torch.relu(gap_p / jaw - allow)
+            total = total + cfg.close_weight * (wide * mb).sum() / mb.sum().clamp_min(1.0)
         if cfg.open_weight > 0:
             gap_t = gap0 + yb @ Ot
             m = (gap_t >= cfg.open_min * jaw).to(gap_t.dtype)
@@ -118,7 +124,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
         idx = torch.from_numpy(rng.integers(0, len(It), cfg.batch))
         pair = (torch.from_numpy(rng.integers(0, len(Ri), max(cfg.batch // 4, 1)))
                 if cfg.still_weight > 0 and len(Ri) else None)
-        loss, lw, ll = loss_fn(It[idx], Ct[idx], Yt[idx], St[idx], pair)
+        loss, lw, ll = loss_fn(It[idx], Ct[idx], Yt[idx], St[idx], Mt[idx], pair)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -137,6 +143,7 @@ def fit_feat2bs(source, solved: SolvedSet, rl: RigLandmarks, cfg: RetargetConfig
                              round(time.perf_counter() - t0, 2), "final_loss": last[0],
                              "final_weight_mse": last[1], "final_landmark_mse": last[2]}
     stats["audio_pass"] = bool(solved.pred_feats)
+    stats["augmented_passes"] = len(solved.aug_feats)
     with torch.no_grad():  # what the two cues act on, measured on the training frames
         if len(Ri):
             stats["rest_pairs"] = int(len(Ri))
@@ -170,21 +177,28 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
                    cfg: RetargetConfig) -> tuple[np.ndarray, ...]:
     """The fit's frames and windows (:mod:`~anytalk_rt.export.retarget_post`).
 
-    Returns ``X`` (M, 28) every frame's features (teacher's, then the audio pass's),
+    Returns ``X`` (M, 28) every frame's features (teacher's, then the audio pass's, then
+    each augmented pass's; each audio pass twice where it also has imitation targets),
     ``index``/``coef`` (R, K) one window into ``X`` per training row, the rows' solved
-    weights ``Y`` (R, N), P/B/M mask ``S`` (R,), and the rest pairs' windows
-    ``(P, 2, K)`` (audio-pass rows t and t+1 where the teacher rests).
+    weights ``Y`` (R, N), P/B/M mask ``S`` (R,), the closure hinge's mask ``M`` (R,) (the
+    middle frames of each P/B/M, :func:`_closure_middles`), and the rest pairs' windows
+    ``(P, 2, K)`` (audio-pass rows t and t+1 where the teacher rests, every audio pass).
     """
     k = len(taps)
-    X, I, C, Y, S, RI, RC = [], [], [], [], [], [], []
+    X, I, C, Y, S, M, RI, RC = [], [], [], [], [], [], [], []
     base = 0
-    sources = [(solved.feats, False)] + ([(solved.pred_feats, True)] if solved.pred_feats else [])
-    for feats, audio in sources:
+    sources = [(solved.feats, None, solved.weights)]
+    passes = ([(solved.pred_feats, solved.pred_gates, solved.pred_targets)] if solved.pred_feats else [])
+    passes += list(zip(solved.aug_feats, solved.aug_gates, solved.aug_targets or [[]] * len(solved.aug_feats)))
+    for feats, gates, imitation in passes:  # each audio pass: teacher's targets, then the run's
+        sources += [(feats, gates, solved.weights)] + ([(feats, gates, imitation)] if imitation else [])
+    for feats, gates, targets in sources:
+        audio = gates is not None
         for i in clips:
             f = feats[i].reshape(len(feats[i]), -1)
             n = len(f)
             if audio:
-                gate = solved.pred_gates[i] if (gated and solved.pred_gates) else None
+                gate = gates[i] if (gated and gates) else None
                 wi, wc = graph_windows(n, taps, gate)
                 t = _rest_starts(solved, i, cfg)
                 RI.append(np.stack([wi[t], wi[t + 1]], 1) + base)
@@ -194,13 +208,14 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
             X.append(f)
             I.append(wi + base)
             C.append(wc)
-            Y.append(solved.weights[i])
+            Y.append(targets[i])
             S.append(_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps))
+            M.append(_closure_middles(solved.phones[i], len(solved.weights[i]), solved.fps))
             base += n
     RI = np.concatenate(RI) if RI else np.zeros((0, 2, k), np.int64)
     RC = np.concatenate(RC).astype(np.float32) if RC else np.zeros((0, 2, k), np.float32)
     return (np.concatenate(X), np.concatenate(I), np.concatenate(C).astype(np.float32),
-            np.concatenate(Y), np.concatenate(S), RI, RC)
+            np.concatenate(Y), np.concatenate(S), np.concatenate(M), RI, RC)
 
 
 def _rest_starts(solved: SolvedSet, i: int, cfg: RetargetConfig) -> np.ndarray:
@@ -243,26 +258,61 @@ def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
     return out
 
 
-def predict_features(source, ts, ids: Sequence[str], progress: bool = True
-                     ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _closure_middles(phones, n: int, fps: float) -> np.ndarray:
+    """(n,) 1.0 on the middle frame +-1 of every P/B/M run, as the training's closure hinge
+    (:func:`~anytalk_rt.train_distill.student.loss_masks.run_middles` of the bilabial frames)."""
+    from anytalk_rt.train_distill.student.loss_masks import run_middles
+    from anytalk_rt.train_distill.student.dataset import bilabial_mask
+
+    bil = bilabial_mask(phones, n, fps)[None]
+    return run_middles(bil.astype(np.int8), bil)[0]
+
+
+def predict_features(source, ts, ids: Sequence[str], progress: bool = True, augment=None,
+                     seed: Sequence[int] = (0,)) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """The run's Audio2Feat features (F,14,2) of each clip's audio, F = the teacher's frames,
-    and its speech gate (F,) in [0, 1] (ones without a gate)."""
+    its speech gate (F,) in [0, 1] (ones without a gate) and the run's own output weights
+    (F, N of the run's rig).
+
+    ``augment`` (an :class:`~anytalk_rt.train_distill.student.augment.Augmenter` whose
+    augmentation leaves the targets as they are, see :func:`run_augmenter`) degrades each
+    clip's audio first, seeded by ``seed`` (a sequence of ints) and the clip's position."""
     import torch
     from tqdm import tqdm
 
-    feats, gates = [], []
+    feats, gates, weights = [], [], []
+    desc = "audio (augmented)" if augment is not None else "audio"
     with torch.no_grad():
-        for cid in tqdm(list(ids), desc="audio", unit="clip", disable=not progress, leave=False):
+        for k, cid in enumerate(tqdm(list(ids), desc=desc, unit="clip", disable=not progress, leave=False)):
             clip = ts.clip(cid)
             if clip.sample_rate != source.cfg.sample_rate:
                 raise ModelError(f"{ts.dir}: clip {cid} is {clip.sample_rate} Hz but the student takes "
                                  f"{source.cfg.sample_rate} Hz")
-            pcm = torch.from_numpy(np.ascontiguousarray(clip.audio, np.float32))[None]
-            feat, _, gate_logit = source(pcm, n_frames=len(clip.feat), return_gate=True)
+            audio = np.ascontiguousarray(clip.audio, np.float32)
+            if augment is not None:
+                rng = np.random.default_rng([*seed, k])
+                audio = augment(audio, clip.feat, clip.weights, rng)[0]
+            pcm = torch.from_numpy(audio)[None]
+            feat, w, gate_logit = source(pcm, n_frames=len(clip.feat), return_gate=True)
             feats.append(feat[0].numpy().astype(np.float32))
+            weights.append(w[0].numpy().astype(np.float32))
             gates.append(torch.sigmoid(gate_logit[0]).numpy().astype(np.float32) if gate_logit is not None
                          else np.ones(len(clip.feat), np.float32))
-    return feats, gates
+    return feats, gates, weights
+
+
+def run_augmenter(train_config: dict[str, Any] | None):
+    """The run's own training augmentation (its ``train_config["augment"]``) without the
+    parts that change the targets (non-speech crops, events) or the crop (speed), as an
+    :class:`~anytalk_rt.train_distill.student.augment.Augmenter`; None when the run
+    recorded no augmentation."""
+    from anytalk_rt.train_distill.student.augment import AugmentConfig, Augmenter
+
+    if not train_config or "augment" not in train_config:
+        return None
+    aug = dict(train_config["augment"] or {})
+    aug.update(p_nonspeech=0.0, p_events=0.0, p_speed=0.0, p_vtlp=0.0)
+    return Augmenter(AugmentConfig.from_dict(aug))
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float | None:

@@ -45,6 +45,17 @@ class SolvedSet:
     """Audio2Feat's features of each clip's audio (empty without the audio pass)."""
     pred_gates: list[np.ndarray] = field(default_factory=list)
     """Audio2Feat's speech gate (F,) of each clip's audio (empty without the audio pass)."""
+    aug_feats: list[list[np.ndarray]] = field(default_factory=list)
+    """Per augmented pass, Audio2Feat's features of each clip's audio through the run's own
+    augmentation (empty without augmented passes)."""
+    aug_gates: list[list[np.ndarray]] = field(default_factory=list)
+    """Per augmented pass, the speech gate of each clip (empty without them)."""
+    pred_targets: list[np.ndarray] = field(default_factory=list)
+    """Imitation targets of the audio pass (:attr:`RetargetConfig.imitate_run`): the run's
+    own output on each clip's audio, as talk-landmark motion of the run's rig, solved on
+    this rig (empty without imitation)."""
+    aug_targets: list[list[np.ndarray]] = field(default_factory=list)
+    """The same per augmented pass (empty without imitation)."""
 
 
 
@@ -104,6 +115,28 @@ def solve_set(rl: RigLandmarks, ts, mask: np.ndarray, ids: Sequence[str], progre
         out.phones.append(phones)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def run_rig_landmarks(source) -> RigLandmarks | None:
+    """The landmark model of the rig the run was trained on, when this installation has it
+    (the built-in head, with the run's shapes in its order); else None."""
+    from anytalk_rt.builtin import builtin_rig
+
+    rig = builtin_rig()
+    if source.cfg.rig_id != rig.rig_id or list(source.cfg.shape_names) != list(rig.names):
+        return None
+    return RigLandmarks(rig)
+
+
+def imitation_targets(run_rl: RigLandmarks, rl: RigLandmarks, mask: np.ndarray,
+                      run_weights: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """The run's output weights per clip (on its rig ``run_rl``) as talk-landmark motion,
+    solved on the new rig ``rl`` (speech shapes ``mask``) like the teacher's features."""
+    from anytalk_rt.solver import solve_features
+
+    cfg = solver_config(rl)
+    return [solve_features(rl, run_rl.features(np.asarray(w, np.float64)), cfg, mask=mask)
+            .raw_weights.astype(np.float32) for w in run_weights]
 
 
 def solve_report(rig: Rig, rl: RigLandmarks, solved: SolvedSet, mask: np.ndarray) -> dict[str, Any]:

@@ -100,9 +100,9 @@ def retargeted_pair(tmp_path_factory, random_run, tiny_teacher_set, builtin_rig,
     root = tmp_path_factory.mktemp("retarget")
     # minutes=0: exactly min_steps steps, so the fit does not depend on the machine's speed.
     # random_run's Audio2Feat carries no speech, so fit on the teacher's features only, and
-    # without the sealing and opening cues (they correct a trained Audio2Feat's errors).
+    # without the sealing, closure and opening cues (they correct a trained Audio2Feat's errors).
     cfg = RetargetConfig(minutes=0.0, min_steps=1500, max_steps=1500, audio_pass=False, seal_weight=0.0,
-                         open_weight=0.0)
+                         close_weight=0.0, open_weight=0.0)
     ref = retarget(builtin_rig, tiny_teacher_set, root / "ref", random_run, cfg, progress=False)
     tgt = retarget(second_rig, tiny_teacher_set, root / "second", random_run, cfg, progress=False)
     return ref.out_dir, tgt.out_dir, ref.report, tgt.report

@@ -236,10 +236,11 @@ def test_audio_pass_fits_on_predicted_features_too(second_rig, tiny_teacher_set,
     from anytalk_rt.export.retarget import retarget
     from anytalk_rt.export.retarget_config import RetargetConfig
 
-    cfg = RetargetConfig(minutes=0.0, min_steps=100, max_steps=100, max_clips=6)
+    cfg = RetargetConfig(minutes=0.0, min_steps=100, max_steps=100, max_clips=6, imitate_run=False)
     res = retarget(second_rig, tiny_teacher_set, tmp_path / "m", random_run, cfg, progress=False)
     fit = res.report["fit"]
     assert fit["audio_pass"] and "audio_s" in res.report["timings"]
+    assert fit["augmented_passes"] == 0  # the run recorded no training augmentation
     # both feature sources (teacher's and Audio2Feat's) feed the fit
     from anytalk_rt.train_distill.teacher.store import TeacherSet
 
@@ -303,3 +304,86 @@ def test_fit_cues_enter_the_loss(second_rig, tiny_teacher_set, random_run, tmp_p
     assert with_still["rest_motion"] < 0.7 * base["rest_motion"], (with_still, base)
     assert with_open["under_opening_rel"] < 0.9 * base["under_opening_rel"], (with_open, base)
 
+
+
+def test_augmented_passes_read_the_runs_own_augmentation(second_rig, tiny_teacher_set, tmp_path):
+    """A run that trained with augmentation is refitted on its clips' audio through that
+    augmentation too (targets unchanged), one more set of rows per pass."""
+    from anytalk_rt.export.retarget import load_source_run, retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
+    from anytalk_rt.export.retarget_fit import predict_features, run_augmenter
+    from anytalk_rt.train_distill.student.checkpoint import save_checkpoint
+    from anytalk_rt.train_distill.teacher.store import TeacherSet
+    from fixtures_model import make_random_student
+
+    run = tmp_path / "run"
+    aug = {"p_noise": 1.0, "snr_range_db": [0.0, 5.0], "p_events": 1.0, "p_nonspeech": 1.0}
+    save_checkpoint(run / "checkpoint.pt", make_random_student(0), {"train_config": {"augment": aug}})
+    source, extra = load_source_run(run)
+    augmenter = run_augmenter(extra["train_config"])
+    c = augmenter.cfg  # what would change the targets or the crop is off
+    assert (c.p_noise, c.p_nonspeech, c.p_events, c.p_speed, c.p_vtlp) == (1.0, 0.0, 0.0, 0.0, 0.0)
+    assert run_augmenter({}) is None and run_augmenter(None) is None
+
+    ts = TeacherSet(tiny_teacher_set)
+    ids = ts.ids()[:2]
+    clean, _, _ = predict_features(source, ts, ids, progress=False)
+    noisy, _, _ = predict_features(source, ts, ids, progress=False, augment=augmenter, seed=(0, 0))
+    again, _, _ = predict_features(source, ts, ids, progress=False, augment=augmenter, seed=(0, 0))
+    other, _, _ = predict_features(source, ts, ids, progress=False, augment=augmenter, seed=(0, 1))
+    assert [f.shape for f in noisy] == [f.shape for f in clean]
+    assert np.abs(noisy[0] - clean[0]).max() > 1e-3  # 0-5 dB SNR noise reaches the features
+    np.testing.assert_array_equal(noisy[0], again[0])  # seeded
+    assert np.abs(other[0] - noisy[0]).max() > 1e-4  # each pass its own draw
+
+    def fit(passes: int) -> dict:
+        cfg = RetargetConfig(minutes=0.0, min_steps=20, max_steps=20, max_clips=6, augmented_passes=passes,
+                             imitate_run=False)
+        return retarget(second_rig, tiny_teacher_set, tmp_path / f"m{passes}", run, cfg,
+                        progress=False).report["fit"]
+
+    none, two = fit(0), fit(2)
+    train_frames = sum(ts.entry(c)["n_frames"] for c in ts.ids()[:6] if ts.entry(c)["split"] != "val")
+    assert (none["augmented_passes"], none["train_frames"]) == (0, 2 * train_frames)
+    assert (two["augmented_passes"], two["train_frames"]) == (2, 4 * train_frames)
+    assert two["rest_pairs"] == 3 * none["rest_pairs"]
+
+
+def test_imitation_targets_carry_the_runs_own_mouth_onto_the_rig(second_rig, tiny_teacher_set, random_run,
+                                                                 tmp_path):
+    """With ``imitate_run`` each audio pass is fitted to the teacher's solve and, a second
+    time, to the run's own output moved onto the new rig through the landmarks."""
+    from anytalk_rt.builtin import builtin_rig
+    from anytalk_rt.export.retarget import load_source_run, retarget
+    from anytalk_rt.export.retarget_config import RetargetConfig
+    from anytalk_rt.export.retarget_solve import imitation_targets, run_rig_landmarks
+    from anytalk_rt.landmarks import RigLandmarks
+    from anytalk_rt.train_distill.teacher.rig_checks import solve_mask
+
+    source, _ = load_source_run(random_run)
+    run_rl = run_rig_landmarks(source)
+    assert run_rl is not None  # the random run is a built-in-head model
+    rng = np.random.default_rng(0)
+    w = np.zeros((40, run_rl.rig.n_shapes), np.float32)
+    jaw = run_rl.rig.index("jawOpen")
+    w[:, jaw] = 0.5 + 0.4 * np.sin(np.linspace(0, 6, 40))  # a talking jaw
+    w[:, run_rl.rig.index("mouthSmileLeft")] = rng.uniform(0, 0.3, 40)
+    rl = RigLandmarks(second_rig)
+    y = imitation_targets(run_rl, rl, solve_mask(second_rig), [w])[0]
+    assert y.shape == (40, second_rig.n_shapes)
+    # the new rig's lips move as the run's did (lip gap in each rig's own mouth widths)
+    gap_run = run_rl.inner_lip_gap(w) / run_rl.width_px
+    gap_new = rl.inner_lip_gap(y) / rl.width_px
+    assert np.corrcoef(gap_run, gap_new)[0, 1] > 0.95
+    # on the run's own rig the imitation is (nearly) the run's own output
+    own = imitation_targets(run_rl, run_rl, solve_mask(builtin_rig()), [w])[0]
+    assert np.abs(own[:, jaw] - w[:, jaw]).max() < 0.1
+
+    def fit(imitate: bool) -> dict:
+        cfg = RetargetConfig(minutes=0.0, min_steps=20, max_steps=20, max_clips=6, imitate_run=imitate)
+        return retarget(second_rig, tiny_teacher_set, tmp_path / f"m{imitate}", random_run, cfg,
+                        progress=False).report
+
+    off, on = fit(False), fit(True)
+    assert not off["imitates_run"] and on["imitates_run"]
+    assert on["fit"]["train_frames"] == 3 * off["fit"]["train_frames"] // 2  # teacher + audio x2
