@@ -40,8 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     model = parser.add_argument_group("model")
     model.add_argument("--model", metavar="PATH", default=None,
-                       help="student ONNX model or model folder, e.g. a retargeted one with its "
-                            "rig's own shape names (default: the built-in model)")
+                       help="student ONNX model, a model folder (e.g. a retargeted one with its "
+                            "rig's own shape names) or a built-in name, default / lowlatency "
+                            "(default: the built-in default model)")
     model.add_argument("--lookahead", choices=("default", "low"), default=None,
                        help="built-in variant: 'default' or 'low' (the low-latency model: shorter "
                             "lookahead, a little less accurate)")
@@ -150,15 +151,15 @@ def _target_pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
 
 
 def _model_path(args: argparse.Namespace):
-    from pathlib import Path
+    """The ONNX model: ``--model`` (a file, a folder holding one, or a built-in name, as in
+    ``wav2csv``) or the built-in variant picked by ``--lookahead``."""
+    from anytalk_rt.runtime.models import builtin_model_path, resolve_model
 
     if args.model is not None:
         if args.lookahead is not None:
             raise AnyTalkError("--lookahead picks a built-in model; leave it out when giving --model")
-        return Path(args.model)
-    from anytalk_rt.runtime.models import builtin_model_path
-
-    return Path(builtin_model_path("lowlatency" if args.lookahead == "low" else "default"))
+        return resolve_model(args.model)
+    return builtin_model_path("lowlatency" if args.lookahead == "low" else "default")
 
 
 def _source(args: argparse.Namespace):

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, metavar="OUT",
                         help="output file (one input) or folder (several inputs / a folder)")
     parser.add_argument("--model", metavar="PATH", default=None,
-                        help="student ONNX model (default: the built-in model)")
+                        help="student ONNX model, a model folder or a built-in name, default / "
+                             "lowlatency (default: the built-in default model)")
     parser.add_argument("--lookahead", choices=("default", "low"), default=None,
                         help="built-in model variant: 'default' (<= 100 ms lookahead) or "
                              "'low' latency (20 ms lookahead); not with --model")

@@ -34,3 +34,19 @@ def test_empty_osc_target_is_an_error_not_the_default(target, capsys, tmp_path):
 def test_an_empty_target_among_good_ones_is_refused_too(capsys):
     _fails_in_one_line(["--osc", "127.0.0.1:9000", "--protocol", "osc", "--osc", "",
                         "--protocol", "vmc"], capsys, "--osc '': empty target")
+
+
+def test_model_takes_a_built_in_name_a_folder_or_a_file_as_wav2csv_does(tmp_path, capsys):
+    import argparse
+
+    from anytalk_rt.runtime.cli_live import _model_path
+    from anytalk_rt.runtime.models import builtin_model_path
+
+    def path(model, lookahead=None):
+        return _model_path(argparse.Namespace(model=model, lookahead=lookahead))
+
+    low = builtin_model_path("lowlatency")
+    assert path("lowlatency") == low == path(None, "low")
+    assert path(str(low.parent)) == builtin_model_path("default")  # a folder holding default.onnx
+    assert path(str(low)) == low
+    _fails_in_one_line(["--model", str(tmp_path / "nope.onnx")], capsys, "model file not found")
