@@ -193,9 +193,10 @@ def test_cli_write_map(tmp_path, second_rig):
     assert set(mapping) == {"A", "I", "U", "E", "O", "Blink"}
     r = _cli("retarget", "--rig", vrm)
     assert r.returncode == 2 and "--out MODEL_DIR" in r.stderr
-    r = _cli("retarget", "--rig", vrm, "--out", tmp_path / "m", "--still-weight", "-1")
-    assert r.returncode == 2 and "--still-weight" in r.stderr and r.stderr.count("\n") == 1
-    assert not (tmp_path / "m").exists()
+    for bad in (["--still-weight", "-1"], ["--close-weight", "nan"], ["--augmented-passes", "-1"]):
+        r = _cli("retarget", "--rig", vrm, "--out", tmp_path / "m", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and r.stderr.count("\n") == 1, r.stderr
+        assert not (tmp_path / "m").exists()
 
 
 def test_missing_landmarks_use_auto_assignment_or_say_how(second_rig):
