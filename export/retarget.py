@@ -17,9 +17,11 @@ Audio2Feat predicts character-agnostic talk-landmark features (see
    is *flagged* in the report and on the console, never silently mis-fit.
 4. **Fit.** A new Feat2BS (same MLP layout as the run's) is fitted on features -> solved
    weights: the teacher's features, plus (``audio_pass``, default) the features the run's
-   Audio2Feat predicts from the same clips' audio, paired with the same solved weights.
-   Weight loss plus a landmark loss through the rig's linear landmark model, under a time
-   budget, with a progress bar.
+   Audio2Feat predicts from the same clips' audio, clean and through the run's own
+   training augmentation (``augmented_passes``), each paired with the same solved weights
+   and (``imitate_run``) once more with the run's own output moved onto the rig. Weight
+   loss plus a landmark loss through the rig's linear landmark model and the cues of
+   :class:`RetargetConfig`, under a time budget, with a progress bar.
 5. **Export.** The run's Audio2Feat (frozen, unchanged) plus the new Feat2BS is saved as
    a run (``MODEL_DIR/run/checkpoint.pt``) and exported with
    :func:`anytalk_rt.export.onnx_export.export_run` to ``MODEL_DIR/model.onnx`` +
@@ -144,6 +146,7 @@ def retarget(rig: Rig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     if report["unused_shapes"]:
         say(f"shapes never used: {', '.join(report['unused_shapes'])}")
 
+    report["imitates_run"] = False
     if cfg.audio_pass:
         t0 = time.perf_counter()
         run_rl = run_rig_landmarks(source) if cfg.imitate_run else None

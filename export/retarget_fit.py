@@ -1,10 +1,12 @@
 """Retarget step 4: fit a new Feat2BS on features -> weights solved on the new rig.
 
 The teacher's features, plus (``audio_pass``) the features the run's Audio2Feat predicts
-from the same clips' audio, are paired with the solved weights; the loss is weight MSE plus
-a landmark loss through the rig's linear landmark model and the sealing, opening and
-stillness cues of :class:`~anytalk_rt.export.retarget_config.RetargetConfig`, under a time
-budget. Overview: :mod:`anytalk_rt.export.retarget`.
+from the same clips' audio (clean and through the run's augmentation), are paired with the
+solved weights and, where the run imitates itself, with the run's own output solved on the
+rig; the loss is weight MSE plus a landmark loss through the rig's linear landmark model and
+the sealing, closure, opening and stillness cues of
+:class:`~anytalk_rt.export.retarget_config.RetargetConfig`, under a time budget. Overview:
+:mod:`anytalk_rt.export.retarget`.
 """
 from __future__ import annotations
 
