@@ -112,6 +112,7 @@ def _output_names(files: list[Path], ext: str) -> list[str]:
 def plan_outputs(files: list[tuple[Path, Path]], output: str, ext: str, folder_given: bool) -> list[Path]:
     """Output path for each (input file, output subfolder) (creates the output folder in batch mode)."""
     from anytalk_rt.errors import AnyTalkError
+    from anytalk_rt.runtime.writers import FORMATS
 
     out = Path(output)
     if _single_output(files, output, folder_given):
@@ -119,9 +120,13 @@ def plan_outputs(files: list[tuple[Path, Path]], output: str, ext: str, folder_g
         if not parent.is_dir():
             raise AnyTalkError(f"{out}: output folder '{parent}' does not exist; create it first")
         return [out]
+    why = "a folder input" if folder_given else "several inputs" if len(files) > 1 else "an OUT ending in /"
     if out.exists() and not out.is_dir():
-        why = "a folder input" if folder_given else "several inputs" if len(files) > 1 else "an OUT ending in /"
         raise AnyTalkError(f"{out}: is a file, but {why} needs an output folder; give a folder name")
+    if not out.exists() and out.suffix.lower() in set(FORMATS.values()):
+        # A new folder named like an output file ('take.csv') is almost always a slip.
+        raise AnyTalkError(f"{out}: {why} needs an output folder, and this is named like a "
+                           f"{out.suffix} file; give a folder name (e.g. {out.with_suffix('')}/)")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -212,3 +212,18 @@ def test_bench_files_reports_memory_growth():
     doc = json.loads(r.stdout)
     assert doc["target_met"] and abs(doc["growth_mb"]) < 50 and doc["long"]["minutes"] == 0.5
     assert doc["short"]["peak_rss_mb"] > 10
+
+
+def test_batch_output_named_like_a_file_is_refused(tmp_path):
+    """``wav2csv FOLDER -o take.csv`` would make a folder called take.csv: refused in one line."""
+    src = tmp_path / "in"
+    src.mkdir()
+    _tone(src / "a.wav", 0.5)
+    for name in ("take.csv", "take.JSON"):
+        r = _cli(src, "-o", tmp_path / name, "--model", MODEL, "--no-progress")
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "needs an output folder" in lines[0], r.stderr
+        assert not (tmp_path / name).exists()
+    r = _cli(src, "-o", tmp_path / "takes", "--model", MODEL, "--no-progress", "-q")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "takes" / "a.csv").is_file()
