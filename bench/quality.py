@@ -318,6 +318,10 @@ def run(args: argparse.Namespace) -> int:
             raise AnyTalkError(f"--under: unknown noise {name!r}; choose from {', '.join(NOISES)}")
         if available(name):
             raise AnyTalkError(f"--under {name}: {available(name)}")
+    from anytalk_rt.train_distill.student.evaluate import open_engine
+
+    for m in args.model or []:  # a missing or broken --model fails before minutes of alignment
+        open_engine(m)
     work = _work_dir(args.work)
     archives = Path(args.archives) if args.archives else work / "archives"
     clips = gather(sources, archives)

@@ -134,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
             raise AnyTalkError(f"--augmented-passes must be >= 0, got {args.augmented_passes}")
         extra["augmented_passes"] = args.augmented_passes
 
+    if args.run is not None:  # before a teacher set is built for it (minutes on a first run)
+        from anytalk_rt.export.retarget import load_source_run
+
+        load_source_run(args.run)
     if not args.data:
         args.data = str(default_teacher_set(args.clips, args.workers, progress=not args.no_progress))
 

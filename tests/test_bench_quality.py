@@ -126,3 +126,15 @@ def test_under_refuses_an_unknown_noise(capsys):
     assert main(["bench", "quality", "--under", "jackhammer", "--max-clips", "1"]) == 2
     err = capsys.readouterr().err
     assert "--under: unknown noise 'jackhammer'" in err and "fan" in err
+
+
+def test_a_missing_or_broken_model_fails_before_the_corpus_is_aligned(tmp_path, capsys):
+    from anytalk_rt.cli import main
+
+    (tmp_path / "broken.onnx").write_bytes(b"not a model")
+    for model, words in ((tmp_path / "nope.onnx", "model file not found"),
+                         (tmp_path / "broken.onnx", "not a readable ONNX model")):
+        assert main(["bench", "quality", "--model", str(model), "--work", str(tmp_path / "w")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+        assert not (tmp_path / "w").exists()  # no alignment started

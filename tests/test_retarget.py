@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -267,6 +268,15 @@ def test_retarget_without_data_builds_then_reuses_a_cached_teacher_set(tmp_path,
     assert {p.name: p.stat().st_mtime_ns for p in first.rglob("*.npz")} == stamp  # nothing rebuilt
     with pytest.raises(AnyTalkError, match="--clips"):
         default_teacher_set(3, 1, progress=False)
+
+
+def test_a_missing_run_fails_before_a_teacher_set_is_built(tmp_path):
+    env = dict(os.environ, ANYTALK_CACHE=str(tmp_path / "cache"))
+    r = subprocess.run([sys.executable, "-m", "anytalk_rt", "retarget", "--rig", "builtin", "--out",
+                        str(tmp_path / "m"), "--run", str(tmp_path / "nope")],
+                       capture_output=True, text=True, timeout=120, env=env, check=False)
+    assert r.returncode == 2 and "checkpoint not found" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "cache" / "sets").exists() and not (tmp_path / "m").exists()  # no set built
 
 
 def test_rest_pairs_are_consecutive_frames_away_from_motion():
