@@ -6,6 +6,7 @@ from typing import Any
 
 from anytalk_rt.config import check_config_keys, config_to_dict
 from anytalk_rt.errors import ModelError
+from anytalk_rt.train_distill.student.train_config import TrainConfig
 
 
 @dataclass
@@ -44,7 +45,7 @@ class RetargetConfig:
     P/B/M, ``relu(gap - max(close_target, solved gap))`` in jaw-gap units (L1). 0.025 is
     the shipped recipes' ratio to the weight error (close_weight 10 / recon_weight 400), so
     the refit asks for closure as the jointly trained Feat2BS was asked."""
-    close_target: float = 0.06
+    close_target: float = TrainConfig.close_target
     """Gap (jaw-gap units) the closure hinge allows (the training's ``close_target``)."""
     open_weight: float = 0.1
     """Weight of the opening cue: where the solved weights open the lips to at least
@@ -82,7 +83,7 @@ class RetargetConfig:
     run's own training augmentation (noise, reverb, EQ, gain, clipping; not the parts that
     change the targets), each paired with the same solved weights (0 = none): the jointly
     trained Feat2BS read such features, and a refit on clean audio alone reads held-out
-    voices less well (docs/RETARGET.md). None for a run that recorded no augmentation."""
+    voices less well (docs/RETARGET.md). A run that recorded no augmentation gets none."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of every field."""

@@ -180,8 +180,8 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
     """The fit's frames and windows (:mod:`~anytalk_rt.export.retarget_post`).
 
     Returns ``X`` (M, 28) every frame's features (teacher's, then the audio pass's, then
-    each augmented pass's; each audio pass twice where it also has imitation targets),
-    ``index``/``coef`` (R, K) one window into ``X`` per training row, the rows' solved
+    each augmented pass's), ``index``/``coef`` (R, K) one window into ``X`` per training row
+    (an audio pass with imitation targets has two rows per frame, one per target), the rows' solved
     weights ``Y`` (R, N), P/B/M mask ``S`` (R,), the closure hinge's mask ``M`` (R,) (the
     middle frames of each P/B/M, :func:`_closure_middles`), and the rest pairs' windows
     ``(P, 2, K)`` (audio-pass rows t and t+1 where the teacher rests, every audio pass).
@@ -194,26 +194,31 @@ def _training_rows(solved: SolvedSet, clips: Sequence[int], taps: np.ndarray, ga
     passes += list(zip(solved.aug_feats, solved.aug_gates, solved.aug_targets or [[]] * len(solved.aug_feats)))
     for feats, gates, imitation in passes:  # each audio pass: teacher's targets, then the run's
         sources += [(feats, gates, solved.weights)] + ([(feats, gates, imitation)] if imitation else [])
+    at: dict[tuple[int, int], int] = {}  # (features, clip) -> its rows' start in X
+    masks = {i: (_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps),
+                 _closure_middles(solved.phones[i], len(solved.weights[i]), solved.fps)) for i in clips}
     for feats, gates, targets in sources:
         audio = gates is not None
         for i in clips:
             f = feats[i].reshape(len(feats[i]), -1)
             n = len(f)
+            start = at.setdefault((id(feats), i), base)  # an imitation twin reuses its pass's frames
             if audio:
                 gate = gates[i] if (gated and gates) else None
                 wi, wc = graph_windows(n, taps, gate)
                 t = _rest_starts(solved, i, cfg)
-                RI.append(np.stack([wi[t], wi[t + 1]], 1) + base)
+                RI.append(np.stack([wi[t], wi[t + 1]], 1) + start)
                 RC.append(np.stack([wc[t], wc[t + 1]], 1))
             else:
                 wi, wc = frame_windows(n, k)
-            X.append(f)
-            I.append(wi + base)
+            if start == base:
+                X.append(f)
+                base += n
+            I.append(wi + start)
             C.append(wc)
             Y.append(targets[i])
-            S.append(_bilabial_frames(solved.phones[i], len(solved.weights[i]), solved.fps))
-            M.append(_closure_middles(solved.phones[i], len(solved.weights[i]), solved.fps))
-            base += n
+            S.append(masks[i][0])
+            M.append(masks[i][1])
     RI = np.concatenate(RI) if RI else np.zeros((0, 2, k), np.int64)
     RC = np.concatenate(RC).astype(np.float32) if RC else np.zeros((0, 2, k), np.float32)
     return (np.concatenate(X), np.concatenate(I), np.concatenate(C).astype(np.float32),
@@ -261,13 +266,12 @@ def _bilabial_frames(phones, n: int, fps: float) -> np.ndarray:
 
 
 def _closure_middles(phones, n: int, fps: float) -> np.ndarray:
-    """(n,) 1.0 on the middle frame +-1 of every P/B/M run, as the training's closure hinge
-    (:func:`~anytalk_rt.train_distill.student.loss_masks.run_middles` of the bilabial frames)."""
-    from anytalk_rt.train_distill.student.loss_masks import run_middles
+    """(n,) 1.0 where the training's closure hinge looks
+    (:func:`~anytalk_rt.train_distill.student.loss_masks.closure_middles`)."""
     from anytalk_rt.train_distill.student.dataset import bilabial_mask
+    from anytalk_rt.train_distill.student.loss_masks import closure_middles
 
-    bil = bilabial_mask(phones, n, fps)[None]
-    return run_middles(bil.astype(np.int8), bil)[0]
+    return closure_middles(bilabial_mask(phones, n, fps)[None])[0]
 
 
 def predict_features(source, ts, ids: Sequence[str], progress: bool = True, augment=None,

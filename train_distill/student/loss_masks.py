@@ -67,6 +67,12 @@ def vowel_middle_mask(phones: np.ndarray, min_frames: int = 5, half: int = 1) ->
     return run_middles(cls, np.isin(cls, open_ids), min_frames, half)
 
 
+def closure_middles(bilabial: np.ndarray) -> np.ndarray:
+    """(B, F) bool P/B/M frames -> (B, F) float 0/1: the middle frame +-1 of every P/B/M run,
+    where the closure check looks (the closure hinges of training and of the retarget fit)."""
+    return run_middles(bilabial.astype(np.int8), bilabial)
+
+
 def run_middles(labels: np.ndarray, keep: np.ndarray, min_frames: int = 1, half: int = 1) -> np.ndarray:
     """(B, F) frame labels and a (B, F) bool of frames to consider -> (B, F) float 0/1: the
     middle frame +-``half`` (within the run) of every run of one label inside ``keep`` at least

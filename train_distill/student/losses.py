@@ -14,7 +14,7 @@ import functools
 import numpy as np
 
 from anytalk_rt.timebase import SAMPLE_RATE
-from anytalk_rt.train_distill.student.loss_masks import (focus_mask, gate_target, run_middles,
+from anytalk_rt.train_distill.student.loss_masks import (closure_middles, focus_mask, gate_target,
                                                          silence_check_mask, vowel_middle_mask)
 from anytalk_rt.train_distill.student.train_config import TrainConfig
 
@@ -136,7 +136,7 @@ def distill_losses(model, batch, cfg: TrainConfig, seal: SealCue | None, phone_h
         total = total + cfg.vowel_open_weight * (short * m).sum() / m.sum().clamp_min(1.0)
     if seal is not None and cfg.close_weight > 0:
         bil = batch.bilabial
-        m = torch.from_numpy(run_middles(bil.astype(np.int8), bil))
+        m = torch.from_numpy(closure_middles(bil))
         allow = torch.clamp(seal.gap(tw), min=cfg.close_target)
         wide = torch.relu(seal.gap(pw) - allow)
         total = total + cfg.close_weight * (wide * m).sum() / m.sum().clamp_min(1.0)
